@@ -1,0 +1,51 @@
+#pragma once
+// Pseudo-open-loop reconstruction: w(t) = s(t) + IM . u_applied(t),
+// u_applied(t) = (1-f) u(t-i) + f u(t-i-1), i = floor(delay), f = delay - i,
+// u(t-k) being the command computed at frame t-k (zero before the start).
+// Delay in frames, >= 1. No allocation, locks or exceptions per frame.
+#include <cstddef>
+
+#include <Eigen/Core>
+
+#include "aopredict/status.hpp"
+
+namespace aopredict {
+
+class PolReconstructor {
+ public:
+  // m WFS values. im_rowmajor: (m, n_act) in C order; null means identity
+  // (n_act = m). Throws std::invalid_argument on bad dims, delay < 1 or
+  // non-finite delay / IM.
+  PolReconstructor(int m, double delay, const float* im_rowmajor = nullptr, int n_act = 0);
+
+  // residual: s(t), n == m. previous_command: u(t-1), n_cmd == n_act.
+  // Writes pol (n_pol == m). Wrong size / null: size_mismatch, no state change.
+  // A non-finite command is replaced by the last stored one (the DM holds
+  // it); a non-finite command or residual returns bad_frame (pol written).
+  Status push(const float* residual, std::size_t n, const float* previous_command, std::size_t n_cmd,
+              float* pol, std::size_t n_pol) noexcept;
+
+  // Zero the command history.
+  void reset() noexcept;
+
+  int m() const noexcept { return m_; }
+  int n_act() const noexcept { return n_act_; }
+  double delay() const noexcept { return delay_; }
+  bool identity() const noexcept { return identity_; }
+
+ private:
+  float* command(int k) noexcept;  // u(t-k), k >= 1
+
+  int m_, n_act_;
+  double delay_;
+  int i_;               // floor(delay)
+  float f_;             // delay - i
+  int depth_;           // ring depth, i + 1
+  int head_ = 0;        // slot of u(t-1)
+  bool identity_;
+  Eigen::MatrixXf im_;  // (m, n_act), column-major; empty when identity
+  Eigen::VectorXf ring_;     // depth_ commands of n_act
+  Eigen::VectorXf applied_;  // u_applied(t)
+};
+
+}  // namespace aopredict

@@ -1,0 +1,21 @@
+#pragma once
+// Latency measurement of a Predictor on synthetic frames, shared by the C++
+// micro-benchmark and `aopredict bench core` (through the bindings).
+#include <vector>
+
+#include "aopredict/predictor.hpp"
+
+namespace aopredict {
+
+struct PredictorTimes {
+  std::vector<double> predict_us;      // newest frame in -> prediction out
+  std::vector<double> prepare_us;      // partial sum for the next frame
+  std::vector<double> frame_us;        // push(): the full per-frame cost
+  std::vector<double> memory_floor_us; // one read pass over the filter matrix
+  std::vector<double> hot_f0_us;       // the F_0 product with F_0 in cache
+};
+
+// Time n_frames frames of each kind on the predictor (which is reset first).
+PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed = 1);
+
+}  // namespace aopredict

@@ -1,0 +1,74 @@
+#include "aopredict/pol.hpp"
+
+#include <cmath>
+#include <stdexcept>
+#include <string>
+
+namespace aopredict {
+
+namespace {
+bool all_finite(const float* p, std::size_t n) noexcept {
+  for (std::size_t i = 0; i < n; ++i)
+    if (!std::isfinite(p[i])) return false;
+  return true;
+}
+}  // namespace
+
+PolReconstructor::PolReconstructor(int m, double delay, const float* im, int n_act)
+    : m_(m), n_act_(im ? n_act : m), delay_(delay), identity_(im == nullptr) {
+  if (m < 1) throw std::invalid_argument("pol: m must be >= 1, got " + std::to_string(m));
+  if (!std::isfinite(delay) || delay < 1.0)
+    throw std::invalid_argument("pol: delay must be finite and >= 1 frame, got " + std::to_string(delay));
+  if (delay > 1e6) throw std::invalid_argument("pol: delay too large: " + std::to_string(delay));
+  if (n_act_ < 1) throw std::invalid_argument("pol: n_act must be >= 1, got " + std::to_string(n_act_));
+  i_ = int(std::floor(delay));
+  f_ = float(delay - i_);
+  depth_ = i_ + 1;
+  if (im) {
+    using RowMajor = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+    im_ = Eigen::Map<const RowMajor>(im, m, n_act_);
+    if (!im_.allFinite()) throw std::invalid_argument("pol: interaction matrix holds NaN or Inf");
+  }
+  ring_ = Eigen::VectorXf::Zero(Eigen::Index(depth_) * n_act_);
+  applied_ = Eigen::VectorXf::Zero(n_act_);
+}
+
+float* PolReconstructor::command(int k) noexcept {
+  return ring_.data() + Eigen::Index((head_ + k - 1) % depth_) * n_act_;
+}
+
+Status PolReconstructor::push(const float* residual, std::size_t n, const float* previous_command,
+                              std::size_t n_cmd, float* pol, std::size_t n_pol) noexcept {
+  if (!residual || !previous_command || !pol || n != std::size_t(m_) || n_pol != std::size_t(m_) ||
+      n_cmd != std::size_t(n_act_))
+    return Status::size_mismatch;
+  using Vec = Eigen::Map<Eigen::VectorXf>;
+  using CVec = Eigen::Map<const Eigen::VectorXf>;
+
+  const bool bad_cmd = !all_finite(previous_command, n_cmd);
+  const bool bad_res = !all_finite(residual, n);
+  const float* last = command(1);
+  head_ = (head_ - 1 + depth_) % depth_;
+  Vec(command(1), n_act_) = CVec(bad_cmd ? last : previous_command, n_act_);
+
+  if (f_ == 0.0f)
+    applied_ = CVec(command(i_), n_act_);
+  else
+    applied_ = (1.0f - f_) * CVec(command(i_), n_act_) + f_ * CVec(command(i_ + 1), n_act_);
+
+  Vec p(pol, m_);
+  p = CVec(residual, m_);
+  if (identity_)
+    p += applied_;
+  else
+    p.noalias() += im_ * applied_;
+  return (bad_cmd || bad_res) ? Status::bad_frame : Status::ok;
+}
+
+void PolReconstructor::reset() noexcept {
+  ring_.setZero();
+  applied_.setZero();
+  head_ = 0;
+}
+
+}  // namespace aopredict

@@ -1,0 +1,33 @@
+find_package(GTest REQUIRED)
+include(GoogleTest)
+
+set(AOPREDICT_TEST_FLAGS -Wall -Wextra)
+
+add_executable(test_predictor test_predictor.cpp)
+add_executable(test_pol test_pol.cpp)
+foreach(t test_predictor test_pol)
+  target_link_libraries(${t} PRIVATE aopredict_core GTest::gtest_main)
+  target_compile_options(${t} PRIVATE ${AOPREDICT_TEST_FLAGS})
+  gtest_discover_tests(${t})
+endforeach()
+
+# No heap allocation per frame: counting operator new/delete, malloc wrapped
+# by the linker, and Eigen's own check. The library is rebuilt with
+# EIGEN_RUNTIME_NO_MALLOC so that every Eigen instantiation carries the check.
+get_target_property(AOPREDICT_CORE_SOURCES aopredict_core SOURCES)
+list(TRANSFORM AOPREDICT_CORE_SOURCES PREPEND ${PROJECT_SOURCE_DIR}/cpp/)
+add_executable(test_no_alloc test_no_alloc.cpp ${AOPREDICT_CORE_SOURCES})
+target_include_directories(test_no_alloc PRIVATE ${PROJECT_SOURCE_DIR}/cpp/include)
+target_compile_definitions(test_no_alloc PRIVATE EIGEN_RUNTIME_NO_MALLOC)
+# -UNDEBUG: Eigen's malloc check is an eigen_assert.
+target_compile_options(test_no_alloc PRIVATE -O3 -UNDEBUG ${AOPREDICT_TEST_FLAGS})
+target_link_libraries(test_no_alloc PRIVATE Eigen3::Eigen GTest::gtest_main)
+target_link_options(test_no_alloc PRIVATE
+  -Wl,--wrap=malloc -Wl,--wrap=calloc -Wl,--wrap=realloc -Wl,--wrap=aligned_alloc
+  -Wl,--wrap=posix_memalign)
+gtest_discover_tests(test_no_alloc)
+
+# Micro-benchmark, built but not a test.
+add_executable(bench_predictor bench_predictor.cpp)
+target_link_libraries(bench_predictor PRIVATE aopredict_core)
+target_compile_options(bench_predictor PRIVATE -O3 ${AOPREDICT_TEST_FLAGS})

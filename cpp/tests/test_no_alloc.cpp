@@ -1,0 +1,182 @@
+// No heap allocation on the per-frame path. Three independent checks:
+// replaced global operator new/delete (every variant) count calls; malloc &
+// co. are wrapped by the linker (-Wl,--wrap) and counted, which sees Eigen's
+// own allocations; Eigen's EIGEN_RUNTIME_NO_MALLOC check aborts on any.
+// Replacements call malloc/free, so they also work under ASan.
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <cmath>
+#include <cstdlib>
+#include <limits>
+#include <new>
+
+#include "aopredict/pol.hpp"
+#include "aopredict/predictor.hpp"
+#include "reference.hpp"
+
+namespace {
+std::atomic<long> g_new{0}, g_malloc{0};
+
+void* counted(std::size_t n) {
+  g_new.fetch_add(1, std::memory_order_relaxed);
+  return std::malloc(n ? n : 1);
+}
+void* counted_aligned(std::size_t n, std::align_val_t a) {
+  g_new.fetch_add(1, std::memory_order_relaxed);
+  void* p = nullptr;
+  const std::size_t al = std::max(std::size_t(a), sizeof(void*));
+  return posix_memalign(&p, al, n ? n : 1) == 0 ? p : nullptr;
+}
+void* or_throw(void* p) {
+  if (!p) throw std::bad_alloc();
+  return p;
+}
+}  // namespace
+
+// operator new / delete, all replaceable forms.
+void* operator new(std::size_t n) { return or_throw(counted(n)); }
+void* operator new[](std::size_t n) { return or_throw(counted(n)); }
+void* operator new(std::size_t n, const std::nothrow_t&) noexcept { return counted(n); }
+void* operator new[](std::size_t n, const std::nothrow_t&) noexcept { return counted(n); }
+void* operator new(std::size_t n, std::align_val_t a) { return or_throw(counted_aligned(n, a)); }
+void* operator new[](std::size_t n, std::align_val_t a) { return or_throw(counted_aligned(n, a)); }
+void* operator new(std::size_t n, std::align_val_t a, const std::nothrow_t&) noexcept { return counted_aligned(n, a); }
+void* operator new[](std::size_t n, std::align_val_t a, const std::nothrow_t&) noexcept { return counted_aligned(n, a); }
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, const std::nothrow_t&) noexcept { std::free(p); }
+void operator delete[](void* p, const std::nothrow_t&) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t, const std::nothrow_t&) noexcept { std::free(p); }
+void operator delete[](void* p, std::align_val_t, const std::nothrow_t&) noexcept { std::free(p); }
+
+// malloc family, wrapped at link time.
+extern "C" {
+void* __real_malloc(std::size_t);
+void* __real_calloc(std::size_t, std::size_t);
+void* __real_realloc(void*, std::size_t);
+void* __real_aligned_alloc(std::size_t, std::size_t);
+int __real_posix_memalign(void**, std::size_t, std::size_t);
+void* __wrap_malloc(std::size_t n) {
+  g_malloc.fetch_add(1, std::memory_order_relaxed);
+  return __real_malloc(n);
+}
+void* __wrap_calloc(std::size_t k, std::size_t n) {
+  g_malloc.fetch_add(1, std::memory_order_relaxed);
+  return __real_calloc(k, n);
+}
+void* __wrap_realloc(void* p, std::size_t n) {
+  g_malloc.fetch_add(1, std::memory_order_relaxed);
+  return __real_realloc(p, n);
+}
+void* __wrap_aligned_alloc(std::size_t a, std::size_t n) {
+  g_malloc.fetch_add(1, std::memory_order_relaxed);
+  return __real_aligned_alloc(a, n);
+}
+int __wrap_posix_memalign(void** p, std::size_t a, std::size_t n) {
+  g_malloc.fetch_add(1, std::memory_order_relaxed);
+  return __real_posix_memalign(p, a, n);
+}
+}
+
+namespace {
+
+using aopredict::FilterMatrix;
+using aopredict::PolReconstructor;
+using aopredict::Predictor;
+using aopredict::Status;
+
+void escape(void* p) { asm volatile("" : : "g"(p) : "memory"); }
+
+struct Counts {
+  long news, mallocs;
+};
+Counts now() { return {g_new.load(), g_malloc.load()}; }
+
+// Runs f with Eigen's malloc check armed; returns allocations made inside.
+template <class F>
+Counts count_in(F&& f) {
+  const Counts a = now();
+  Eigen::internal::set_is_malloc_allowed(false);
+  f();
+  Eigen::internal::set_is_malloc_allowed(true);
+  const Counts b = now();
+  return {b.news - a.news, b.mallocs - a.mallocs};
+}
+
+TEST(NoAlloc, CountersAreLive) {
+  const Counts c = count_in([] {
+    Eigen::internal::set_is_malloc_allowed(true);
+    void* p = ::operator new(64);
+    escape(p);
+    ::operator delete(p);
+    Eigen::VectorXf v(1000);
+    escape(v.data());
+  });
+  EXPECT_GE(c.news, 1);
+  EXPECT_GE(c.mallocs, 2);  // operator new's malloc + Eigen's
+}
+
+TEST(NoAllocDeathTest, EigenCheckIsLive) {
+  EXPECT_DEATH(
+      {
+        Eigen::internal::set_is_malloc_allowed(false);
+        Eigen::VectorXf v(1000);
+        escape(v.data());
+      },
+      "");
+}
+
+TEST(NoAlloc, PerFramePathAllocatesNothing) {
+  const int m_out = 64, m_in = 80, order = 6, n_act = 40, T = 3000;
+  std::mt19937 rng(9);
+  auto F = ref::randn(std::size_t(m_out) * m_in * order, rng, 0.05f);
+  auto G = ref::randn(std::size_t(m_out) * m_in * order, rng, 0.05f);
+  auto IM = ref::randn(std::size_t(m_out) * n_act, rng);
+  Predictor pred(F.data(), m_out, m_in, order);
+  Predictor pred1(F.data(), m_out, m_in, 1);
+  FilterMatrix next(G.data(), m_out, m_in, order);
+  PolReconstructor pol_id(m_out, 2.3), pol_im(m_out, 1.5, IM.data(), n_act);
+
+  std::vector<std::vector<float>> frames, cmds;
+  for (int t = 0; t < 64; ++t) {
+    frames.push_back(ref::randn(m_in, rng));
+    cmds.push_back(ref::randn(m_out, rng));
+  }
+  frames[5][3] = std::numeric_limits<float>::quiet_NaN();
+  frames[9][0] = std::numeric_limits<float>::infinity();
+  cmds[7][1] = std::numeric_limits<float>::quiet_NaN();
+  std::vector<float> out(m_out), w(m_out);
+  long statuses[3] = {0, 0, 0};
+
+  const Counts c = count_in([&] {
+    for (int t = 0; t < T; ++t) {
+      const auto& fr = frames[t % frames.size()];
+      const auto& u = cmds[t % cmds.size()];
+      statuses[int(pol_id.push(fr.data(), m_out, u.data(), m_out, w.data(), m_out))]++;
+      statuses[int(pol_im.push(fr.data(), m_out, u.data(), n_act, w.data(), m_out))]++;
+      statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;
+      if (t == T / 2) statuses[int(pred.swap_filter(next))]++;
+      pred.prepare();
+      statuses[int(pred.push(fr.data(), m_in, out.data(), m_out))]++;
+      statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;  // prepare skipped
+      statuses[int(pred1.push(fr.data(), m_in, out.data(), m_out))]++;
+      statuses[int(pred.push(fr.data(), m_in + 1, out.data(), m_out))]++;  // size mismatch
+      if (t % 500 == 0) pred.reset();
+    }
+  });
+  EXPECT_EQ(c.news, 0) << "operator new called on the per-frame path";
+  EXPECT_EQ(c.mallocs, 0) << "malloc called on the per-frame path";
+  EXPECT_GT(statuses[int(Status::ok)], 0);
+  EXPECT_GT(statuses[int(Status::bad_frame)], 0);
+  EXPECT_EQ(statuses[int(Status::size_mismatch)], T);
+  for (float x : out) EXPECT_TRUE(std::isfinite(x));
+}
+
+}  // namespace

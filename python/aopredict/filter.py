@@ -1,0 +1,483 @@
+"""The linear auto-regressive predictive filter, its files, and filter averaging.
+
+A `Filter` predicts the wavefront measurement `lag` frames ahead from the last
+`order` input frames (Guyon & Males 2017, §2):
+
+    ŵ(t + lag) = F · h(t),   h(t) = [w(t); w(t-1); …; w(t-order+1)]
+
+F has shape ``(m_out, order*m_in)``; column ``j*m_in + i`` is input value i
+at delay j (newest first). The first m_out input values of a frame are the
+predicted telemetry, the remaining ``m_extra = m_in - m_out`` are extra
+sensors. Time is counted in frames.
+"""
+
+import operator
+import os
+import warnings
+
+import numpy as np
+from astropy.io import fits
+from astropy.utils.exceptions import AstropyWarning
+
+from .errors import FilterError
+from .telemetry import join_inputs
+
+__all__ = ["Filter", "average", "blend", "FORMAT_VERSION"]
+
+#: Version of the FITS filter file layout written by `Filter.save`.
+FORMAT_VERSION = 1
+
+# Header cards of a filter file: keyword, attribute, comment.
+_CARDS = [
+    ("AOPFMT", None, "aopredict filter file format version"),
+    ("AOPORDER", "order", "filter order: frames in the history"),
+    ("AOPLAG", "lag", "prediction lag [frames]"),
+    ("AOPMIN", "m_in", "values per input frame (telemetry + extra)"),
+    ("AOPMOUT", "m_out", "values per predicted frame"),
+    ("AOPREG", "regularization", "Tikhonov lambda, relative to mean diag(DtD)"),
+    ("AOPRANK", "rank", "truncated SVD rank; -1 for none"),
+    ("AOPNTRN", "n_train", "training rows (history vectors)"),
+]
+
+
+def _integer(value, name, minimum):
+    """`value` as an int >= `minimum`, or FilterError."""
+    try:
+        if isinstance(value, (bool, np.bool_)):
+            raise TypeError
+        value = operator.index(value)
+    except TypeError:
+        raise FilterError(f"{name} must be an integer, got {value!r}") from None
+    if value < minimum:
+        raise FilterError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _real(value, name):
+    """`value` as a finite float >= 0, or FilterError."""
+    try:
+        if isinstance(value, (bool, np.bool_, str, bytes)):
+            raise TypeError
+        value = float(value)
+    except (TypeError, ValueError):
+        raise FilterError(f"{name} must be a real number, got {value!r}") from None
+    if not np.isfinite(value) or value < 0:
+        raise FilterError(f"{name} must be finite and >= 0, got {value}")
+    return value
+
+
+class Filter:
+    """A linear auto-regressive predictive filter.
+
+    Parameters
+    ----------
+    matrix : array_like
+        The filter F, shape ``(m_out, order*m_in)``; copied to float64.
+        Column ``j*m_in + i`` multiplies input value i at delay j frames.
+    order : int
+        Number of past frames in the history (the paper's n), >= 1.
+    lag : float
+        Frames between the newest input frame and the predicted one
+        (the paper's δt/dt), >= 0.
+    regularization : float
+        Tikhonov λ used in training, relative to the mean diagonal of DᵀD.
+    rank : int or None
+        Number of singular values kept by a truncated SVD; None for all.
+    n_train : int
+        Number of training rows (history vectors) the filter was fitted on.
+
+    Raises
+    ------
+    FilterError
+        If the matrix or an attribute is invalid or inconsistent.
+    """
+
+    __slots__ = ("_matrix", "_order", "_lag", "_regularization", "_rank",
+                 "_n_train")
+
+    def __init__(self, matrix, order, lag, *, regularization=0.0, rank=None,
+                 n_train=0):
+        order = _integer(order, "order", 1)
+        lag = _real(lag, "lag")
+        regularization = _real(regularization, "regularization")
+        n_train = _integer(n_train, "n_train", 0)
+        try:
+            if np.iscomplexobj(matrix):
+                raise TypeError
+            matrix = np.array(matrix, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise FilterError("filter matrix must be a real numeric array") from None
+        if matrix.ndim != 2 or matrix.size == 0:
+            raise FilterError(f"filter matrix must be 2-D and non-empty, "
+                              f"got shape {matrix.shape}")
+        m_out, n_cols = matrix.shape
+        if n_cols % order:
+            raise FilterError(f"filter matrix has {n_cols} columns, "
+                              f"not a multiple of order {order}")
+        if n_cols // order < m_out:
+            raise FilterError(f"filter matrix shape {matrix.shape} with order "
+                              f"{order} gives m_in = {n_cols // order} < "
+                              f"m_out = {m_out}")
+        if not np.isfinite(matrix).all():
+            row, col = np.argwhere(~np.isfinite(matrix))[0]
+            raise FilterError(f"filter matrix holds NaN or Inf "
+                              f"(first at row {row}, column {col})")
+        if rank is not None:
+            rank = _integer(rank, "rank", 1)
+            if rank > n_cols:
+                raise FilterError(f"rank {rank} exceeds the {n_cols} "
+                                  f"filter coefficients per output")
+        matrix.flags.writeable = False
+        self._matrix = matrix
+        self._order = order
+        self._lag = lag
+        self._regularization = regularization
+        self._rank = rank
+        self._n_train = n_train
+
+    # --- attributes (read-only: a Filter never changes once built) ---
+
+    @property
+    def matrix(self):
+        """The filter F, float64 ``(m_out, order*m_in)``, read-only."""
+        return self._matrix
+
+    @property
+    def order(self):
+        """Number of past frames in the history."""
+        return self._order
+
+    @property
+    def lag(self):
+        """Prediction lag [frames]."""
+        return self._lag
+
+    @property
+    def m_out(self):
+        """Values per predicted frame."""
+        return self._matrix.shape[0]
+
+    @property
+    def m_in(self):
+        """Values per input frame (telemetry, then extra sensors)."""
+        return self._matrix.shape[1] // self._order
+
+    @property
+    def m_extra(self):
+        """Extra sensor values per input frame, ``m_in - m_out``."""
+        return self.m_in - self.m_out
+
+    @property
+    def regularization(self):
+        """Relative Tikhonov λ used in training (0 for none)."""
+        return self._regularization
+
+    @property
+    def rank(self):
+        """Truncated SVD rank used in training, or None."""
+        return self._rank
+
+    @property
+    def n_train(self):
+        """Number of training rows."""
+        return self._n_train
+
+    @property
+    def noise_gain(self):
+        """Noise propagation per output, ΣF² over each row, shape ``(m_out,)``.
+
+        The paper's σ_P²/σ² (§2.4): the variance of white input noise of
+        variance σ² (the same on every input) after the filter.
+        """
+        return np.einsum("ij,ij->i", self._matrix, self._matrix)
+
+    def blocks(self):
+        """F as a read-only view of shape ``(m_out, order, m_in)``.
+
+        ``blocks()[:, j, :]`` is F_j, the block applied to the frame j frames
+        before the newest.
+        """
+        return self._matrix.reshape(self.m_out, self._order, self.m_in)
+
+    def __repr__(self):
+        return (f"Filter(m_out={self.m_out}, m_in={self.m_in}, "
+                f"order={self._order}, lag={self._lag!r}, "
+                f"regularization={self._regularization!r}, "
+                f"rank={self._rank!r}, n_train={self._n_train})")
+
+    # --- prediction ---
+
+    def predict(self, telemetry, inputs=None):
+        """Apply the filter to a telemetry sequence.
+
+        Parameters
+        ----------
+        telemetry : array_like
+            Measurements, shape ``(T, m_out)``, oldest frame first.
+        inputs : array_like, optional
+            Extra sensors, shape ``(T, m_extra)``; required when m_extra > 0.
+
+        Returns
+        -------
+        ndarray
+            Shape ``(T, m_out)``. Row t is the prediction of
+            ``telemetry[t + lag]`` from frames up to t:
+            ``Σ_j F_j · W[t-j]``. Rows ``t < order-1`` (incomplete history)
+            are NaN.
+
+        Raises
+        ------
+        ValueError
+            On a shape mismatch or NaN/Inf input.
+        """
+        W, m_out = join_inputs(telemetry, inputs, m_out=self.m_out,
+                               m_extra=self.m_extra)
+        T, n, m_in = W.shape[0], self._order - 1, self.m_in
+        out = np.full((T, m_out), np.nan)
+        if T <= n:
+            return out
+        # One product per delay over shifted views: no (T, order*m_in) matrix.
+        acc = out[n:]
+        np.matmul(W[n:], self._matrix[:, :m_in].T, out=acc)
+        tmp = np.empty_like(acc)
+        for j in range(1, self._order):
+            np.matmul(W[n - j:T - j], self._matrix[:, j * m_in:(j + 1) * m_in].T,
+                      out=tmp)
+            acc += tmp
+        return out
+
+    @classmethod
+    def identity(cls, m, order, lag, *, m_extra=0):
+        """The baseline filter ``[I, 0, …, 0]``: apply the last measurement.
+
+        This is the paper's open-loop integrator with unity gain.
+
+        Parameters
+        ----------
+        m : int
+            Values per predicted frame (m_out).
+        order : int
+            Number of frames in the history (all but the newest get 0).
+        lag : float
+            Prediction lag [frames].
+        m_extra : int
+            Extra sensor inputs per frame, all with weight 0, so that the
+            baseline has the same shape as a trained sensor-fusion filter.
+        """
+        m = _integer(m, "m", 1)
+        m_in = m + _integer(m_extra, "m_extra", 0)
+        order = _integer(order, "order", 1)
+        matrix = np.zeros((m, order * m_in))
+        matrix[:, :m] = np.eye(m)
+        return cls(matrix, order, lag)
+
+    # --- files ---
+
+    def save(self, path, overwrite=False):
+        """Write the filter to a FITS file.
+
+        The primary HDU holds the matrix (float64) and one header card per
+        attribute, and carries CHECKSUM and DATASUM cards.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file to write.
+        overwrite : bool
+            Replace an existing file; otherwise an existing file raises OSError.
+        """
+        values = {"order": self._order, "lag": self._lag, "m_in": self.m_in,
+                  "m_out": self.m_out, "regularization": self._regularization,
+                  "rank": -1 if self._rank is None else self._rank,
+                  "n_train": self._n_train}
+        header = fits.Header()
+        for key, attr, comment in _CARDS:
+            value = FORMAT_VERSION if attr is None else values[attr]
+            if isinstance(value, float):
+                # repr is the shortest exact form; astropy's default rounds
+                # to ~15 digits. A longer real is valid free-format FITS.
+                header.append(fits.Card.fromstring(
+                    f"{key:8}= {repr(value).upper():>20} / {comment}"))
+            else:
+                header[key] = (value, comment)
+        hdu = fits.PrimaryHDU(data=self._matrix, header=header)
+        hdu.writeto(os.fspath(path), overwrite=overwrite, checksum=True,
+                    output_verify="exception")
+
+    @classmethod
+    def load(cls, path):
+        """Read a filter written by `save`, verifying everything first.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file to read.
+
+        Returns
+        -------
+        Filter
+
+        Raises
+        ------
+        FileNotFoundError
+            If the file does not exist.
+        FilterError
+            If the file is not a valid filter file: not FITS, truncated, a
+            missing or failed checksum, a missing card, an unknown format
+            version, dimensions that disagree with the data, or NaN/Inf.
+        """
+        path = os.fspath(path)
+        try:
+            # astropy only warns on a failed checksum or a truncated file.
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", AstropyWarning)
+                with fits.open(path, mode="readonly", checksum=True,
+                               memmap=False, lazy_load_hdus=False) as hdul:
+                    return cls._from_hdul(hdul)
+        except (FileNotFoundError, IsADirectoryError, PermissionError):
+            raise
+        except FilterError as exc:
+            raise FilterError(f"{path}: {exc}") from None
+        except (OSError, ValueError, TypeError, KeyError, IndexError,
+                EOFError, OverflowError, AstropyWarning) as exc:
+            found = " ".join(f"{type(exc).__name__}: {exc}".split())
+            raise FilterError(f"{path}: expected a FITS filter file with valid "
+                              f"checksums, found {found}") from exc
+
+    @classmethod
+    def _from_hdul(cls, hdul):
+        """Build a Filter from an open HDU list, or raise FilterError."""
+        if len(hdul) != 1:
+            raise FilterError(f"expected 1 HDU, found {len(hdul)}")
+        hdu = hdul[0]
+        header = hdu.header
+        for key in ("CHECKSUM", "DATASUM"):
+            if key not in header:
+                raise FilterError(f"expected a {key} card, found none")
+        cards = {}
+        for key, attr, _ in _CARDS:
+            if key not in header:
+                raise FilterError(f"expected a {key} card, found none")
+            value = header[key]
+            want = float if attr in ("lag", "regularization") else int
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or (want is int and not isinstance(value, int)):
+                raise FilterError(f"expected {key} to be {want.__name__}, "
+                                  f"found {value!r}")
+            cards[key] = value
+        if cards["AOPFMT"] != FORMAT_VERSION:
+            raise FilterError(f"expected format version AOPFMT = "
+                              f"{FORMAT_VERSION}, found {cards['AOPFMT']}")
+        if header.get("BITPIX") != -64:
+            raise FilterError(f"expected BITPIX = -64 (float64 data), "
+                              f"found {header.get('BITPIX')}")
+        for key in ("BSCALE", "BZERO"):
+            if key in header:
+                raise FilterError(f"expected unscaled data, found a {key} card")
+        data = hdu.data
+        if data is None:
+            raise FilterError("expected a filter matrix, found no data")
+        order, m_in, m_out = cards["AOPORDER"], cards["AOPMIN"], cards["AOPMOUT"]
+        if order < 1 or m_in < 1 or m_out < 1:
+            raise FilterError(f"expected AOPORDER, AOPMIN and AOPMOUT >= 1, "
+                              f"found {order}, {m_in} and {m_out}")
+        expected = (m_out, order * m_in)
+        if data.shape != expected:
+            raise FilterError(
+                f"header says AOPMOUT={m_out}, AOPORDER={order}, "
+                f"AOPMIN={m_in}: expected data shape {expected}, "
+                f"found {data.shape}")
+        rank = cards["AOPRANK"]
+        return cls(data, order, cards["AOPLAG"],
+                   regularization=cards["AOPREG"],
+                   rank=None if rank == -1 else rank,
+                   n_train=cards["AOPNTRN"])
+
+
+# --- filter averaging (§3.3) ---
+
+def _check_compatible(filters):
+    """Raise ValueError unless all filters share order, lag, m_in and m_out."""
+    for k, f in enumerate(filters):
+        if not isinstance(f, Filter):
+            raise TypeError(f"filter {k} is a {type(f).__name__}, not a Filter")
+    first = filters[0]
+    for k, f in enumerate(filters[1:], start=1):
+        for attr in ("order", "lag", "m_in", "m_out"):
+            if getattr(f, attr) != getattr(first, attr):
+                raise ValueError(f"filter {k} has {attr} {getattr(f, attr)}, "
+                                 f"filter 0 has {attr} {getattr(first, attr)}")
+
+
+def average(filters, weights=None):
+    """Weighted mean of filters (rolling filter average, §3.3).
+
+    Parameters
+    ----------
+    filters : sequence of Filter
+        Filters with the same order, lag, m_in and m_out.
+    weights : array_like, optional
+        One finite, non-negative weight per filter, not all zero; equal
+        weights by default.
+
+    Returns
+    -------
+    Filter
+        Matrix and regularization are the weighted means. Over the filters
+        with a positive weight: n_train is the sum, and rank is their common
+        rank (None unless all are equal).
+
+    Raises
+    ------
+    ValueError
+        If the filters differ (the message says in what) or a weight is bad.
+    """
+    filters = list(filters)
+    if not filters:
+        raise ValueError("average needs at least one filter")
+    _check_compatible(filters)
+    if weights is None:
+        weights = np.ones(len(filters))
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.shape != (len(filters),):
+        raise ValueError(f"expected {len(filters)} weights, got shape "
+                         f"{weights.shape}")
+    if not np.isfinite(weights).all() or (weights < 0).any():
+        raise ValueError(f"weights must be finite and >= 0, got {weights}")
+    total = weights.sum()
+    if total <= 0:
+        raise ValueError("weights are all zero")
+    weights = weights / total
+    used = [(w, f) for w, f in zip(weights, filters) if w > 0]
+    # Accumulate one matrix at a time: memory stays at one filter.
+    matrix = np.zeros(filters[0].matrix.shape)
+    for w, f in used:
+        matrix += w * f.matrix
+    ranks = {f.rank for _, f in used}
+    return Filter(matrix, filters[0].order, filters[0].lag,
+                  regularization=sum(w * f.regularization for w, f in used),
+                  rank=ranks.pop() if len(ranks) == 1 else None,
+                  n_train=sum(f.n_train for _, f in used))
+
+
+def blend(current, new, gain):
+    """Exponential blending, ``F ← (1-g)·F + g·F_new``.
+
+    Parameters
+    ----------
+    current, new : Filter
+        The filter in use and a newly trained one, with the same order, lag,
+        m_in and m_out.
+    gain : float
+        The blending gain g, ``0 < g <= 1``; g = 1 returns `new`'s values.
+
+    Returns
+    -------
+    Filter
+        The weighted mean of the two, as for `average` with weights
+        ``(1-g, g)``.
+    """
+    gain = float(gain)
+    if not 0.0 < gain <= 1.0:
+        raise ValueError(f"gain must be in (0, 1], got {gain}")
+    return average([current, new], [1.0 - gain, gain])

@@ -1,0 +1,195 @@
+"""Normal equations of the EOF least-squares problem (paper §2.2), built without the data matrix.
+
+The data matrix D has one row per training frame t, the history
+``h(t) = [w(t), w(t-1), ..., w(t-order+1)]``, and the target is the telemetry ``lag`` frames
+ahead, ``P(t) = (1-f) x(t+i) + f x(t+i+1)`` with ``i = floor(lag)``, ``f = lag - i`` (§2.2,
+fractional lag by linear interpolation). The filter only needs ``DᵀD`` and ``DᵀP``.
+
+Every block of ``DᵀD`` is a lagged product ``Σ_s w(s) w(s-d)ᵀ`` over a range of ``s`` shifted by
+the block's delay. We compute each lagged product once over a common core range (one BLAS
+``gemm`` per delay ``d``) and correct the few frames at each end exactly. That costs
+``(order + lag + 1)`` products of ``m_in × T × m_in`` instead of the ``(order·m_in)² × T`` of a
+plain ``DᵀD``, and never holds ``D``: the extra memory does not grow with the number of frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+#: Frames per BLAS product while accumulating the core lagged products.
+BLOCK_FRAMES = 8192
+
+
+def split_lag(lag: float) -> tuple[int, float]:
+    """Integer frames ``i`` and fraction ``f`` of a lag in frames (``lag = i + f``)."""
+    i = math.floor(lag)
+    return i, float(lag - i)
+
+
+def row_range(n_frames: int, order: int, lag: float) -> tuple[int, int]:
+    """First and one-past-last training row ``t``: full history and a known target."""
+    i, f = split_lag(lag)
+    return order - 1, n_frames - i - (1 if f > 0 else 0)
+
+
+@dataclass
+class NormalEquations:
+    """``DᵀD``, ``DᵀP`` and ``Σ P²`` of one training set.
+
+    Attributes
+    ----------
+    gram : ndarray (order*m_in, order*m_in)
+        ``DᵀD``, symmetric.
+    cross : ndarray (order*m_in, m_out)
+        ``DᵀP``.
+    target_power : ndarray (m_out,)
+        ``Σ_t P_k(t)²`` per predicted value, for residuals without the data.
+    n_rows : int
+        Training rows (frames with a full history and a known target).
+    """
+
+    gram: np.ndarray
+    cross: np.ndarray
+    target_power: np.ndarray
+    n_rows: int
+    order: int
+    lag: float
+
+    @property
+    def m_out(self) -> int:
+        return self.cross.shape[1]
+
+    @property
+    def m_in(self) -> int:
+        return self.gram.shape[0] // self.order
+
+    @property
+    def mean_diagonal(self) -> float:
+        """Mean diagonal of ``DᵀD``: the scale of the relative Tikhonov λ."""
+        return float(np.trace(self.gram)) / self.gram.shape[0]
+
+    def __add__(self, other: "NormalEquations") -> "NormalEquations":
+        if (other.order, other.lag, other.gram.shape, other.m_out) != (
+            self.order, self.lag, self.gram.shape, self.m_out
+        ):
+            raise ValueError("cannot add normal equations of different order, lag or shape")
+        return NormalEquations(
+            self.gram + other.gram,
+            self.cross + other.cross,
+            self.target_power + other.target_power,
+            self.n_rows + other.n_rows,
+            self.order,
+            self.lag,
+        )
+
+    def select_outputs(self, outputs) -> "NormalEquations":
+        """The same problem restricted to some predicted values (shares ``gram``)."""
+        return NormalEquations(self.gram, self.cross[:, outputs], self.target_power[outputs],
+                               self.n_rows, self.order, self.lag)
+
+    def residual_power(self, matrix: np.ndarray) -> np.ndarray:
+        """``Σ_t (F h(t) - P(t))²`` per predicted value, from the normal equations alone."""
+        fg = matrix @ self.gram
+        return (
+            self.target_power
+            - 2.0 * np.einsum("kq,qk->k", matrix, self.cross)
+            + np.einsum("kq,kq->k", fg, matrix)
+        )
+
+
+def normal_equations(
+    frames: np.ndarray, m_out: int, order: int, lag: float, start: int, stop: int
+) -> NormalEquations:
+    """Normal equations for training rows ``start <= t < stop``.
+
+    Parameters
+    ----------
+    frames : ndarray (T, m_in), float64
+        History inputs, time first: the ``m_out`` predicted values, then any extra sensors.
+    m_out : int
+        Number of predicted values (the first ``m_out`` columns of ``frames``).
+    order : int
+        Frames in the history.
+    lag : float
+        Frames between the newest history frame and the target.
+    start, stop : int
+        Row range; it must lie inside :func:`row_range`.
+    """
+    w = frames
+    n_frames, m_in = w.shape
+    lo_ok, hi_ok = row_range(n_frames, order, lag)
+    if not (lo_ok <= start < stop <= hi_ok):
+        raise ValueError(f"training rows [{start}, {stop}) outside the valid [{lo_ok}, {hi_ok})")
+    i, f = split_lag(lag)
+    d_max = max(order - 1, i + order - 1 + (1 if f > 0 else 0), 1 if f > 0 else 0)
+
+    # Core range shared by every lagged product; the rest are exact end corrections.
+    c0 = start + i + 1
+    c1 = max(c0, stop - order + 1)
+    core = np.zeros((d_max + 1, m_in, m_in))
+    for a in range(c0, c1, BLOCK_FRAMES):
+        b = min(a + BLOCK_FRAMES, c1)
+        block = w[a - d_max : b]
+        newest = block[d_max:]
+        for d in range(d_max + 1):
+            core[d] += newest.T @ block[d_max - d : d_max - d + (b - a)]
+
+    def span(d: int, a: int, b: int) -> np.ndarray:
+        """Signed ``Σ_{s in [a, b)} w(s) w(s-d)ᵀ`` (negative when ``b < a``)."""
+        if a < b:
+            return w[a:b].T @ w[a - d : b - d]
+        if b < a:
+            return -(w[b:a].T @ w[b - d : a - d])
+        return 0.0
+
+    def lagged(d: int, a: int, b: int) -> np.ndarray:
+        """``Σ_{s in [a, b)} w(s) w(s-d)ᵀ`` through the core product."""
+        return core[d] + span(d, a, c0) + span(d, c1, b)
+
+    q = order * m_in
+    gram = np.empty((q, q))
+    for j in range(order):
+        for k in range(j, order):
+            blk = lagged(k - j, start - j, stop - j)
+            gram[j * m_in : (j + 1) * m_in, k * m_in : (k + 1) * m_in] = blk
+            if k != j:
+                gram[k * m_in : (k + 1) * m_in, j * m_in : (j + 1) * m_in] = blk.T
+
+    # DᵀP: block j is Σ_t w(t-j) x(t+e)ᵀ = (Σ_s x(s) w(s-e-j)ᵀ)ᵀ with s = t + e.
+    cross = np.zeros((q, m_out))
+    terms = [(i, 1.0 - f)] + ([(i + 1, f)] if f > 0 else [])
+    for e, weight in terms:
+        for j in range(order):
+            blk = lagged(e + j, start + e, stop + e)[:m_out]
+            cross[j * m_in : (j + 1) * m_in] += weight * blk.T
+
+    def diag_out(d: int, a: int, b: int) -> np.ndarray:
+        return np.diagonal(lagged(d, a, b)[:m_out, :m_out]).copy()
+
+    power = (1.0 - f) ** 2 * diag_out(0, start + i, stop + i)
+    if f > 0:
+        power += 2.0 * f * (1.0 - f) * diag_out(1, start + i + 1, stop + i + 1)
+        power += f**2 * diag_out(0, start + i + 1, stop + i + 1)
+    return NormalEquations(gram, cross, power, stop - start, order, float(lag))
+
+
+def data_matrix(
+    frames: np.ndarray, m_out: int, order: int, lag: float, start: int, stop: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Explicit ``D`` (rows h(t)) and targets ``P`` for rows ``start <= t < stop``.
+
+    This is the paper's data matrix (transposed: one row per frame). It is large; the
+    ``"svd"`` reference solver and the tests use it, :func:`normal_equations` does not.
+    """
+    m_in = frames.shape[1]
+    n = stop - start
+    d = np.empty((n, order * m_in))
+    for j in range(order):
+        d[:, j * m_in : (j + 1) * m_in] = frames[start - j : stop - j]
+    i, f = split_lag(lag)
+    p = (1.0 - f) * frames[start + i : stop + i, :m_out]
+    if f > 0:
+        p = p + f * frames[start + i + 1 : stop + i + 1, :m_out]
+    return d, p

@@ -1,0 +1,39 @@
+"""Real-time objects from the C++ core: the predictor and the pseudo-open-loop reconstructor.
+
+All times are in frames. Values are float32 in the units of the telemetry.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import _core
+from ._core import PolReconstructor
+
+__all__ = ["Predictor", "PolReconstructor"]
+
+
+class Predictor(_core.Predictor):
+    """Apply a trained filter frame by frame in C++ (float32, no allocation per frame).
+
+    ``push(frame, inputs=None)`` enters the POL frame w(t) (``m_out`` values, plus
+    ``m_in - m_out`` extra inputs when the filter has them) and returns the prediction of
+    w(t + lag), ``lag`` frames ahead. ``predict`` + ``prepare`` split that call for the
+    lowest latency; ``run`` pushes a whole (T, m_out) sequence. Until ``order`` frames were
+    pushed (``ready`` is False) the output is the newest frame, the integrator baseline.
+    A frame holding NaN or Inf is counted in ``bad_frames``, enters the history as the
+    previous frame, and the last prediction is returned.
+
+    Parameters
+    ----------
+    filter : object with ``matrix`` (m_out, order*m_in) and ``order`` (frames), such as
+        :class:`aopredict.Filter`; ``lag`` (frames) is kept when present.
+    """
+
+    def __init__(self, filter):
+        super().__init__(np.ascontiguousarray(filter.matrix, dtype=np.float32), int(filter.order))
+        self.filter = filter
+        self.lag = getattr(filter, "lag", None)
+
+    def __repr__(self):
+        return (f"Predictor(m_out={self.m_out}, m_in={self.m_in}, order={self.order}, "
+                f"lag={self.lag}, frames={self.frames})")
