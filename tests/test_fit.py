@@ -232,3 +232,21 @@ def test_bad_arguments_refused():
         ao.fit(x, order=2, lag=1, solver="qr")
     with pytest.raises(ValueError):
         ao.fit(x[:, 0], order=2, lag=1)
+
+
+def test_auto_on_tiptilt_vibrations_close_to_best_in_hindsight():
+    """The paper's §4 case, shortened: 20 line vibrations, 3-frame lag, 0.16 and 1.6 mas noise."""
+    from aopredict.sim import LineVibrations
+
+    truth = LineVibrations(seed=4).positions(24000)
+    for noise_mas in (0.16, 1.6):
+        meas = truth + noise_mas * np.random.default_rng(5).standard_normal(truth.shape)
+
+        def score(filt):
+            pred = filt.predict(meas[12000:])[99:-3]
+            return np.mean((pred - truth[12000 + 99 + 3 :]) ** 2)
+
+        auto = score(ao.fit(meas[:12000], order=100, lag=3))
+        best = min(score(ao.fit(meas[:12000], order=100, lag=3, regularization=lam))
+                   for lam in 10.0 ** np.arange(-8, 1.5, 0.5))
+        assert auto <= 1.10 * best, noise_mas
