@@ -106,10 +106,9 @@ class PyPredictor {
 
   py::array_t<float> matrix() const {
     // Row-major copy (m_out, order*m_in).
-    const auto& f = p_.filter().matrix();
-    py::array_t<float> out({py::ssize_t(f.rows()), py::ssize_t(f.cols())});
-    Eigen::Map<Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(out.mutable_data(), f.rows(),
-                                                                                      f.cols()) = f;
+    const auto& f = p_.filter();
+    py::array_t<float> out({py::ssize_t(f.m_out()), py::ssize_t(f.cols())});
+    f.copy_to(out.mutable_data());
     return out;
   }
 

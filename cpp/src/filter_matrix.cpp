@@ -20,13 +20,21 @@ void check_dims(const float* p, int m_out, int m_in, int order) {
 FilterMatrix::FilterMatrix(const float* m, int m_out, int m_in, int order)
     : m_out_(m_out), m_in_(m_in), order_(order) {
   check_dims(m, m_out, m_in, order);
-  using RowMajor = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-  f_ = Eigen::Map<const RowMajor>(m, m_out, Eigen::Index(m_in) * order);
-  if (!f_.allFinite()) throw std::invalid_argument("filter: matrix holds NaN or Inf");
+  const Eigen::Map<const RowMatrixXf> full(m, m_out, Eigen::Index(m_in) * order);
+  if (!full.allFinite()) throw std::invalid_argument("filter: matrix holds NaN or Inf");
+  newest_ = full.leftCols(m_in);
+  older_ = full.rightCols(Eigen::Index(m_in) * (order - 1));
+}
+
+void FilterMatrix::copy_to(float* rowmajor) const noexcept {
+  Eigen::Map<RowMatrixXf> full(rowmajor, m_out_, cols());
+  full.leftCols(m_in_) = newest_;
+  full.rightCols(older_.cols()) = older_;
 }
 
 void FilterMatrix::swap(FilterMatrix& o) noexcept {
-  f_.swap(o.f_);
+  newest_.swap(o.newest_);
+  older_.swap(o.older_);
   std::swap(m_out_, o.m_out_);
   std::swap(m_in_, o.m_in_);
   std::swap(order_, o.order_);

@@ -4,15 +4,9 @@
 #include <stdexcept>
 #include <string>
 
-namespace aopredict {
+#include "aopredict/finite.hpp"
 
-namespace {
-bool all_finite(const float* p, std::size_t n) noexcept {
-  for (std::size_t i = 0; i < n; ++i)
-    if (!std::isfinite(p[i])) return false;
-  return true;
-}
-}  // namespace
+namespace aopredict {
 
 PolReconstructor::PolReconstructor(int m, double delay, const float* im, int n_act)
     : m_(m), n_act_(im ? n_act : m), delay_(delay), identity_(im == nullptr) {

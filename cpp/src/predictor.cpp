@@ -3,6 +3,8 @@
 #include <cmath>
 #include <utility>
 
+#include "aopredict/finite.hpp"
+
 namespace aopredict {
 
 namespace {
@@ -14,12 +16,6 @@ void prefetch(const void* p, std::size_t bytes) noexcept {
 #else
   (void)p, (void)bytes;
 #endif
-}
-
-bool all_finite(const float* p, std::size_t n) noexcept {
-  for (std::size_t i = 0; i < n; ++i)
-    if (!std::isfinite(p[i])) return false;
-  return true;
 }
 }  // namespace
 
@@ -36,10 +32,10 @@ void Predictor::compute_partial() noexcept {
   const int m = f_.m_in(), order = f_.order();
   if (order > 1) {
     const Eigen::Index k = Eigen::Index(order - 1) * m;
-    partial_.noalias() = f_.matrix().rightCols(k) * ring_.segment(Eigen::Index(head_) * m, k);
+    partial_.noalias() = f_.older() * ring_.segment(Eigen::Index(head_) * m, k);
   }
   // The sweep above evicts F_0; bring it back for the next predict() (halves its latency).
-  prefetch(f_.data(), sizeof(float) * std::size_t(f_.m_out()) * std::size_t(m));
+  prefetch(f_.newest().data(), sizeof(float) * std::size_t(f_.m_out()) * std::size_t(m));
   prepared_ = true;
 }
 
@@ -74,7 +70,7 @@ Status Predictor::predict(const float* frame, std::size_t n, float* out, std::si
     o = slot.head(mo);
   } else {
     o = partial_;
-    o.noalias() += f_.matrix().leftCols(m) * slot;
+    o.noalias() += f_.newest() * slot;
   }
   last_ = o;
   return Status::ok;

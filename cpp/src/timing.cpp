@@ -11,6 +11,27 @@ using clk = std::chrono::steady_clock;
 double us(clk::time_point a, clk::time_point b) {
   return std::chrono::duration<double, std::micro>(b - a).count();
 }
+
+// Sum of n floats read as kStreams interleaved sequential streams, 8 floats a
+// load: one stream alone leaves this VM's prefetchers idle (measured 2.6x
+// slower than 8), so the floor is the fastest plain read pass we could write.
+float read_pass(const float* p, std::size_t n) noexcept {
+  typedef float v8 __attribute__((vector_size(32)));
+  constexpr int kStreams = 8;
+  const std::size_t seg = n / kStreams / 8 * 8;
+  v8 acc[kStreams] = {};
+  for (std::size_t i = 0; i < seg; i += 8)
+    for (int s = 0; s < kStreams; ++s) {
+      v8 x;
+      __builtin_memcpy(&x, p + s * seg + i, sizeof x);
+      acc[s] += x;
+    }
+  float r = 0.0f;
+  for (int s = 0; s < kStreams; ++s)
+    for (int k = 0; k < 8; ++k) r += acc[s][k];
+  for (std::size_t i = kStreams * seg; i < n; ++i) r += p[i];
+  return r;
+}
 }  // namespace
 
 PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed) {
@@ -42,18 +63,19 @@ PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed) {
     p.push(frame(t), m, out.data(), mo);
     r.frame_us[t] = us(a, clk::now());
   }
-  const auto& f = p.filter().matrix();
+  const auto& f = p.filter();
   const int passes = std::max(200, n_frames / 10);
   volatile float sink = 0.0f;
   for (int k = 0; k < passes; ++k) {
     const auto a = clk::now();
-    sink = sink + f.sum();
+    sink = sink + read_pass(f.newest().data(), std::size_t(f.newest().size())) +
+           read_pass(f.older().data(), std::size_t(f.older().size()));
     r.memory_floor_us.push_back(us(a, clk::now()));
   }
   Eigen::VectorXf x = Eigen::Map<const Eigen::VectorXf>(frame(0), m), y(mo);
   for (int k = 0; k < passes; ++k) {
     const auto a = clk::now();
-    y.noalias() = f.leftCols(m) * x;
+    y.noalias() = f.newest() * x;
     r.hot_f0_us.push_back(us(a, clk::now()));
     x[k % m] += y[0] * 1e-6f;  // keep the product live
   }

@@ -120,7 +120,7 @@ TEST(SwapFilter, NewFilterUsedFromTheNextFrame) {
   Predictor late(F1.data(), s.m_out, s.m_in, s.order);  // swaps after prepare()
   ref::Reference r1(F1, s.m_out, s.m_in, s.order), r2(F2, s.m_out, s.m_in, s.order);
   FilterMatrix next(F2.data(), s.m_out, s.m_in, s.order), next_late = next;
-  const float* storage = next.data();
+  const float* storage = next.newest().data();
   std::vector<float> out(s.m_out), out_late(s.m_out);
   for (int t = 0; t < 100; ++t) {
     auto w = ref::randn(s.m_in, rng);
@@ -134,8 +134,8 @@ TEST(SwapFilter, NewFilterUsedFromTheNextFrame) {
     }
     if (t == 50) {
       ASSERT_EQ(p.swap_filter(next), Status::ok);
-      EXPECT_EQ(p.filter().data(), storage);  // O(1): storage moved, not copied
-      EXPECT_EQ(next.matrix(), FilterMatrix(F1.data(), s.m_out, s.m_in, s.order).matrix());
+      EXPECT_EQ(p.filter().newest().data(), storage);  // O(1): storage moved, not copied
+      EXPECT_TRUE(next == FilterMatrix(F1.data(), s.m_out, s.m_in, s.order));
     }
     p.prepare();
     late.prepare();
@@ -258,17 +258,23 @@ TEST(Constructor, RefusesBadInput) {
 }
 
 TEST(FilterMatrix, RowMajorToBlocks) {
-  // F[r, j*m_in + i] = 100 r + 10 j + i; block j must be contiguous.
+  // F[r, j*m_in + i] = 100 r + 10 j + i: F_0 and F_1.. are contiguous row-major blocks.
   const int mo = 2, mi = 3, order = 2;
   std::vector<float> F;
   for (int r = 0; r < mo; ++r)
     for (int j = 0; j < order; ++j)
       for (int i = 0; i < mi; ++i) F.push_back(100.f * r + 10.f * j + i);
   FilterMatrix f(F.data(), mo, mi, order);
-  for (int j = 0; j < order; ++j)
-    for (int i = 0; i < mi; ++i)
-      for (int r = 0; r < mo; ++r)
-        EXPECT_EQ(f.data()[(j * mi + i) * mo + r], 100.f * r + 10.f * j + i);
+  for (int r = 0; r < mo; ++r)
+    for (int i = 0; i < mi; ++i) {
+      EXPECT_EQ(f.newest().data()[r * mi + i], 100.f * r + i);
+      for (int j = 1; j < order; ++j)
+        EXPECT_EQ(f.older().data()[r * mi * (order - 1) + (j - 1) * mi + i], 100.f * r + 10.f * j + i);
+      for (int j = 0; j < order; ++j) EXPECT_EQ(f.coeff(r, j * mi + i), 100.f * r + 10.f * j + i);
+    }
+  std::vector<float> back(F.size());
+  f.copy_to(back.data());
+  EXPECT_EQ(back, F);
 }
 
 TEST(Status, Names) {

@@ -113,6 +113,19 @@ class _Problem:
     def __init__(self, w, m_out, order, lag, solver, rank):
         self.w, self.m_out, self.order, self.lag = w, m_out, order, lag
         self.solver, self.rank = solver, rank
+        self._neqs: dict[tuple[int, int], NormalEquations] = {}
+
+    def normal_equations(self, start: int, stop: int) -> NormalEquations:
+        """Normal equations of rows [start, stop), summed from two cached halves if possible."""
+        key = (start, stop)
+        if key not in self._neqs:
+            halves = [(a, b) for a, b in self._neqs if a == start and (b, stop) in self._neqs]
+            if halves:
+                self._neqs[key] = self._neqs[halves[0]] + self._neqs[(halves[0][1], stop)]
+            else:
+                self._neqs[key] = normal_equations(
+                    self.w, self.m_out, self.order, self.lag, start, stop)
+        return self._neqs[key]
 
     def bounds(self, start: int, stop: int, n_blocks: int) -> list[tuple[int, int]]:
         edges = np.linspace(start, stop, n_blocks + 1).round().astype(int)
@@ -131,33 +144,29 @@ class _Problem:
             return _SvdFit(self.w, self.m_out, self.order, self.lag, start, stop).matrix(
                 regularization, self.rank
             )
-        neq = normal_equations(self.w, self.m_out, self.order, self.lag, start, stop)
-        return solve(neq, regularization, self.rank)
+        return solve(self.normal_equations(start, stop), regularization, self.rank)
 
     def tune(self, start, split, stop, n_blocks) -> float:
         """λ that minimises the residual on rows [split, stop) of filters fit before split."""
-        held_out = (self.w, self.m_out, self.order, self.lag, split, stop)
         parts = self.bounds(start, split, n_blocks)
         weights = np.array([b - a for a, b in parts], dtype=float) / (split - start)
+        outputs = _tuning_outputs(self.m_out)
+
         if self.solver == "svd":
             fits = [_SvdFit(self.w, self.m_out, self.order, self.lag, a, b) for a, b in parts]
-            d_val, p_val = data_matrix(*held_out)
+            d_val, p_val = data_matrix(self.w, self.m_out, self.order, self.lag, split, stop)
 
             def residual(lam):
                 f = sum(wt * ft.matrix(lam, self.rank) for wt, ft in zip(weights, fits))
-                return float(np.sum((d_val @ f.T - p_val) ** 2))
+                return float(np.sum((d_val @ f.T - p_val)[:, outputs] ** 2))
         else:
-            outputs = _tuning_outputs(self.m_out)
-            neqs = [normal_equations(self.w, self.m_out, self.order, self.lag, a, b)
-                    .select_outputs(outputs) for a, b in parts]
-            val = normal_equations(*held_out).select_outputs(outputs)
+            neqs = [self.normal_equations(a, b).select_outputs(outputs) for a, b in parts]
+            val = self.normal_equations(split, stop).select_outputs(outputs)
 
             def residual(lam):
                 f = sum(wt * solve(n, lam, self.rank) for wt, n in zip(weights, neqs))
                 return float(np.sum(val.residual_power(f)))
-
-        lam, _ = search_lambda(residual)
-        return lam
+        return search_lambda(residual)[0]
 
 
 class _SvdFit:

@@ -1,9 +1,10 @@
 """Automatic choice of the Tikhonov strength λ on held-out recent telemetry (§1.2, §2.4).
 
 The held-out residual against λ is smooth and, in practice, has one minimum between "fits the
-noise" (small λ) and "predicts nothing" (large λ). We walk it downhill in steps of two decades,
-halve the step once on both sides of the best point, and finish with one parabolic step in
-log λ (about seven evaluations). The walk is data-driven: no prior on the noise level.
+noise" (small λ) and "predicts nothing" (large λ). We walk it downhill two decades at a time
+from the middle of the search domain, then take up to two parabolic steps in log λ around the
+best point, stopping early where the curve is flat: four to six evaluations in all. The walk
+is data-driven: no prior on the noise level.
 """
 from __future__ import annotations
 
@@ -13,24 +14,29 @@ import numpy as np
 
 #: Search domain in log10 of the relative λ.
 LOG_LAMBDA_RANGE = (-12.0, 2.0)
-#: Where the walk starts (log10 λ) and its first step (decades).
-LOG_LAMBDA_START = -4.0
-COARSE_STEP = 2.0
-#: The smallest parabolic move (decades) worth an evaluation.
+#: Where the walk starts (log10 λ: the middle of the domain), and its step (decades).
+LOG_LAMBDA_START = -6.0
+STEP = 2.0
+#: Parabolic refinement steps, and the smallest move (decades) worth an evaluation.
+REFINEMENTS = 2
 MIN_MOVE = 0.15
+#: Relative residual change below which the minimum counts as found.
+FLAT = 0.005
 
 
-def search_lambda(residual: Callable[[float], float]) -> tuple[float, dict[float, float]]:
+def search_lambda(
+    residual: Callable[[float], float], start: float = LOG_LAMBDA_START
+) -> tuple[float, dict[float, float]]:
     """λ minimising ``residual(λ)``; returns it and every evaluated ``{log10 λ: residual}``.
 
-    ``residual`` may raise ``numpy.linalg.LinAlgError`` (a failed factorisation); such a λ
-    counts as infinitely bad.
+    ``start`` is log10 of the first λ tried. ``residual`` may raise
+    ``numpy.linalg.LinAlgError`` (a failed factorisation); such a λ counts as infinitely bad.
     """
     lo, hi = LOG_LAMBDA_RANGE
     seen: dict[float, float] = {}
 
     def at(x: float) -> float:
-        x = round(min(max(x, lo), hi), 6)
+        x = round(float(min(max(x, lo), hi)), 6)
         if x not in seen:
             try:
                 value = float(residual(10.0**x))
@@ -42,23 +48,25 @@ def search_lambda(residual: Callable[[float], float]) -> tuple[float, dict[float
     def best() -> float:
         return min(seen, key=seen.get)
 
-    # Coarse walk downhill in steps of COARSE_STEP decades, then parabolic refinement.
-    x0 = LOG_LAMBDA_START
-    step = COARSE_STEP if at(x0 + COARSE_STEP) < at(x0) else -COARSE_STEP
+    # Walk downhill one STEP at a time.
+    x0 = round(float(min(max(start, lo), hi)), 6)
+    step = STEP if at(x0 + STEP) < at(x0) else -STEP
     x = best()
     while lo < x < hi and at(x + step) < at(x):
         x = best()
-    # Halve the step once on both sides of the best point, then one parabolic step.
-    half = COARSE_STEP / 2
-    xb = best()
-    for x in (xb - half, xb + half):
-        at(x)
-    xb = best()
-    vertex = _parabola_vertex(seen, xb)
-    if vertex is not None:
-        vertex = min(max(vertex, xb - half / 2), xb + half / 2)
-        if min(abs(vertex - k) for k in seen) >= MIN_MOVE:
-            at(vertex)
+    # Parabolic steps in log λ, each confined to half the previous spacing around the best.
+    reach = STEP / 2
+    for _ in range(REFINEMENTS):
+        xb = best()
+        vertex = _parabola_vertex(seen, xb)
+        if vertex is None:
+            break
+        vertex = min(max(vertex, xb - reach), xb + reach)
+        if min(abs(vertex - k) for k in seen) < MIN_MOVE:
+            break
+        if abs(at(vertex) - seen[xb]) < FLAT * seen[xb]:
+            break  # flat to within FLAT here: more refinement cannot matter
+        reach /= 2
     xb = best()
     if not np.isfinite(seen[xb]):
         raise np.linalg.LinAlgError("no λ in the search range gave a finite held-out residual")

@@ -1,9 +1,14 @@
 #pragma once
-// The filter F (m_out, order*m_in), stored column-major so that block j
-// (columns j*m_in ...) is a contiguous m_out x m_in matrix.
+// The filter F (m_out, order*m_in) as two row-major blocks: F_0, the newest
+// frame's m_out x m_in block (the latency-critical product), and F_1.., the
+// m_out x (order-1)*m_in older delays (the partial sum). Row-major because a
+// dot product per output row streams F at memory speed: measured 1.9x faster
+// than column-major and faster than OpenBLAS sgemv (BENCHMARKS.md).
 #include <Eigen/Core>
 
 namespace aopredict {
+
+using RowMatrixXf = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 
 class FilterMatrix {
  public:
@@ -18,16 +23,26 @@ class FilterMatrix {
   bool same_shape(const FilterMatrix& o) const noexcept {
     return m_out_ == o.m_out_ && m_in_ == o.m_in_ && order_ == o.order_;
   }
+  bool operator==(const FilterMatrix& o) const noexcept {
+    return same_shape(o) && newest_ == o.newest_ && older_ == o.older_;
+  }
 
-  const Eigen::MatrixXf& matrix() const noexcept { return f_; }
-  // Column-major values, m_out * order * m_in floats.
-  const float* data() const noexcept { return f_.data(); }
+  // F_0: columns [0, m_in) of F.
+  const RowMatrixXf& newest() const noexcept { return newest_; }
+  // F_1..F_{order-1}: columns [m_in, order*m_in) of F (zero columns if order == 1).
+  const RowMatrixXf& older() const noexcept { return older_; }
+  // Element (row, col) of the full F.
+  float coeff(int row, int col) const noexcept {
+    return col < m_in_ ? newest_(row, col) : older_(row, col - m_in_);
+  }
+  // Write the full F, row-major (m_out, order*m_in).
+  void copy_to(float* rowmajor) const noexcept;
 
   // O(1), no allocation: exchanges the storage (and dims).
   void swap(FilterMatrix& o) noexcept;
 
  private:
-  Eigen::MatrixXf f_;
+  RowMatrixXf newest_, older_;
   int m_out_, m_in_, order_;
 };
 
