@@ -92,10 +92,13 @@ def main() -> None:
         row("predict() latency p99", s["predict_p99_us"], "µs"),
         row("full per-frame cost (push = predict + prepare), median", s["frame_cost_us"], "µs"),
         row("memory floor: one read pass over F (400×4800 float32)", s["memory_floor_us"], "µs"),
-        row("numpy `F @ h` (float32)", s["numpy_matvec_us"], "µs"),
+        row("numpy `F @ h` (float32, OpenBLAS, all cores)", s["numpy_matvec_us"], "µs"),
+        row("numpy `F @ h` (float32, OpenBLAS, 1 thread)", s["numpy_matvec_1thread_us"], "µs"),
         "",
         f"- Per-frame cost / memory floor (medians): **{ratio:.2f}** (target ≤ 1.2).",
-        f"- numpy `F @ h` / per-frame cost: {s['numpy_matvec_us']['median'] / s['frame_cost_us']['median']:.2f}.",
+        f"- numpy `F @ h` / per-frame cost (medians): {s['numpy_matvec_us']['median'] / s['frame_cost_us']['median']:.2f} "
+        f"on all cores, {s['numpy_matvec_1thread_us']['median'] / s['frame_cost_us']['median']:.2f} on one thread "
+        "(the predictor runs on one core).",
         f"- Speed-up of `fit` over `numpy.linalg.svd(D)`: **{svd['speedup']:.1f}×** "
         f"({TARGETS['fit_speedup_vs_numpy_svd'][0]}: {mark['fit_speedup_vs_numpy_svd']}), measured on a "
         f"reduced set of {svd['n_frames']} frames (D is {svd['data_matrix_shape'][0]} × "

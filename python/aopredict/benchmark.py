@@ -111,20 +111,38 @@ def measure_predictor(m: int = 400, order: int = 12, n_frames: int = 20000,
             "frame_p50_us": np.percentile(r["frame_us"], 50),
             "memory_floor_us": np.percentile(r["memory_floor_us"], 50),
         })
-    h = rng.standard_normal(order * m).astype(np.float32)
-    numpy_us = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(2000):
-            matrix @ h
-        numpy_us.append((time.perf_counter() - t0) / 2000 * 1e6)
+    numpy_us = [numpy_matvec_us(m, order) for _ in range(repeats)]
+    numpy_1t_us = [_in_child(f"numpy_matvec_us({m}, {order})", OPENBLAS_NUM_THREADS="1")
+                   for _ in range(repeats)]
     return {
         "predict_p50_us": _stats([r["predict_p50_us"] for r in runs]),
         "predict_p99_us": _stats([r["predict_p99_us"] for r in runs]),
         "frame_cost_us": _stats([r["frame_p50_us"] for r in runs]),
         "memory_floor_us": _stats([r["memory_floor_us"] for r in runs]),
         "numpy_matvec_us": _stats(numpy_us),
+        "numpy_matvec_1thread_us": _stats(numpy_1t_us),
     }
+
+
+def numpy_matvec_us(m: int, order: int, n: int = 2000) -> float:
+    """Median time of numpy's float32 ``F @ h`` for F (m, order*m), in µs."""
+    rng = np.random.default_rng(3)
+    f = rng.standard_normal((m, order * m)).astype(np.float32)
+    h = rng.standard_normal(order * m).astype(np.float32)
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        f @ h
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e6)
+
+
+def _in_child(expr: str, **env) -> float:
+    """Evaluate ``expr`` (a call in this module) in a fresh interpreter with extra env vars."""
+    code = f"from aopredict.benchmark import *; print({expr})"
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True, env={**os.environ, **env})
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def core(quick: bool = False) -> dict:
