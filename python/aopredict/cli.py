@@ -28,6 +28,15 @@ def _demo(args) -> int:
     return 0
 
 
+def _paper(args) -> int:
+    from . import paper
+
+    results = paper.run(args.out, quick=args.quick)
+    print(f"wrote figures, results.json and results.md to {args.out} "
+          f"({results['runtime_s']:.0f} s)")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="aopredict", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -40,6 +49,11 @@ def main(argv=None) -> int:
 
     demo = sub.add_parser("demo", help="train and predict on a simulated tip-tilt sequence")
     demo.set_defaults(func=_demo)
+
+    paper = sub.add_parser("paper", help="reproduce every result of Guyon & Males (2017)")
+    paper.add_argument("--out", required=True, help="output directory for figures and results")
+    paper.add_argument("--quick", action="store_true", help="shorter sequences, every step")
+    paper.set_defaults(func=_paper)
 
     args = parser.parse_args(argv)
     return args.func(args)
