@@ -19,6 +19,8 @@ import numpy as np
 
 from aopredict import benchmark
 
+MARKER = "<!-- sections below are written by other benchmark scripts -->"
+
 TARGETS = {
     "fit_s": ("≤ 20 s", lambda v: v <= 20),
     "fit_peak_rss_mb": ("≤ 2048 MB", lambda v: v <= 2048),
@@ -113,8 +115,14 @@ def main() -> None:
         "```",
         "",
     ]
+    # Sections written by the other benchmark scripts follow MARKER and are kept.
+    kept = ""
+    if os.path.exists(args.out):
+        old = open(args.out).read()
+        if MARKER in old:
+            kept = old[old.index(MARKER):]
     with open(args.out, "w") as fh:
-        fh.write("\n".join(lines))
+        fh.write("\n".join(lines) + "\n" + (kept or MARKER + "\n"))
     print("\n".join(lines[:30]))
 
 

@@ -250,3 +250,16 @@ def test_auto_on_tiptilt_vibrations_close_to_best_in_hindsight():
         best = min(score(ao.fit(meas[:12000], order=100, lag=3, regularization=lam))
                    for lam in 10.0 ** np.arange(-8, 1.5, 0.5))
         assert auto <= 1.10 * best, noise_mas
+
+
+def test_auto_does_not_depend_on_the_units_of_other_sensors():
+    rng = np.random.default_rng(10)
+    n = 6000
+    drive = np.cumsum(rng.standard_normal(n + 5)) * 0.1
+    x = drive[:n, None] + 0.05 * rng.standard_normal((n, 1))
+    lead = drive[3 : n + 3, None] + 0.05 * rng.standard_normal((n, 1))
+    preds = []
+    for unit in (1.0, 1e4):
+        filt = ao.fit(x[:4000], inputs=unit * lead[:4000], order=4, lag=2)
+        preds.append(filt.predict(x[4000:], inputs=unit * lead[4000:])[3:])
+    np.testing.assert_allclose(preds[0], preds[1], rtol=1e-6, atol=1e-9)

@@ -112,11 +112,8 @@ def test_transients_tracked_after_identification():
     assert data["identified_mask"].mean() > 0.3
 
 
-@pytest.mark.xfail(reason="one relative λ for all inputs: with an accelerometer in mas/s² the "
-                          "Gram diagonal is dominated by it, auto λ walks to ~1e-12 and the "
-                          "noise-only accelerometer is fitted instead of ignored (docs/"
-                          "paper_tiptilt.md); needs per-sensor scaling or λ in fit")
 def test_uninformative_accelerometer_is_ignored():
+    """§1.2: a sensor without information is ignored (its penalty weight is tuned too)."""
     base = paper.vibration_case(1.6, **SMALL)
     useless = Accelerometer(noise_mas_s2=1e6, seed=3)
     fused = paper.vibration_case(1.6, accelerometer=useless, **SMALL)

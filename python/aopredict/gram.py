@@ -48,6 +48,9 @@ class NormalEquations:
         ``Σ_t P_k(t)²`` per predicted value, for residuals without the data.
     n_rows : int
         Training rows (frames with a full history and a known target).
+    n_telemetry : int
+        Values of each input frame that are telemetry (the first ones); the rest are other
+        sensors (sensor fusion).
     """
 
     gram: np.ndarray
@@ -56,6 +59,7 @@ class NormalEquations:
     n_rows: int
     order: int
     lag: float
+    n_telemetry: int
 
     @property
     def m_out(self) -> int:
@@ -70,9 +74,22 @@ class NormalEquations:
         """Mean diagonal of ``DᵀD``: the scale of the relative Tikhonov λ."""
         return float(np.trace(self.gram)) / self.gram.shape[0]
 
+    def penalty(self, input_weight: float = 1.0) -> np.ndarray:
+        """Tikhonov weight of each coefficient, the scale of the relative λ, shape (q,).
+
+        Telemetry coefficients get the mean diagonal of the telemetry part of ``DᵀD``; each
+        other sensor gets its own mean power (so λ does not depend on its units), times
+        ``input_weight``. Without other sensors this is the mean diagonal of ``DᵀD``.
+        """
+        d = np.diagonal(self.gram).reshape(self.order, self.m_in)
+        per_input = d.mean(axis=0)
+        per_input[: self.n_telemetry] = d[:, : self.n_telemetry].mean()
+        per_input[self.n_telemetry :] *= input_weight
+        return np.tile(per_input, self.order)
+
     def __add__(self, other: "NormalEquations") -> "NormalEquations":
-        if (other.order, other.lag, other.gram.shape, other.m_out) != (
-            self.order, self.lag, self.gram.shape, self.m_out
+        if (other.order, other.lag, other.gram.shape, other.m_out, other.n_telemetry) != (
+            self.order, self.lag, self.gram.shape, self.m_out, self.n_telemetry
         ):
             raise ValueError("cannot add normal equations of different order, lag or shape")
         return NormalEquations(
@@ -82,12 +99,13 @@ class NormalEquations:
             self.n_rows + other.n_rows,
             self.order,
             self.lag,
+            self.n_telemetry,
         )
 
     def select_outputs(self, outputs) -> "NormalEquations":
         """The same problem restricted to some predicted values (shares ``gram``)."""
         return NormalEquations(self.gram, self.cross[:, outputs], self.target_power[outputs],
-                               self.n_rows, self.order, self.lag)
+                               self.n_rows, self.order, self.lag, self.n_telemetry)
 
     def residual_power(self, matrix: np.ndarray) -> np.ndarray:
         """``Σ_t (F h(t) - P(t))²`` per predicted value, from the normal equations alone."""
@@ -172,7 +190,7 @@ def normal_equations(
     if f > 0:
         power += 2.0 * f * (1.0 - f) * diag_out(1, start + i + 1, stop + i + 1)
         power += f**2 * diag_out(0, start + i + 1, stop + i + 1)
-    return NormalEquations(gram, cross, power, stop - start, order, float(lag))
+    return NormalEquations(gram, cross, power, stop - start, order, float(lag), m_out)
 
 
 def data_matrix(

@@ -7,15 +7,16 @@ import scipy.linalg
 from .gram import NormalEquations
 
 
-def tikhonov(neq: NormalEquations, regularization: float) -> np.ndarray:
-    """Filter matrix ``F = Pᵀ D (DᵀD + λ·tr(DᵀD)/N·I)⁻¹`` through a Cholesky factorisation.
+def tikhonov(neq: NormalEquations, regularization: float, input_weight: float = 1.0) -> np.ndarray:
+    """Filter matrix ``F = Pᵀ D (DᵀD + λ·diag(w))⁻¹`` through a Cholesky factorisation.
 
-    ``regularization`` is λ relative to the mean diagonal of ``DᵀD``. With λ = 0 and a
-    singular ``DᵀD`` this falls back to the minimum-norm (pseudo-inverse) solution.
+    ``regularization`` is λ relative to the mean diagonal of ``DᵀD`` (:meth:`penalty` gives
+    ``w``: other sensors are weighted by their own power times ``input_weight``). With λ = 0
+    and a singular ``DᵀD`` this falls back to the minimum-norm (pseudo-inverse) solution.
     """
     q = neq.gram.shape[0]
     a = neq.gram.copy()
-    a.flat[:: q + 1] += regularization * neq.mean_diagonal
+    a.flat[:: q + 1] += regularization * neq.penalty(input_weight)
     try:
         factor = scipy.linalg.cho_factor(a, overwrite_a=True, check_finite=False)
         return scipy.linalg.cho_solve(factor, neq.cross, check_finite=False).T
@@ -43,8 +44,12 @@ def truncated(neq: NormalEquations, rank: int | None, regularization: float) -> 
     return ((eigvec * inv) @ (eigvec.T @ neq.cross)).T
 
 
-def solve(neq: NormalEquations, regularization: float, rank: int | None) -> np.ndarray:
-    """Filter matrix for one λ and rank: Cholesky when untruncated, eigen-decomposition else."""
+def solve(neq: NormalEquations, regularization: float, rank: int | None,
+          input_weight: float = 1.0) -> np.ndarray:
+    """Filter matrix for one λ and rank: Cholesky when untruncated, eigen-decomposition else.
+
+    With a rank, λ is a scalar relative to the mean diagonal (``input_weight`` unused).
+    """
     if rank is None:
-        return tikhonov(neq, regularization)
+        return tikhonov(neq, regularization, input_weight)
     return truncated(neq, rank, regularization)

@@ -20,6 +20,8 @@ MIN_ROWS_AUTO = 10
 #: Predicted values on which λ is scored when there are more (a fixed random subset): the
 #: held-out residual summed over them has the same minimum, at a fraction of the solve cost.
 TUNING_OUTPUTS = 100
+#: Search domain (log10) of the other sensors' penalty weight relative to the telemetry's.
+INPUT_WEIGHT_RANGE = (-6.0, 6.0)
 
 
 def fit(
@@ -87,10 +89,11 @@ def fit(
         )
 
     problem = _Problem(w, m_out, order, lag, solver, rank)
+    input_weight = 1.0
     if auto:
         split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
-        regularization = problem.tune(start, split, stop, n_blocks)
-    matrix = problem.fit_blocks(start, stop, n_blocks, regularization)
+        regularization, input_weight = problem.tune(start, split, stop, n_blocks)
+    matrix = problem.fit_blocks(start, stop, n_blocks, regularization, input_weight)
     return Filter(
         matrix, order, lag, regularization=regularization, rank=rank, n_train=stop - start
     )
@@ -131,52 +134,81 @@ class _Problem:
         edges = np.linspace(start, stop, n_blocks + 1).round().astype(int)
         return list(zip(edges[:-1], edges[1:]))
 
-    def fit_blocks(self, start, stop, n_blocks, regularization) -> np.ndarray:
-        mats = [self.fit_rows(a, b, regularization) for a, b in self.bounds(start, stop, n_blocks)]
+    def fit_blocks(self, start, stop, n_blocks, regularization, input_weight=1.0) -> np.ndarray:
+        mats = [self.fit_rows(a, b, regularization, input_weight)
+                for a, b in self.bounds(start, stop, n_blocks)]
         if len(mats) == 1:
             return mats[0]
         weights = [b - a for a, b in self.bounds(start, stop, n_blocks)]
         parts = [Filter(m, self.order, self.lag) for m in mats]
         return average(parts, weights).matrix
 
-    def fit_rows(self, start, stop, regularization) -> np.ndarray:
+    def fit_rows(self, start, stop, regularization, input_weight=1.0) -> np.ndarray:
         if self.solver == "svd":
-            return _SvdFit(self.w, self.m_out, self.order, self.lag, start, stop).matrix(
-                regularization, self.rank
-            )
-        return solve(self.normal_equations(start, stop), regularization, self.rank)
+            weight = input_weight if self.rank is None else None
+            return _SvdFit(self.w, self.m_out, self.order, self.lag, start, stop,
+                           weight).matrix(regularization, self.rank)
+        return solve(self.normal_equations(start, stop), regularization, self.rank, input_weight)
 
-    def tune(self, start, split, stop, n_blocks) -> float:
-        """λ that minimises the residual on rows [split, stop) of filters fit before split."""
+    def tune(self, start, split, stop, n_blocks) -> tuple[float, float]:
+        """λ, then the weight of the other sensors' penalty (when there are any), that
+        minimise the residual on rows [split, stop) of filters fit before split."""
         parts = self.bounds(start, split, n_blocks)
         weights = np.array([b - a for a, b in parts], dtype=float) / (split - start)
         outputs = _tuning_outputs(self.m_out)
 
         if self.solver == "svd":
-            fits = [_SvdFit(self.w, self.m_out, self.order, self.lag, a, b) for a, b in parts]
             d_val, p_val = data_matrix(self.w, self.m_out, self.order, self.lag, split, stop)
+            fits = {}
 
-            def residual(lam):
-                f = sum(wt * ft.matrix(lam, self.rank) for wt, ft in zip(weights, fits))
+            def residual(lam, input_weight=1.0):
+                if input_weight not in fits:
+                    weight = input_weight if self.rank is None else None
+                    fits[input_weight] = [_SvdFit(self.w, self.m_out, self.order, self.lag, a, b,
+                                                  weight) for a, b in parts]
+                f = sum(wt * ft.matrix(lam, self.rank)
+                        for wt, ft in zip(weights, fits[input_weight]))
                 return float(np.sum((d_val @ f.T - p_val)[:, outputs] ** 2))
         else:
             neqs = [self.normal_equations(a, b).select_outputs(outputs) for a, b in parts]
             val = self.normal_equations(split, stop).select_outputs(outputs)
 
-            def residual(lam):
-                f = sum(wt * solve(n, lam, self.rank) for wt, n in zip(weights, neqs))
+            def residual(lam, input_weight=1.0):
+                f = sum(wt * solve(n, lam, self.rank, input_weight)
+                        for wt, n in zip(weights, neqs))
                 return float(np.sum(val.residual_power(f)))
-        return search_lambda(residual)[0]
+        lam = search_lambda(residual)[0]
+        if self.rank is not None or self.w.shape[1] == self.m_out:
+            return lam, 1.0
+        # Other sensors: how strongly to regularise them relative to the telemetry.
+        weight = search_lambda(lambda wt: residual(lam, wt), start=0.0,
+                               domain=INPUT_WEIGHT_RANGE)[0]
+        return lam, weight
 
 
 class _SvdFit:
-    """Float64 SVD of the explicit data matrix of rows [start, stop): the reference solver."""
+    """Float64 SVD of the explicit data matrix of rows [start, stop): the reference solver.
 
-    def __init__(self, w, m_out, order, lag, start, stop):
+    Columns are scaled by the square root of their Tikhonov weight (see
+    :meth:`NormalEquations.penalty`) so that a scalar ridge on the scaled matrix is the same
+    problem as the Gram path's weighted one.
+    """
+
+    def __init__(self, w, m_out, order, lag, start, stop, input_weight=1.0):
         d, p = data_matrix(w, m_out, order, lag, start, stop)
-        u, self.s, self.vt = scipy.linalg.svd(d, full_matrices=False, lapack_driver="gesdd")
+        power = np.sum(d**2, axis=0).reshape(order, -1)
+        if input_weight is None:  # truncated SVD: a scalar λ on the mean diagonal, unscaled
+            self.telemetry_power = float(power.mean())
+            self.scale = np.ones(d.shape[1])
+        else:
+            per_input = power.mean(axis=0)
+            self.telemetry_power = float(power[:, :m_out].mean())
+            per_input[:m_out] = self.telemetry_power
+            per_input[m_out:] *= input_weight
+            self.scale = np.sqrt(np.tile(per_input, order) / self.telemetry_power)
+        u, self.s, self.vt = scipy.linalg.svd(d / self.scale, full_matrices=False,
+                                              lapack_driver="gesdd")
         self.utp = u.T @ p
-        self.mean_diagonal = float(np.sum(self.s**2)) / d.shape[1]
 
     def matrix(self, regularization: float, rank: int | None) -> np.ndarray:
         s = self.s
@@ -184,8 +216,8 @@ class _SvdFit:
         if rank is not None:
             keep[rank:] = False
         gain = np.zeros_like(s)
-        gain[keep] = s[keep] / (s[keep] ** 2 + regularization * self.mean_diagonal)
-        return ((self.vt.T * gain) @ self.utp).T
+        gain[keep] = s[keep] / (s[keep] ** 2 + regularization * self.telemetry_power)
+        return ((self.vt.T * gain) @ self.utp).T / self.scale
 
 
 def _tuning_outputs(m_out: int) -> np.ndarray:

@@ -25,14 +25,16 @@ FLAT = 0.005
 
 
 def search_lambda(
-    residual: Callable[[float], float], start: float = LOG_LAMBDA_START
+    residual: Callable[[float], float], start: float = LOG_LAMBDA_START,
+    domain: tuple[float, float] = LOG_LAMBDA_RANGE,
 ) -> tuple[float, dict[float, float]]:
     """λ minimising ``residual(λ)``; returns it and every evaluated ``{log10 λ: residual}``.
 
-    ``start`` is log10 of the first λ tried. ``residual`` may raise
+    ``start`` is log10 of the first λ tried, ``domain`` the log10 range searched (the same
+    walk serves any positive scale parameter). ``residual`` may raise
     ``numpy.linalg.LinAlgError`` (a failed factorisation); such a λ counts as infinitely bad.
     """
-    lo, hi = LOG_LAMBDA_RANGE
+    lo, hi = domain
     seen: dict[float, float] = {}
 
     def at(x: float) -> float:

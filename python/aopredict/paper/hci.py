@@ -2,7 +2,7 @@
 
 Long exposures at 2.11 µm with and without a perfect coronagraph, the 1 h contrast noise after
 PSF subtraction (first half minus second half of the sequence), and the wavefront correlation
-against time interval. See docs/paper_hci.md for the choices.
+against time interval. See docs/paper.md (§6) for the choices.
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ Twenty line vibrations seen by a noisy tip-tilt sensor with a 3-frame lag at 1 k
 trained on 60 s is applied to the next 60 s by the C++ :class:`~aopredict.Predictor`, at low
 (m_H = 9.05, 0.16 mas) and high (m_H = 14.05, 1.6 mas) noise (§4.1–4.3), with an
 accelerometer as extra input (§4.4), and on recurring transient patterns (§4.5).
-See docs/paper_tiptilt.md for the choices.
+See docs/paper.md (§4) for the choices.
 """
 from __future__ import annotations
 

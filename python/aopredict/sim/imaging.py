@@ -213,7 +213,7 @@ class Imager:
         n_parts : int
             Number of equal consecutive parts (2 for the first-half/second-half difference).
         frame_step : int
-            Use every ``frame_step``-th frame (subsampling; see docs/paper_hci.md).
+            Use every ``frame_step``-th frame (subsampling; see docs/paper.md (§6)).
         progress : bool
             Show a tqdm bar.
 
