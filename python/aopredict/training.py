@@ -49,7 +49,10 @@ def fit(
         Other sensors (sensor fusion, §3.5): they join the history but are not predicted.
     regularization : "auto" or float
         Tikhonov λ relative to the mean diagonal of ``DᵀD``; ``0`` for plain least squares.
-        ``"auto"`` picks λ on the most recent 20% of the rows, then refits on all of them.
+        Coefficients of other sensors (``inputs``) are weighted by each sensor's own mean
+        power instead, so λ does not depend on their units. ``"auto"`` picks λ on the most
+        recent 20% of the rows (then, with inputs, the weight of the sensors' penalty), and
+        refits on all of them.
     rank : int, optional
         Keep only the ``rank`` largest singular values of D (truncated SVD, §2.3).
     blocks : int, optional
