@@ -31,7 +31,7 @@ class WavefrontCase:
 
     @classmethod
     def quick(cls) -> "WavefrontCase":
-        return cls(train_s=15.0, eval_s=10.0)
+        return cls(train_s=60.0, eval_s=5.0)
 
 
 def wfe_nm(x: np.ndarray) -> np.ndarray:
