@@ -13,3 +13,17 @@ def test_twenty_second_wavefront_run_gains_at_least_4():
     # The paper's 2 µm input, 2-frame lag and 1.51 nm noise; its integrator gives 35.3 nm.
     assert 20 < integ < 60
     assert integ / pred >= 4
+
+
+def test_small_case_high_contrast_gains(tmp_path):
+    """§6 in small: the loop's residuals through the coronagraph (100 elements, 5 s)."""
+    from aopredict.paper import hci
+
+    sim = simulate(WavefrontCase(train_s=15.0, eval_s=5.0), pupil=Pupil(n_across=12))
+    skip = 2 * sim["filter"].order
+    results, _ = hci.run(sim["integrator"][skip:], sim["predictive"][skip:], sim["pupil"],
+                         tmp_path, quick=True, progress=False)
+    got = {r.key: r.value for r in results}
+    assert got["hci_raw_contrast_gain_2_5_lod"] >= 10
+    assert got["hci_contrast_noise_gain_2_lod"] >= 10
+    assert got["decorrelation_time_ratio"] >= 3
