@@ -34,6 +34,16 @@ def row_range(n_frames: int, order: int, lag: float) -> tuple[int, int]:
     return order - 1, n_frames - i - (1 if f > 0 else 0)
 
 
+def penalty_weights(diagonal: np.ndarray, order: int, n_telemetry: int,
+                    input_weight: float = 1.0) -> np.ndarray:
+    """Tikhonov weights from the diagonal of ``DᵀD`` (see :meth:`NormalEquations.penalty`)."""
+    d = np.asarray(diagonal).reshape(order, -1)
+    per_input = d.mean(axis=0)
+    per_input[:n_telemetry] = d[:, :n_telemetry].mean()
+    per_input[n_telemetry:] *= input_weight
+    return np.tile(per_input, order)
+
+
 @dataclass
 class NormalEquations:
     """``DᵀD``, ``DᵀP`` and ``Σ P²`` of one training set.
@@ -81,11 +91,8 @@ class NormalEquations:
         other sensor gets its own mean power (so λ does not depend on its units), times
         ``input_weight``. Without other sensors this is the mean diagonal of ``DᵀD``.
         """
-        d = np.diagonal(self.gram).reshape(self.order, self.m_in)
-        per_input = d.mean(axis=0)
-        per_input[: self.n_telemetry] = d[:, : self.n_telemetry].mean()
-        per_input[self.n_telemetry :] *= input_weight
-        return np.tile(per_input, self.order)
+        return penalty_weights(np.diagonal(self.gram), self.order, self.n_telemetry,
+                               input_weight)
 
     def __add__(self, other: "NormalEquations") -> "NormalEquations":
         if (other.order, other.lag, other.gram.shape, other.m_out, other.n_telemetry) != (

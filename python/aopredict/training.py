@@ -8,7 +8,7 @@ import numpy as np
 import scipy.linalg
 
 from .filter import Filter, average
-from .gram import NormalEquations, data_matrix, normal_equations, row_range
+from .gram import NormalEquations, data_matrix, normal_equations, penalty_weights, row_range
 from .solve import solve
 from .telemetry import join_inputs
 from .tuning import search_lambda
@@ -199,16 +199,14 @@ class _SvdFit:
 
     def __init__(self, w, m_out, order, lag, start, stop, input_weight=1.0):
         d, p = data_matrix(w, m_out, order, lag, start, stop)
-        power = np.sum(d**2, axis=0).reshape(order, -1)
+        diagonal = np.sum(d**2, axis=0)  # diag(DᵀD)
         if input_weight is None:  # truncated SVD: a scalar λ on the mean diagonal, unscaled
-            self.telemetry_power = float(power.mean())
+            self.telemetry_power = float(diagonal.mean())
             self.scale = np.ones(d.shape[1])
         else:
-            per_input = power.mean(axis=0)
-            self.telemetry_power = float(power[:, :m_out].mean())
-            per_input[:m_out] = self.telemetry_power
-            per_input[m_out:] *= input_weight
-            self.scale = np.sqrt(np.tile(per_input, order) / self.telemetry_power)
+            weights = penalty_weights(diagonal, order, m_out, input_weight)
+            self.telemetry_power = float(weights[0])
+            self.scale = np.sqrt(weights / self.telemetry_power)
         u, self.s, self.vt = scipy.linalg.svd(d / self.scale, full_matrices=False,
                                               lapack_driver="gesdd")
         self.utp = u.T @ p
