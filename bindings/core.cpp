@@ -12,6 +12,7 @@
 
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
+#include "aopredict/shm_stream.hpp"
 #include "aopredict/timing.hpp"
 
 namespace py = pybind11;
@@ -184,6 +185,69 @@ py::dict time_predictor(const Array& matrix, int order, int n_frames) {
   return d;
 }
 
+// Shared-memory stream wrappers: ShmError becomes ValueError at open/create.
+template <class F>
+auto shm_call(F&& f) {
+  try {
+    return f();
+  } catch (const aopredict::ShmError& e) {
+    fail(e.what());
+  }
+}
+
+class PyShmWriter {
+ public:
+  PyShmWriter(const std::string& loop, const std::string& stream, std::uint32_t n, std::uint32_t slots)
+      : w_(shm_call([&] { return aopredict::ShmWriter::create(loop, stream, n, slots); })) {}
+  void write(const Array& frame) {
+    check_vector(frame, w_.n(), "frame");
+    w_.write(frame.data(), std::size_t(frame.shape(0)));
+  }
+  aopredict::ShmWriter& core() { return w_; }
+
+ private:
+  aopredict::ShmWriter w_;
+};
+
+class PyShmReader {
+ public:
+  PyShmReader(const std::string& loop, const std::string& stream, std::uint32_t expected_n)
+      : r_(shm_call([&] { return aopredict::ShmReader::open(loop, stream, expected_n); })) {}
+  // (frame number, copy of the frame); (0, None) before the first frame.
+  py::tuple read_latest() {
+    py::array_t<float> out(py::ssize_t(r_.n()));
+    std::uint64_t frame = 0;
+    aopredict::ShmStatus s;
+    {
+      py::gil_scoped_release nogil;
+      s = r_.read_latest(out.mutable_data(), r_.n(), &frame);
+    }
+    if (s == aopredict::ShmStatus::no_frame) return py::make_tuple(0, py::none());
+    if (s != aopredict::ShmStatus::ok)
+      throw std::runtime_error(std::string("read_latest: ") + aopredict::to_string(s));
+    return py::make_tuple(frame, out);
+  }
+  // New frame counter, or None on timeout.
+  py::object wait_next(std::uint64_t after, double timeout_s, const std::string& mode) {
+    aopredict::WaitMode m;
+    if (mode == "spin") m = aopredict::WaitMode::spin;
+    else if (mode == "futex") m = aopredict::WaitMode::futex;
+    else fail("mode must be 'spin' or 'futex', got '" + mode + "'");
+    std::uint64_t c = 0;
+    aopredict::ShmStatus s;
+    {
+      py::gil_scoped_release nogil;
+      s = r_.wait_next(after, std::chrono::nanoseconds(std::int64_t(timeout_s * 1e9)), &c, m);
+    }
+    if (s != aopredict::ShmStatus::ok) return py::none();
+    return py::int_(c);
+  }
+  aopredict::ShmReader& core() { return r_; }
+
+ private:
+  aopredict::ShmReader r_;
+};
+
 }  // namespace
 
 PYBIND11_MODULE(_core, mod) {
@@ -248,4 +312,41 @@ interaction_matrix : array (m, n_act) or None for the identity (n_act = m).)")
   mod.def("time_predictor", &time_predictor, py::arg("matrix"), py::arg("order"), py::arg("n_frames"),
           "Per-frame timings in microseconds (predict, prepare, full frame, memory floor, hot F_0) "
           "of a C++ Predictor on synthetic frames; for benchmarks.");
+
+  py::class_<PyShmWriter>(mod, "ShmWriter", R"(Writer of the POSIX shm frame stream aopredict.<loop>.<stream>.
+
+Creates the segment (exclusive, mode 0600) with `slots` ring slots of `n`
+float32 values; ValueError if it exists or a parameter is invalid. The
+segment stays until shm_unlink(loop, stream).)")
+      .def(py::init<const std::string&, const std::string&, std::uint32_t, std::uint32_t>(), py::arg("loop"),
+           py::arg("stream"), py::arg("n"), py::arg("slots"))
+      .def("write", &PyShmWriter::write, py::arg("frame"), "Publish frame (n,) as the next frame.")
+      .def_property_readonly("n", [](PyShmWriter& w) { return w.core().n(); })
+      .def_property_readonly("slots", [](PyShmWriter& w) { return w.core().slots(); })
+      .def_property_readonly("frame_counter", [](PyShmWriter& w) { return w.core().frame_counter(); })
+      .def_property_readonly("name", [](PyShmWriter& w) { return w.core().name(); });
+
+  py::class_<PyShmReader>(mod, "ShmReader", R"(Reader of the shm frame stream aopredict.<loop>.<stream>.
+
+Every header field is validated at open; a bad magic, version, header size,
+element type, shape or size raises ValueError with the reason. n > 0 also
+requires that many values per frame.)")
+      .def(py::init<const std::string&, const std::string&, std::uint32_t>(), py::arg("loop"), py::arg("stream"),
+           py::arg("n") = 0)
+      .def("read_latest", &PyShmReader::read_latest,
+           "(frame_counter, ndarray (n,) float32) of the newest frame, (0, None) before the first.")
+      .def("wait_next", &PyShmReader::wait_next, py::arg("after"), py::arg("timeout_s"), py::arg("mode") = "spin",
+           "Wait until the frame counter exceeds `after` ('spin' or 'futex'); the new counter, or None on timeout.")
+      .def_property_readonly("n", [](PyShmReader& r) { return r.core().n(); })
+      .def_property_readonly("slots", [](PyShmReader& r) { return r.core().slots(); })
+      .def_property_readonly("frame_counter", [](PyShmReader& r) { return r.core().frame_counter(); })
+      .def_property_readonly("writer_pid", [](PyShmReader& r) { return r.core().writer_pid(); })
+      .def_property_readonly("name", [](PyShmReader& r) { return r.core().name(); });
+
+  mod.def(
+      "shm_unlink",
+      [](const std::string& loop, const std::string& stream) {
+        return shm_call([&] { return aopredict::shm_unlink(loop, stream); });
+      },
+      py::arg("loop"), py::arg("stream"), "Remove segment aopredict.<loop>.<stream>; True if it existed.");
 }

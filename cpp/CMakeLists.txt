@@ -4,7 +4,9 @@ add_library(aopredict_core STATIC
   src/predictor.cpp
   src/pol.cpp
   src/timing.cpp
+  src/shm_stream.cpp
 )
 target_include_directories(aopredict_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(aopredict_core PUBLIC Eigen3::Eigen)
+find_package(Threads REQUIRED)
+target_link_libraries(aopredict_core PUBLIC Eigen3::Eigen Threads::Threads rt)
 target_compile_options(aopredict_core PRIVATE -O3 -Wall -Wextra)

@@ -1,0 +1,127 @@
+#pragma once
+// POSIX shared-memory frame stream "aopredict.<loop>.<stream>": a ring of
+// slots, each guarded by a per-slot seqlock, plus one global frame counter.
+// One writer process, any number of readers. Per-frame calls (write,
+// read_latest, wait_next) never allocate, lock or throw; create/open throw
+// ShmError with a clear message.
+
+#include <atomic>
+#include <chrono>
+#include <cstddef>
+#include <cstdint>
+#include <stdexcept>
+#include <string>
+
+namespace aopredict {
+
+struct ShmError : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
+
+enum class ElemType : std::uint32_t { float32 = 1 };
+
+enum class ShmStatus : int { ok = 0, no_frame = 1, size_mismatch = 2, busy = 3, timeout = 4 };
+const char* to_string(ShmStatus s) noexcept;
+
+enum class WaitMode : int { spin = 0, futex = 1 };
+
+constexpr std::uint64_t kShmMagic = 0x4d48535044455250ull;  // "PREDPSHM" little-endian
+constexpr std::uint32_t kShmVersion = 1;
+constexpr std::uint32_t kShmMaxN = 1u << 24;      // values per frame
+constexpr std::uint32_t kShmMaxSlots = 1u << 16;
+
+// Segment header, at offset 0. Fixed fields first, counters on their own line.
+struct alignas(64) ShmHeader {
+  std::uint64_t magic;           // written last by the creator (release)
+  std::uint32_t version;
+  std::uint32_t header_size;     // sizeof(ShmHeader)
+  std::uint32_t elem_type;       // ElemType
+  std::uint32_t n;               // values per frame
+  std::uint32_t slots;
+  std::int32_t writer_pid;
+  std::uint64_t slot_stride;     // bytes per slot, multiple of 64
+  std::uint64_t payload_offset;  // first slot, multiple of 64
+  std::uint64_t total_size;      // bytes of the segment
+  alignas(64) std::atomic<std::uint64_t> frame_counter;  // frames published; latest is in slot (c-1) % slots
+  std::atomic<std::uint32_t> futex_word;                 // low 32 bits of frame_counter, for FUTEX_WAIT
+  std::atomic<std::uint32_t> waiters;                    // readers in FUTEX_WAIT
+};
+
+// Slot header; the frame data follows at offset 64 within the slot.
+struct alignas(64) ShmSlot {
+  std::atomic<std::uint64_t> seq;  // odd while being written
+  std::uint64_t frame;             // frame number held (1-based)
+};
+
+static_assert(std::atomic<std::uint64_t>::is_always_lock_free, "shm counters need lock-free 64-bit atomics");
+static_assert(sizeof(ShmHeader) == 128 && sizeof(ShmSlot) == 64, "segment layout changed");
+
+// "aopredict.<loop>.<stream>"; loop and stream: [A-Za-z0-9_-]{1,64}. Throws ShmError.
+std::string shm_name(const std::string& loop, const std::string& stream);
+// Layout of a stream of n values and `slots` slots.
+std::uint64_t shm_slot_stride(std::uint32_t n) noexcept;
+std::uint64_t shm_total_size(std::uint32_t n, std::uint32_t slots) noexcept;
+// Every header field against the segment size; "" when valid, else why not.
+std::string validate_header(const ShmHeader& h, std::uint64_t segment_size);
+// Remove the segment; true if it existed.
+bool shm_unlink(const std::string& loop, const std::string& stream);
+
+class ShmWriter {
+ public:
+  // Creates the segment (O_EXCL, mode 0600); throws ShmError if it exists.
+  static ShmWriter create(const std::string& loop, const std::string& stream, std::uint32_t n, std::uint32_t slots);
+  ShmWriter(ShmWriter&& o) noexcept;
+  ShmWriter& operator=(ShmWriter&&) = delete;
+  ShmWriter(const ShmWriter&) = delete;
+  ~ShmWriter();  // unmaps; does not unlink
+
+  // Publishes the next frame. size_mismatch if n differs.
+  ShmStatus write(const float* data, std::size_t n) noexcept;
+
+  std::uint32_t n() const noexcept { return hdr_->n; }
+  std::uint32_t slots() const noexcept { return hdr_->slots; }
+  std::uint64_t frame_counter() const noexcept { return hdr_->frame_counter.load(std::memory_order_acquire); }
+  const std::string& name() const noexcept { return name_; }
+
+ private:
+  ShmWriter(std::string name, void* base, std::size_t size);
+  std::string name_;
+  void* base_;
+  std::size_t size_;
+  ShmHeader* hdr_;
+};
+
+class ShmReader {
+ public:
+  // Opens and validates the header; throws ShmError with the reason. Maps
+  // read-write only so that a futex waiter can register in `waiters`.
+  // expected_n > 0 also refuses a stream of another shape.
+  static ShmReader open(const std::string& loop, const std::string& stream, std::uint32_t expected_n = 0);
+  ShmReader(ShmReader&& o) noexcept;
+  ShmReader& operator=(ShmReader&&) = delete;
+  ShmReader(const ShmReader&) = delete;
+  ~ShmReader();
+
+  // Copies the newest frame into out (n values); *frame gets its number.
+  // no_frame before the first write, busy if the writer kept lapping us.
+  ShmStatus read_latest(float* out, std::size_t n, std::uint64_t* frame) noexcept;
+  // Waits until frame_counter > after; *counter gets the new value.
+  ShmStatus wait_next(std::uint64_t after, std::chrono::nanoseconds timeout, std::uint64_t* counter,
+                      WaitMode mode = WaitMode::spin) noexcept;
+
+  std::uint32_t n() const noexcept { return hdr_->n; }
+  std::uint32_t slots() const noexcept { return hdr_->slots; }
+  std::int32_t writer_pid() const noexcept { return hdr_->writer_pid; }
+  std::uint64_t frame_counter() const noexcept { return hdr_->frame_counter.load(std::memory_order_acquire); }
+  const ShmHeader& header() const noexcept { return *hdr_; }
+  const std::string& name() const noexcept { return name_; }
+
+ private:
+  ShmReader(std::string name, void* base, std::size_t size);
+  std::string name_;
+  void* base_;
+  std::size_t size_;
+  ShmHeader* hdr_;
+};
+
+}  // namespace aopredict

@@ -1,0 +1,292 @@
+// POSIX shm frame stream: creation, validation, seqlock write/read, waiting.
+#include "aopredict/shm_stream.hpp"
+
+#include <fcntl.h>
+#include <linux/futex.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
+#include <sys/syscall.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <climits>
+#include <cstring>
+#include <new>
+#include <utility>
+
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#define AOPREDICT_CPU_RELAX() _mm_pause()
+#else
+#define AOPREDICT_CPU_RELAX() ((void)0)
+#endif
+
+namespace aopredict {
+
+namespace {
+
+constexpr std::uint64_t kAlign = 64;
+constexpr int kReadRetries = 64;
+
+std::uint64_t round_up(std::uint64_t x) { return (x + kAlign - 1) / kAlign * kAlign; }
+
+std::string errno_text(const std::string& what, const std::string& name) {
+  return what + " /" + name + ": " + std::strerror(errno);
+}
+
+bool valid_part(const std::string& s) {
+  if (s.empty() || s.size() > 64) return false;
+  for (char c : s)
+    if (!((c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' || c == '-'))
+      return false;
+  return true;
+}
+
+ShmSlot* slot_at(void* base, const ShmHeader* h, std::uint64_t i) {
+  return reinterpret_cast<ShmSlot*>(static_cast<char*>(base) + h->payload_offset + i * h->slot_stride);
+}
+
+float* slot_data(ShmSlot* s) { return reinterpret_cast<float*>(reinterpret_cast<char*>(s) + sizeof(ShmSlot)); }
+
+long futex(std::atomic<std::uint32_t>* addr, int op, std::uint32_t val, const timespec* ts) {
+  // Shared (not FUTEX_PRIVATE): waiter and writer are different processes.
+  return syscall(SYS_futex, reinterpret_cast<std::uint32_t*>(addr), op, val, ts, nullptr, 0);
+}
+
+}  // namespace
+
+const char* to_string(ShmStatus s) noexcept {
+  switch (s) {
+    case ShmStatus::ok: return "ok";
+    case ShmStatus::no_frame: return "no_frame";
+    case ShmStatus::size_mismatch: return "size_mismatch";
+    case ShmStatus::busy: return "busy";
+    case ShmStatus::timeout: return "timeout";
+  }
+  return "unknown";
+}
+
+std::string shm_name(const std::string& loop, const std::string& stream) {
+  if (!valid_part(loop)) throw ShmError("invalid loop name '" + loop + "': use 1-64 of [A-Za-z0-9_-]");
+  if (!valid_part(stream)) throw ShmError("invalid stream name '" + stream + "': use 1-64 of [A-Za-z0-9_-]");
+  return "aopredict." + loop + "." + stream;
+}
+
+std::uint64_t shm_slot_stride(std::uint32_t n) noexcept {
+  return sizeof(ShmSlot) + round_up(std::uint64_t(n) * sizeof(float));
+}
+
+std::uint64_t shm_total_size(std::uint32_t n, std::uint32_t slots) noexcept {
+  return round_up(sizeof(ShmHeader)) + std::uint64_t(slots) * shm_slot_stride(n);
+}
+
+std::string validate_header(const ShmHeader& h, std::uint64_t segment_size) {
+  if (segment_size < sizeof(ShmHeader))
+    return "segment too small for a header (" + std::to_string(segment_size) + " < " +
+           std::to_string(sizeof(ShmHeader)) + " bytes)";
+  if (h.magic != kShmMagic) return "bad magic (not an aopredict stream, or still being created)";
+  if (h.version != kShmVersion)
+    return "unsupported format version " + std::to_string(h.version) + " (expected " + std::to_string(kShmVersion) +
+           ")";
+  if (h.header_size != sizeof(ShmHeader))
+    return "bad header size " + std::to_string(h.header_size) + " (expected " + std::to_string(sizeof(ShmHeader)) +
+           ")";
+  if (h.elem_type != std::uint32_t(ElemType::float32))
+    return "unsupported element type " + std::to_string(h.elem_type) + " (only float32 = 1)";
+  if (h.n == 0 || h.n > kShmMaxN)
+    return "bad shape: n = " + std::to_string(h.n) + " values per frame (1.." + std::to_string(kShmMaxN) + ")";
+  if (h.slots == 0 || h.slots > kShmMaxSlots)
+    return "bad slot count " + std::to_string(h.slots) + " (1.." + std::to_string(kShmMaxSlots) + ")";
+  if (h.slot_stride != shm_slot_stride(h.n))
+    return "bad slot stride " + std::to_string(h.slot_stride) + " for n = " + std::to_string(h.n) + " (expected " +
+           std::to_string(shm_slot_stride(h.n)) + ")";
+  if (h.payload_offset != round_up(sizeof(ShmHeader)) || h.payload_offset % kAlign != 0)
+    return "bad payload offset " + std::to_string(h.payload_offset);
+  const std::uint64_t want = shm_total_size(h.n, h.slots);
+  if (h.total_size != want)
+    return "bad total size " + std::to_string(h.total_size) + " (expected " + std::to_string(want) + ")";
+  if (segment_size != want)
+    return "segment size " + std::to_string(segment_size) + " does not match the header (" + std::to_string(want) +
+           ")";
+  return "";
+}
+
+bool shm_unlink(const std::string& loop, const std::string& stream) {
+  return ::shm_unlink(("/" + shm_name(loop, stream)).c_str()) == 0;
+}
+
+// ---------------------------------------------------------------- writer
+
+ShmWriter::ShmWriter(std::string name, void* base, std::size_t size)
+    : name_(std::move(name)), base_(base), size_(size), hdr_(static_cast<ShmHeader*>(base)) {}
+
+ShmWriter::ShmWriter(ShmWriter&& o) noexcept
+    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_), hdr_(o.hdr_) {}
+
+ShmWriter::~ShmWriter() {
+  if (base_) munmap(base_, size_);
+}
+
+ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, std::uint32_t n,
+                            std::uint32_t slots) {
+  const std::string name = shm_name(loop, stream);
+  if (n == 0 || n > kShmMaxN) throw ShmError("n must be 1.." + std::to_string(kShmMaxN) + ", got " + std::to_string(n));
+  if (slots == 0 || slots > kShmMaxSlots)
+    throw ShmError("slots must be 1.." + std::to_string(kShmMaxSlots) + ", got " + std::to_string(slots));
+  const std::uint64_t size = shm_total_size(n, slots);
+
+  const int fd = ::shm_open(("/" + name).c_str(), O_CREAT | O_EXCL | O_RDWR, 0600);
+  if (fd < 0) throw ShmError(errno_text("cannot create", name));
+  // umask can only clear bits; fchmod pins 0600 exactly anyway.
+  if (fchmod(fd, 0600) != 0 || ftruncate(fd, off_t(size)) != 0) {
+    const std::string err = errno_text("cannot size", name);
+    ::close(fd);
+    ::shm_unlink(("/" + name).c_str());
+    throw ShmError(err);
+  }
+  void* base = mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+  const int map_errno = errno;
+  ::close(fd);
+  if (base == MAP_FAILED) {
+    ::shm_unlink(("/" + name).c_str());
+    errno = map_errno;
+    throw ShmError(errno_text("cannot map", name));
+  }
+
+  // ftruncate zero-fills: every seq and counter starts at 0.
+  auto* h = static_cast<ShmHeader*>(base);
+  h->version = kShmVersion;
+  h->header_size = sizeof(ShmHeader);
+  h->elem_type = std::uint32_t(ElemType::float32);
+  h->n = n;
+  h->slots = slots;
+  h->writer_pid = std::int32_t(getpid());
+  h->slot_stride = shm_slot_stride(n);
+  h->payload_offset = round_up(sizeof(ShmHeader));
+  h->total_size = size;
+  // Magic last: a reader that sees it sees every field above.
+  reinterpret_cast<std::atomic<std::uint64_t>*>(&h->magic)->store(kShmMagic, std::memory_order_release);
+  return ShmWriter(name, base, std::size_t(size));
+}
+
+ShmStatus ShmWriter::write(const float* data, std::size_t n) noexcept {
+  if (n != hdr_->n) return ShmStatus::size_mismatch;
+  const std::uint64_t frame = hdr_->frame_counter.load(std::memory_order_relaxed) + 1;
+  ShmSlot* s = slot_at(base_, hdr_, (frame - 1) % hdr_->slots);
+  const std::uint64_t seq = s->seq.load(std::memory_order_relaxed);
+  s->seq.store(seq + 1, std::memory_order_relaxed);  // odd: being written
+  std::atomic_thread_fence(std::memory_order_release);  // orders the odd seq before the data
+  s->frame = frame;
+  std::memcpy(slot_data(s), data, n * sizeof(float));
+  s->seq.store(seq + 2, std::memory_order_release);  // even: complete
+  hdr_->frame_counter.store(frame, std::memory_order_release);
+  hdr_->futex_word.store(std::uint32_t(frame), std::memory_order_seq_cst);
+  if (hdr_->waiters.load(std::memory_order_seq_cst) != 0)
+    futex(&hdr_->futex_word, FUTEX_WAKE, INT_MAX, nullptr);
+  return ShmStatus::ok;
+}
+
+// ---------------------------------------------------------------- reader
+
+ShmReader::ShmReader(std::string name, void* base, std::size_t size)
+    : name_(std::move(name)), base_(base), size_(size), hdr_(static_cast<ShmHeader*>(base)) {}
+
+ShmReader::ShmReader(ShmReader&& o) noexcept
+    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_), hdr_(o.hdr_) {}
+
+ShmReader::~ShmReader() {
+  if (base_) munmap(base_, size_);
+}
+
+ShmReader ShmReader::open(const std::string& loop, const std::string& stream, std::uint32_t expected_n) {
+  const std::string name = shm_name(loop, stream);
+  const int fd = ::shm_open(("/" + name).c_str(), O_RDWR, 0);
+  if (fd < 0) throw ShmError(errno_text("cannot open", name));
+  struct stat st {};
+  if (fstat(fd, &st) != 0) {
+    const std::string err = errno_text("cannot stat", name);
+    ::close(fd);
+    throw ShmError(err);
+  }
+  const std::uint64_t size = std::uint64_t(st.st_size);
+  if (size < sizeof(ShmHeader)) {
+    ::close(fd);
+    throw ShmError("/" + name + ": segment too small for a header (" + std::to_string(size) + " bytes)");
+  }
+  void* base = mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+  const int map_errno = errno;
+  ::close(fd);
+  if (base == MAP_FAILED) {
+    errno = map_errno;
+    throw ShmError(errno_text("cannot map", name));
+  }
+  const auto* h = static_cast<const ShmHeader*>(base);
+  // Acquire on the magic pairs with the creator's release store.
+  (void)reinterpret_cast<const std::atomic<std::uint64_t>*>(&h->magic)->load(std::memory_order_acquire);
+  std::string why = validate_header(*h, size);
+  if (why.empty() && expected_n != 0 && h->n != expected_n)
+    why = "bad shape: n = " + std::to_string(h->n) + " values per frame, expected n = " + std::to_string(expected_n);
+  if (!why.empty()) {
+    munmap(base, size);
+    throw ShmError("/" + name + ": " + why);
+  }
+  return ShmReader(name, base, std::size_t(size));
+}
+
+ShmStatus ShmReader::read_latest(float* out, std::size_t n, std::uint64_t* frame) noexcept {
+  if (n != hdr_->n) return ShmStatus::size_mismatch;
+  for (int attempt = 0; attempt < kReadRetries; ++attempt) {
+    const std::uint64_t c = hdr_->frame_counter.load(std::memory_order_acquire);
+    if (c == 0) return ShmStatus::no_frame;
+    ShmSlot* s = slot_at(base_, hdr_, (c - 1) % hdr_->slots);
+    const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
+    if (s1 & 1u) {
+      AOPREDICT_CPU_RELAX();
+      continue;
+    }
+    const std::uint64_t f = s->frame;
+    std::memcpy(out, slot_data(s), n * sizeof(float));
+    std::atomic_thread_fence(std::memory_order_acquire);  // orders the copy before the re-check
+    if (s->seq.load(std::memory_order_relaxed) != s1) continue;  // overwritten while copying
+    if (frame) *frame = f;
+    return ShmStatus::ok;
+  }
+  return ShmStatus::busy;
+}
+
+ShmStatus ShmReader::wait_next(std::uint64_t after, std::chrono::nanoseconds timeout, std::uint64_t* counter,
+                               WaitMode mode) noexcept {
+  timespec t0{};
+  clock_gettime(CLOCK_MONOTONIC, &t0);
+  const auto elapsed = [&t0] {
+    timespec t{};
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return std::chrono::nanoseconds((t.tv_sec - t0.tv_sec) * 1000000000LL + (t.tv_nsec - t0.tv_nsec));
+  };
+  for (;;) {
+    const std::uint64_t c = hdr_->frame_counter.load(std::memory_order_acquire);
+    if (c > after) {
+      if (counter) *counter = c;
+      return ShmStatus::ok;
+    }
+    const auto used = elapsed();
+    if (used >= timeout) return ShmStatus::timeout;
+    if (mode == WaitMode::spin) {
+      AOPREDICT_CPU_RELAX();
+      continue;
+    }
+    // Futex: register, re-check the word, sleep until it changes or the time is up.
+    const auto left = timeout - used;
+    const timespec ts{time_t(left.count() / 1000000000LL), long(left.count() % 1000000000LL)};
+    hdr_->waiters.fetch_add(1, std::memory_order_seq_cst);
+    const std::uint32_t w = hdr_->futex_word.load(std::memory_order_seq_cst);
+    // The writer stores the counter before the word: a stale word here means a
+    // new counter below, and a word changed after this load fails FUTEX_WAIT.
+    if (hdr_->frame_counter.load(std::memory_order_acquire) <= after)
+      futex(&hdr_->futex_word, FUTEX_WAIT, w, &ts);
+    hdr_->waiters.fetch_sub(1, std::memory_order_seq_cst);
+  }
+}
+
+}  // namespace aopredict
