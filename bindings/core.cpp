@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "aopredict/filter_channel.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
 #include "aopredict/shm_stream.hpp"
@@ -248,6 +249,53 @@ class PyShmReader {
   aopredict::ShmReader r_;
 };
 
+class PyFilterPublisher {
+ public:
+  PyFilterPublisher(const std::string& loop, int m_out, int m_in, int order, bool attach)
+      : p_(shm_call([&] {
+          return attach ? aopredict::FilterPublisher::open(loop, m_out, m_in, order)
+                        : aopredict::FilterPublisher::create(loop, m_out, m_in, order);
+        })),
+        m_out_(m_out), cols_(m_in * order) {}
+  std::uint64_t publish(const Array& matrix) {
+    check_matrix(matrix, m_out_, cols_, "matrix");
+    return p_.publish(matrix.data(), std::size_t(matrix.size()));
+  }
+  aopredict::FilterPublisher& core() { return p_; }
+
+ private:
+  aopredict::FilterPublisher p_;
+  int m_out_, cols_;
+};
+
+class PyFilterConsumer {
+ public:
+  PyFilterConsumer(const std::string& loop, int m_out, int m_in, int order)
+      : c_(shm_call([&] { return aopredict::FilterConsumer::open(loop, m_out, m_in, order); })),
+        staging_(std::vector<float>(std::size_t(m_out) * m_in * order, 0.f).data(), m_out, m_in, order) {}
+  // (generation, matrix (m_out, order*m_in)) for a new verified filter, else None.
+  py::object poll() {
+    std::uint64_t gen = 0;
+    aopredict::FilterStatus s;
+    {
+      py::gil_scoped_release nogil;
+      s = c_.poll(staging_, &gen);
+    }
+    last_ = s;
+    if (s != aopredict::FilterStatus::ok) return py::none();
+    py::array_t<float> out({py::ssize_t(staging_.m_out()), py::ssize_t(staging_.cols())});
+    staging_.copy_to(out.mutable_data());
+    return py::make_tuple(gen, out);
+  }
+  aopredict::FilterConsumer& core() { return c_; }
+  const char* last_status() const { return aopredict::to_string(last_); }
+
+ private:
+  aopredict::FilterConsumer c_;
+  FilterMatrix staging_;
+  aopredict::FilterStatus last_ = aopredict::FilterStatus::no_update;
+};
+
 }  // namespace
 
 PYBIND11_MODULE(_core, mod) {
@@ -349,4 +397,44 @@ requires that many values per frame.)")
         return shm_call([&] { return aopredict::shm_unlink(loop, stream); });
       },
       py::arg("loop"), py::arg("stream"), "Remove segment aopredict.<loop>.<stream>; True if it existed.");
+
+  py::class_<PyFilterPublisher>(mod, "FilterPublisher", R"(Trainer side of the two-slot filter channel aopredict.<loop>.filter.
+
+Creates the segment (0600; ValueError if it exists), or re-attaches with
+attach=True. publish(matrix) writes the slot that is not published, with its
+CRC-32, then publishes (slot, generation) atomically; returns the generation.)")
+      .def(py::init<const std::string&, int, int, int, bool>(), py::arg("loop"), py::arg("m_out"), py::arg("m_in"),
+           py::arg("order"), py::arg("attach") = false)
+      .def("publish", &PyFilterPublisher::publish, py::arg("matrix"),
+           "Publish matrix (m_out, order*m_in); returns its generation.")
+      .def_property_readonly("generation", [](PyFilterPublisher& p) { return p.core().generation(); })
+      .def_property_readonly("name", [](PyFilterPublisher& p) { return p.core().name(); });
+
+  py::class_<PyFilterConsumer>(mod, "FilterConsumer", R"(Daemon side of the filter channel aopredict.<loop>.filter.
+
+Opens and validates the segment (ValueError on a bad header or other dims).
+poll() returns (generation, matrix) for a new filter that passed every check
+(consistent copy, generation, count, CRC, finite values), else None; a failed
+check is counted in rejects and that generation is skipped.)")
+      .def(py::init<const std::string&, int, int, int>(), py::arg("loop"), py::arg("m_out"), py::arg("m_in"),
+           py::arg("order"))
+      .def("poll", &PyFilterConsumer::poll)
+      .def_property_readonly("rejects", [](PyFilterConsumer& c) { return c.core().rejects(); })
+      .def_property_readonly("accepted", [](PyFilterConsumer& c) { return c.core().accepted(); })
+      .def_property_readonly("last_reject", [](PyFilterConsumer& c) { return std::string(c.core().last_reject()); })
+      .def_property_readonly("last_status", [](PyFilterConsumer& c) { return std::string(c.last_status()); })
+      .def_property_readonly("generation", [](PyFilterConsumer& c) { return c.core().published_generation(); })
+      .def_property_readonly("name", [](PyFilterConsumer& c) { return c.core().name(); });
+
+  mod.def(
+      "filter_channel_unlink",
+      [](const std::string& loop) { return shm_call([&] { return aopredict::filter_channel_unlink(loop); }); },
+      py::arg("loop"), "Remove aopredict.<loop>.filter; True if it existed.");
+  mod.def(
+      "crc32",
+      [](py::bytes b) {
+        const std::string s = b;
+        return aopredict::crc32_ieee(s.data(), s.size());
+      },
+      py::arg("data"), "CRC-32 (IEEE) of bytes, as stored in the filter channel.");
 }

@@ -5,6 +5,7 @@ add_library(aopredict_core STATIC
   src/pol.cpp
   src/timing.cpp
   src/shm_stream.cpp
+  src/filter_channel.cpp
 )
 target_include_directories(aopredict_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 find_package(Threads REQUIRED)

@@ -32,6 +32,12 @@ void FilterMatrix::copy_to(float* rowmajor) const noexcept {
   full.rightCols(older_.cols()) = older_;
 }
 
+void FilterMatrix::assign(const float* rowmajor) noexcept {
+  const Eigen::Map<const RowMatrixXf> full(rowmajor, m_out_, cols());
+  newest_ = full.leftCols(m_in_);
+  older_ = full.rightCols(older_.cols());
+}
+
 void FilterMatrix::swap(FilterMatrix& o) noexcept {
   newest_.swap(o.newest_);
   older_.swap(o.older_);

@@ -116,6 +116,54 @@ bool shm_unlink(const std::string& loop, const std::string& stream) {
   return ::shm_unlink(("/" + shm_name(loop, stream)).c_str()) == 0;
 }
 
+// ---------------------------------------------------------------- plumbing
+
+void* shm_create_mapped(const std::string& name, std::uint64_t size) {
+  const int fd = ::shm_open(("/" + name).c_str(), O_CREAT | O_EXCL | O_RDWR, 0600);
+  if (fd < 0) throw ShmError(errno_text("cannot create", name));
+  // umask can only clear bits; fchmod pins 0600 exactly anyway.
+  if (fchmod(fd, 0600) != 0 || ftruncate(fd, off_t(size)) != 0) {
+    const std::string err = errno_text("cannot size", name);
+    ::close(fd);
+    ::shm_unlink(("/" + name).c_str());
+    throw ShmError(err);
+  }
+  void* base = mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+  const int map_errno = errno;
+  ::close(fd);
+  if (base == MAP_FAILED) {
+    ::shm_unlink(("/" + name).c_str());
+    errno = map_errno;
+    throw ShmError(errno_text("cannot map", name));
+  }
+  return base;
+}
+
+void* shm_open_mapped(const std::string& name, std::uint64_t min_size, std::uint64_t* size_out) {
+  const int fd = ::shm_open(("/" + name).c_str(), O_RDWR, 0);
+  if (fd < 0) throw ShmError(errno_text("cannot open", name));
+  struct stat st {};
+  if (fstat(fd, &st) != 0) {
+    const std::string err = errno_text("cannot stat", name);
+    ::close(fd);
+    throw ShmError(err);
+  }
+  const std::uint64_t size = std::uint64_t(st.st_size);
+  if (size < min_size) {
+    ::close(fd);
+    throw ShmError("/" + name + ": segment too small for a header (" + std::to_string(size) + " bytes)");
+  }
+  void* base = mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+  const int map_errno = errno;
+  ::close(fd);
+  if (base == MAP_FAILED) {
+    errno = map_errno;
+    throw ShmError(errno_text("cannot map", name));
+  }
+  *size_out = size;
+  return base;
+}
+
 // ---------------------------------------------------------------- writer
 
 ShmWriter::ShmWriter(std::string name, void* base, std::size_t size)
@@ -136,23 +184,7 @@ ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, 
     throw ShmError("slots must be 1.." + std::to_string(kShmMaxSlots) + ", got " + std::to_string(slots));
   const std::uint64_t size = shm_total_size(n, slots);
 
-  const int fd = ::shm_open(("/" + name).c_str(), O_CREAT | O_EXCL | O_RDWR, 0600);
-  if (fd < 0) throw ShmError(errno_text("cannot create", name));
-  // umask can only clear bits; fchmod pins 0600 exactly anyway.
-  if (fchmod(fd, 0600) != 0 || ftruncate(fd, off_t(size)) != 0) {
-    const std::string err = errno_text("cannot size", name);
-    ::close(fd);
-    ::shm_unlink(("/" + name).c_str());
-    throw ShmError(err);
-  }
-  void* base = mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
-  const int map_errno = errno;
-  ::close(fd);
-  if (base == MAP_FAILED) {
-    ::shm_unlink(("/" + name).c_str());
-    errno = map_errno;
-    throw ShmError(errno_text("cannot map", name));
-  }
+  void* base = shm_create_mapped(name, size);
 
   // ftruncate zero-fills: every seq and counter starts at 0.
   auto* h = static_cast<ShmHeader*>(base);
@@ -201,26 +233,8 @@ ShmReader::~ShmReader() {
 
 ShmReader ShmReader::open(const std::string& loop, const std::string& stream, std::uint32_t expected_n) {
   const std::string name = shm_name(loop, stream);
-  const int fd = ::shm_open(("/" + name).c_str(), O_RDWR, 0);
-  if (fd < 0) throw ShmError(errno_text("cannot open", name));
-  struct stat st {};
-  if (fstat(fd, &st) != 0) {
-    const std::string err = errno_text("cannot stat", name);
-    ::close(fd);
-    throw ShmError(err);
-  }
-  const std::uint64_t size = std::uint64_t(st.st_size);
-  if (size < sizeof(ShmHeader)) {
-    ::close(fd);
-    throw ShmError("/" + name + ": segment too small for a header (" + std::to_string(size) + " bytes)");
-  }
-  void* base = mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
-  const int map_errno = errno;
-  ::close(fd);
-  if (base == MAP_FAILED) {
-    errno = map_errno;
-    throw ShmError(errno_text("cannot map", name));
-  }
+  std::uint64_t size = 0;
+  void* base = shm_open_mapped(name, sizeof(ShmHeader), &size);
   const auto* h = static_cast<const ShmHeader*>(base);
   // Acquire on the magic pairs with the creator's release store.
   (void)reinterpret_cast<const std::atomic<std::uint64_t>*>(&h->magic)->load(std::memory_order_acquire);

@@ -5,12 +5,18 @@
 // Replacements call malloc/free, so they also work under ASan.
 #include <gtest/gtest.h>
 
+#include <unistd.h>
+
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdlib>
 #include <limits>
 #include <new>
+#include <string>
+#include <vector>
 
+#include "aopredict/filter_channel.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
 #include "reference.hpp"
@@ -177,6 +183,41 @@ TEST(NoAlloc, PerFramePathAllocatesNothing) {
   EXPECT_GT(statuses[int(Status::bad_frame)], 0);
   EXPECT_EQ(statuses[int(Status::size_mismatch)], T);
   for (float x : out) EXPECT_TRUE(std::isfinite(x));
+}
+
+// The daemon's helper thread polls the filter channel, fills its preallocated
+// staging filter in place and hands it to swap_filter: no allocation on the way.
+TEST(NoAlloc, FilterChannelPollAndSwapAllocateNothing) {
+  const int m_out = 16, m_in = 24, order = 3, n = m_out * m_in * order;
+  const std::string loop = "gna" + std::to_string(getpid());
+  aopredict::filter_channel_unlink(loop);
+  auto pub = aopredict::FilterPublisher::create(loop, m_out, m_in, order);
+  auto con = aopredict::FilterConsumer::open(loop, m_out, m_in, order);
+  std::vector<float> v(n, 0.5f);
+  Predictor pred(v.data(), m_out, m_in, order);
+  FilterMatrix staging(v.data(), m_out, m_in, order);
+  std::vector<float> frame(m_in, 1.f), out(m_out);
+  long ok = 0, rejected = 0;
+  const Counts c = count_in([&] {
+    for (int g = 1; g <= 200; ++g) {
+      std::fill(v.begin(), v.end(), g % 7 == 0 ? std::numeric_limits<float>::quiet_NaN() : float(g) * 1e-3f);
+      pub.publish(v.data(), v.size());
+      std::uint64_t gen = 0;
+      const auto s = con.poll(staging, &gen);
+      if (s == aopredict::FilterStatus::ok) {
+        ++ok;
+        pred.swap_filter(staging);
+      } else if (s == aopredict::FilterStatus::rejected) {
+        ++rejected;
+      }
+      pred.predict(frame.data(), m_in, out.data(), m_out);
+    }
+  });
+  aopredict::filter_channel_unlink(loop);
+  EXPECT_EQ(c.news, 0) << "operator new called in poll/swap";
+  EXPECT_EQ(c.mallocs, 0) << "malloc called in poll/swap";
+  EXPECT_EQ(ok, 172);
+  EXPECT_EQ(rejected, 28);
 }
 
 }  // namespace

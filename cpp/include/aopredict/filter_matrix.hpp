@@ -38,6 +38,10 @@ class FilterMatrix {
   // Write the full F, row-major (m_out, order*m_in).
   void copy_to(float* rowmajor) const noexcept;
 
+  // Overwrite F in place from row-major (m_out, order*m_in) floats, no
+  // allocation. The caller guarantees the size and finite values.
+  void assign(const float* rowmajor) noexcept;
+
   // O(1), no allocation: exchanges the storage (and dims).
   void swap(FilterMatrix& o) noexcept;
 

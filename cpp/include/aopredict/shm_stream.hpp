@@ -66,6 +66,14 @@ std::string validate_header(const ShmHeader& h, std::uint64_t segment_size);
 // Remove the segment; true if it existed.
 bool shm_unlink(const std::string& loop, const std::string& stream);
 
+// Plumbing shared by every segment kind (frame streams, filter channel).
+// Creates /name with O_EXCL, mode 0600, sized (zero-filled) and mapped
+// read-write; on failure removes it again and throws ShmError.
+void* shm_create_mapped(const std::string& name, std::uint64_t size);
+// Opens /name read-write and maps all of it; *size gets its size. Throws
+// ShmError if it is missing or smaller than min_size.
+void* shm_open_mapped(const std::string& name, std::uint64_t min_size, std::uint64_t* size);
+
 class ShmWriter {
  public:
   // Creates the segment (O_EXCL, mode 0600); throws ShmError if it exists.
