@@ -10,22 +10,16 @@
 #include <stdexcept>
 #include <utility>
 
-#if defined(__x86_64__) || defined(__i386__)
-#include <immintrin.h>
-#define AOPREDICT_CPU_RELAX() _mm_pause()
-#else
-#define AOPREDICT_CPU_RELAX() ((void)0)
-#endif
+#include "shm_util.hpp"
 
 namespace aopredict {
 
 namespace {
 
-constexpr std::uint64_t kAlign = 64;
+using shm_util::kAlign;
+using shm_util::round_up;
 constexpr int kPollRetries = 16;
 const char* const kStream = "filter";
-
-std::uint64_t round_up(std::uint64_t x) { return (x + kAlign - 1) / kAlign * kAlign; }
 
 constexpr std::array<std::uint32_t, 256> make_crc_table() {
   std::array<std::uint32_t, 256> t{};
@@ -236,7 +230,7 @@ FilterStatus FilterConsumer::poll(FilterMatrix& staging, std::uint64_t* generati
     FilterSlot* s = slot_at(base_, hdr_, w & 1u);
     const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
     if (s1 & 1u) {  // cannot happen under the rule unless we were lapped
-      AOPREDICT_CPU_RELAX();
+      shm_util::cpu_relax();
       continue;
     }
     const std::uint64_t slot_gen = s->generation;
@@ -245,7 +239,7 @@ FilterStatus FilterConsumer::poll(FilterMatrix& staging, std::uint64_t* generati
     std::memcpy(buf_.data(), slot_data(s), std::size_t(cap) * sizeof(float));
     std::atomic_thread_fence(std::memory_order_acquire);  // orders the copy before the re-checks
     if (s->seq.load(std::memory_order_relaxed) != s1 || hdr_->published.load(std::memory_order_relaxed) != w) {
-      AOPREDICT_CPU_RELAX();
+      shm_util::cpu_relax();
       continue;  // the publisher moved on and may have rewritten this slot
     }
     // A consistent copy of generation `gen`: verify it, never retry it.

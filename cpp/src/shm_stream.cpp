@@ -15,21 +15,15 @@
 #include <new>
 #include <utility>
 
-#if defined(__x86_64__) || defined(__i386__)
-#include <immintrin.h>
-#define AOPREDICT_CPU_RELAX() _mm_pause()
-#else
-#define AOPREDICT_CPU_RELAX() ((void)0)
-#endif
+#include "shm_util.hpp"
 
 namespace aopredict {
 
 namespace {
 
-constexpr std::uint64_t kAlign = 64;
+using shm_util::kAlign;
+using shm_util::round_up;
 constexpr int kReadRetries = 64;
-
-std::uint64_t round_up(std::uint64_t x) { return (x + kAlign - 1) / kAlign * kAlign; }
 
 std::string errno_text(const std::string& what, const std::string& name) {
   return what + " /" + name + ": " + std::strerror(errno);
@@ -256,7 +250,7 @@ ShmStatus ShmReader::read_latest(float* out, std::size_t n, std::uint64_t* frame
     ShmSlot* s = slot_at(base_, hdr_, (c - 1) % hdr_->slots);
     const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
     if (s1 & 1u) {
-      AOPREDICT_CPU_RELAX();
+      shm_util::cpu_relax();
       continue;
     }
     const std::uint64_t f = s->frame;
@@ -287,7 +281,7 @@ ShmStatus ShmReader::wait_next(std::uint64_t after, std::chrono::nanoseconds tim
     const auto used = elapsed();
     if (used >= timeout) return ShmStatus::timeout;
     if (mode == WaitMode::spin) {
-      AOPREDICT_CPU_RELAX();
+      shm_util::cpu_relax();
       continue;
     }
     // Futex: register, re-check the word, sleep until it changes or the time is up.
