@@ -135,14 +135,7 @@ bool filter_channel_unlink(const std::string& loop) { return shm_unlink(loop, kS
 // ---------------------------------------------------------------- publisher
 
 FilterPublisher::FilterPublisher(std::string name, void* base, std::size_t size)
-    : name_(std::move(name)), base_(base), size_(size), hdr_(static_cast<FilterHeader*>(base)) {}
-
-FilterPublisher::FilterPublisher(FilterPublisher&& o) noexcept
-    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_), hdr_(o.hdr_) {}
-
-FilterPublisher::~FilterPublisher() {
-  if (base_) munmap(base_, size_);
-}
+    : map_(std::move(name), base, size), hdr_(static_cast<FilterHeader*>(base)) {}
 
 FilterPublisher FilterPublisher::create(const std::string& loop, int m_out, int m_in, int order) {
   const std::string name = shm_name(loop, kStream);
@@ -183,7 +176,7 @@ std::uint64_t FilterPublisher::publish(const float* rowmajor, std::size_t n) {
   const std::uint64_t w = hdr_->published.load(std::memory_order_relaxed);  // only we store it
   const std::uint64_t gen = (w >> 1) + 1;
   const std::uint64_t target = 1 - (w & 1u);  // never the published slot
-  FilterSlot* s = slot_at(base_, hdr_, target);
+  FilterSlot* s = slot_at(map_.base(), hdr_, target);
   const std::uint64_t seq = s->seq.load(std::memory_order_relaxed);
   s->seq.store(seq + 1, std::memory_order_relaxed);  // odd: being written
   std::atomic_thread_fence(std::memory_order_release);  // orders the odd seq before the data
@@ -199,17 +192,8 @@ std::uint64_t FilterPublisher::publish(const float* rowmajor, std::size_t n) {
 // ---------------------------------------------------------------- consumer
 
 FilterConsumer::FilterConsumer(std::string name, void* base, std::size_t size)
-    : name_(std::move(name)), base_(base), size_(size), hdr_(static_cast<FilterHeader*>(base)),
+    : map_(std::move(name), base, size), hdr_(static_cast<FilterHeader*>(base)),
       buf_(hdr_->capacity) {}
-
-FilterConsumer::FilterConsumer(FilterConsumer&& o) noexcept
-    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_), hdr_(o.hdr_),
-      buf_(std::move(o.buf_)), seen_(o.seen_), rejects_(o.rejects_), accepted_(o.accepted_),
-      last_reject_(o.last_reject_) {}
-
-FilterConsumer::~FilterConsumer() {
-  if (base_) munmap(base_, size_);
-}
 
 FilterConsumer FilterConsumer::open(const std::string& loop, int m_out, int m_in, int order) {
   const std::string name = shm_name(loop, kStream);
@@ -227,7 +211,7 @@ FilterStatus FilterConsumer::poll(FilterMatrix& staging, std::uint64_t* generati
     const std::uint64_t w = hdr_->published.load(std::memory_order_acquire);
     const std::uint64_t gen = w >> 1;
     if (gen == 0 || gen <= seen_) return FilterStatus::no_update;
-    FilterSlot* s = slot_at(base_, hdr_, w & 1u);
+    FilterSlot* s = slot_at(map_.base(), hdr_, w & 1u);
     const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
     if (s1 & 1u) {  // cannot happen under the rule unless we were lapped
       shm_util::cpu_relax();

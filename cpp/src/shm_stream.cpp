@@ -158,17 +158,17 @@ void* shm_open_mapped(const std::string& name, std::uint64_t min_size, std::uint
   return base;
 }
 
+ShmMapping::ShmMapping(ShmMapping&& o) noexcept
+    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_) {}
+
+ShmMapping::~ShmMapping() {
+  if (base_) munmap(base_, size_);
+}
+
 // ---------------------------------------------------------------- writer
 
 ShmWriter::ShmWriter(std::string name, void* base, std::size_t size)
-    : name_(std::move(name)), base_(base), size_(size), hdr_(static_cast<ShmHeader*>(base)) {}
-
-ShmWriter::ShmWriter(ShmWriter&& o) noexcept
-    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_), hdr_(o.hdr_) {}
-
-ShmWriter::~ShmWriter() {
-  if (base_) munmap(base_, size_);
-}
+    : map_(std::move(name), base, size), hdr_(static_cast<ShmHeader*>(base)) {}
 
 ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, std::uint32_t n,
                             std::uint32_t slots) {
@@ -199,7 +199,7 @@ ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, 
 ShmStatus ShmWriter::write(const float* data, std::size_t n) noexcept {
   if (n != hdr_->n) return ShmStatus::size_mismatch;
   const std::uint64_t frame = hdr_->frame_counter.load(std::memory_order_relaxed) + 1;
-  ShmSlot* s = slot_at(base_, hdr_, (frame - 1) % hdr_->slots);
+  ShmSlot* s = slot_at(map_.base(), hdr_, (frame - 1) % hdr_->slots);
   const std::uint64_t seq = s->seq.load(std::memory_order_relaxed);
   s->seq.store(seq + 1, std::memory_order_relaxed);  // odd: being written
   std::atomic_thread_fence(std::memory_order_release);  // orders the odd seq before the data
@@ -216,14 +216,7 @@ ShmStatus ShmWriter::write(const float* data, std::size_t n) noexcept {
 // ---------------------------------------------------------------- reader
 
 ShmReader::ShmReader(std::string name, void* base, std::size_t size)
-    : name_(std::move(name)), base_(base), size_(size), hdr_(static_cast<ShmHeader*>(base)) {}
-
-ShmReader::ShmReader(ShmReader&& o) noexcept
-    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_), hdr_(o.hdr_) {}
-
-ShmReader::~ShmReader() {
-  if (base_) munmap(base_, size_);
-}
+    : map_(std::move(name), base, size), hdr_(static_cast<ShmHeader*>(base)) {}
 
 ShmReader ShmReader::open(const std::string& loop, const std::string& stream, std::uint32_t expected_n) {
   const std::string name = shm_name(loop, stream);
@@ -247,7 +240,7 @@ ShmStatus ShmReader::read_latest(float* out, std::size_t n, std::uint64_t* frame
   for (int attempt = 0; attempt < kReadRetries; ++attempt) {
     const std::uint64_t c = hdr_->frame_counter.load(std::memory_order_acquire);
     if (c == 0) return ShmStatus::no_frame;
-    ShmSlot* s = slot_at(base_, hdr_, (c - 1) % hdr_->slots);
+    ShmSlot* s = slot_at(map_.base(), hdr_, (c - 1) % hdr_->slots);
     const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
     if (s1 & 1u) {
       shm_util::cpu_relax();

@@ -73,10 +73,9 @@ class FilterPublisher {
   static FilterPublisher create(const std::string& loop, int m_out, int m_in, int order);
   // Re-attaches to an existing segment of these dims (generations continue).
   static FilterPublisher open(const std::string& loop, int m_out, int m_in, int order);
-  FilterPublisher(FilterPublisher&& o) noexcept;
+  FilterPublisher(FilterPublisher&& o) noexcept = default;
   FilterPublisher& operator=(FilterPublisher&&) = delete;
   FilterPublisher(const FilterPublisher&) = delete;
-  ~FilterPublisher();  // unmaps; does not unlink
 
   // Writes the inactive slot, then publishes it; returns the new generation.
   // Throws std::invalid_argument if n != m_out*m_in*order or rowmajor is null.
@@ -85,13 +84,11 @@ class FilterPublisher {
 
   std::uint64_t generation() const noexcept { return hdr_->published.load(std::memory_order_acquire) >> 1; }
   std::uint32_t capacity() const noexcept { return hdr_->capacity; }
-  const std::string& name() const noexcept { return name_; }
+  const std::string& name() const noexcept { return map_.name(); }
 
  private:
   FilterPublisher(std::string name, void* base, std::size_t size);
-  std::string name_;
-  void* base_;
-  std::size_t size_;
+  ShmMapping map_;
   FilterHeader* hdr_;
 };
 
@@ -99,10 +96,9 @@ class FilterConsumer {
  public:
   // Opens and validates the header, refusing other dims; throws ShmError.
   static FilterConsumer open(const std::string& loop, int m_out, int m_in, int order);
-  FilterConsumer(FilterConsumer&& o) noexcept;
+  FilterConsumer(FilterConsumer&& o) noexcept = default;
   FilterConsumer& operator=(FilterConsumer&&) = delete;
   FilterConsumer(const FilterConsumer&) = delete;
-  ~FilterConsumer();
 
   // If a generation newer than the last one seen is published: copy, verify,
   // and fill staging in place (no allocation; staging must have the
@@ -122,13 +118,11 @@ class FilterConsumer {
   int m_out() const noexcept { return int(hdr_->m_out); }
   int m_in() const noexcept { return int(hdr_->m_in); }
   int order() const noexcept { return int(hdr_->order); }
-  const std::string& name() const noexcept { return name_; }
+  const std::string& name() const noexcept { return map_.name(); }
 
  private:
   FilterConsumer(std::string name, void* base, std::size_t size);
-  std::string name_;
-  void* base_;
-  std::size_t size_;
+  ShmMapping map_;
   FilterHeader* hdr_;
   std::vector<float> buf_;  // private copy, preallocated at open
   std::uint64_t seen_ = 0;  // newest generation taken or rejected

@@ -11,6 +11,7 @@
 #include <cstdint>
 #include <stdexcept>
 #include <string>
+#include <utility>
 
 namespace aopredict {
 
@@ -74,14 +75,33 @@ void* shm_create_mapped(const std::string& name, std::uint64_t size);
 // ShmError if it is missing or smaller than min_size.
 void* shm_open_mapped(const std::string& name, std::uint64_t min_size, std::uint64_t* size);
 
+// The mapping of one named segment: unmapped on destruction, move-only.
+class ShmMapping {
+ public:
+  ShmMapping(std::string name, void* base, std::size_t size) noexcept
+      : name_(std::move(name)), base_(base), size_(size) {}
+  ShmMapping(ShmMapping&& o) noexcept;
+  ShmMapping& operator=(ShmMapping&&) = delete;
+  ShmMapping(const ShmMapping&) = delete;
+  ~ShmMapping();  // unmaps; does not unlink
+
+  void* base() const noexcept { return base_; }
+  std::size_t size() const noexcept { return size_; }
+  const std::string& name() const noexcept { return name_; }
+
+ private:
+  std::string name_;
+  void* base_;
+  std::size_t size_;
+};
+
 class ShmWriter {
  public:
   // Creates the segment (O_EXCL, mode 0600); throws ShmError if it exists.
   static ShmWriter create(const std::string& loop, const std::string& stream, std::uint32_t n, std::uint32_t slots);
-  ShmWriter(ShmWriter&& o) noexcept;
+  ShmWriter(ShmWriter&& o) noexcept = default;
   ShmWriter& operator=(ShmWriter&&) = delete;
   ShmWriter(const ShmWriter&) = delete;
-  ~ShmWriter();  // unmaps; does not unlink
 
   // Publishes the next frame. size_mismatch if n differs.
   ShmStatus write(const float* data, std::size_t n) noexcept;
@@ -89,13 +109,11 @@ class ShmWriter {
   std::uint32_t n() const noexcept { return hdr_->n; }
   std::uint32_t slots() const noexcept { return hdr_->slots; }
   std::uint64_t frame_counter() const noexcept { return hdr_->frame_counter.load(std::memory_order_acquire); }
-  const std::string& name() const noexcept { return name_; }
+  const std::string& name() const noexcept { return map_.name(); }
 
  private:
   ShmWriter(std::string name, void* base, std::size_t size);
-  std::string name_;
-  void* base_;
-  std::size_t size_;
+  ShmMapping map_;
   ShmHeader* hdr_;
 };
 
@@ -105,10 +123,9 @@ class ShmReader {
   // read-write only so that a futex waiter can register in `waiters`.
   // expected_n > 0 also refuses a stream of another shape.
   static ShmReader open(const std::string& loop, const std::string& stream, std::uint32_t expected_n = 0);
-  ShmReader(ShmReader&& o) noexcept;
+  ShmReader(ShmReader&& o) noexcept = default;
   ShmReader& operator=(ShmReader&&) = delete;
   ShmReader(const ShmReader&) = delete;
-  ~ShmReader();
 
   // Copies the newest frame into out (n values); *frame gets its number.
   // no_frame before the first write, busy if the writer kept lapping us.
@@ -122,13 +139,11 @@ class ShmReader {
   std::int32_t writer_pid() const noexcept { return hdr_->writer_pid; }
   std::uint64_t frame_counter() const noexcept { return hdr_->frame_counter.load(std::memory_order_acquire); }
   const ShmHeader& header() const noexcept { return *hdr_; }
-  const std::string& name() const noexcept { return name_; }
+  const std::string& name() const noexcept { return map_.name(); }
 
  private:
   ShmReader(std::string name, void* base, std::size_t size);
-  std::string name_;
-  void* base_;
-  std::size_t size_;
+  ShmMapping map_;
   ShmHeader* hdr_;
 };
 
