@@ -10,13 +10,11 @@
 #include <string>
 #include <vector>
 
-#include "aopredict/filter_channel.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
-#include "aopredict/shm_stream.hpp"
 #include "aopredict/timing.hpp"
+#include "common.hpp"
 
-namespace py = pybind11;
 using aopredict::FilterMatrix;
 using aopredict::PolReconstructor;
 using aopredict::Predictor;
@@ -24,26 +22,7 @@ using aopredict::Status;
 
 namespace {
 
-using Array = py::array_t<float, py::array::c_style | py::array::forcecast>;
-
-[[noreturn]] void fail(const std::string& msg) { throw py::value_error(msg); }
-
-std::string shape_of(const py::array& a) {
-  std::string s = "(";
-  for (py::ssize_t i = 0; i < a.ndim(); ++i) s += (i ? ", " : "") + std::to_string(a.shape(i));
-  return s + (a.ndim() == 1 ? ",)" : ")");
-}
-
-void check_vector(const Array& a, py::ssize_t n, const char* what) {
-  if (a.ndim() != 1 || a.shape(0) != n)
-    fail(std::string(what) + ": expected shape (" + std::to_string(n) + ",), got " + shape_of(a));
-}
-
-void check_matrix(const Array& a, py::ssize_t rows, py::ssize_t cols, const char* what) {
-  if (a.ndim() != 2 || (rows >= 0 && a.shape(0) != rows) || a.shape(1) != cols)
-    fail(std::string(what) + ": expected shape (" + (rows >= 0 ? std::to_string(rows) : std::string("T")) + ", " +
-         std::to_string(cols) + "), got " + shape_of(a));
-}
+using namespace aopredict_bind;
 
 FilterMatrix make_filter(const Array& matrix, int order) {
   if (matrix.ndim() != 2) fail("matrix: expected a 2-D array (m_out, order*m_in), got " + shape_of(matrix));
@@ -186,116 +165,6 @@ py::dict time_predictor(const Array& matrix, int order, int n_frames) {
   return d;
 }
 
-// Shared-memory stream wrappers: ShmError becomes ValueError at open/create.
-template <class F>
-auto shm_call(F&& f) {
-  try {
-    return f();
-  } catch (const aopredict::ShmError& e) {
-    fail(e.what());
-  }
-}
-
-class PyShmWriter {
- public:
-  PyShmWriter(const std::string& loop, const std::string& stream, std::uint32_t n, std::uint32_t slots)
-      : w_(shm_call([&] { return aopredict::ShmWriter::create(loop, stream, n, slots); })) {}
-  void write(const Array& frame) {
-    check_vector(frame, w_.n(), "frame");
-    w_.write(frame.data(), std::size_t(frame.shape(0)));
-  }
-  aopredict::ShmWriter& core() { return w_; }
-
- private:
-  aopredict::ShmWriter w_;
-};
-
-class PyShmReader {
- public:
-  PyShmReader(const std::string& loop, const std::string& stream, std::uint32_t expected_n)
-      : r_(shm_call([&] { return aopredict::ShmReader::open(loop, stream, expected_n); })) {}
-  // (frame number, copy of the frame); (0, None) before the first frame.
-  py::tuple read_latest() {
-    py::array_t<float> out(py::ssize_t(r_.n()));
-    std::uint64_t frame = 0;
-    aopredict::ShmStatus s;
-    {
-      py::gil_scoped_release nogil;
-      s = r_.read_latest(out.mutable_data(), r_.n(), &frame);
-    }
-    if (s == aopredict::ShmStatus::no_frame) return py::make_tuple(0, py::none());
-    if (s != aopredict::ShmStatus::ok)
-      throw std::runtime_error(std::string("read_latest: ") + aopredict::to_string(s));
-    return py::make_tuple(frame, out);
-  }
-  // New frame counter, or None on timeout.
-  py::object wait_next(std::uint64_t after, double timeout_s, const std::string& mode) {
-    aopredict::WaitMode m;
-    if (mode == "spin") m = aopredict::WaitMode::spin;
-    else if (mode == "futex") m = aopredict::WaitMode::futex;
-    else fail("mode must be 'spin' or 'futex', got '" + mode + "'");
-    std::uint64_t c = 0;
-    aopredict::ShmStatus s;
-    {
-      py::gil_scoped_release nogil;
-      s = r_.wait_next(after, std::chrono::nanoseconds(std::int64_t(timeout_s * 1e9)), &c, m);
-    }
-    if (s != aopredict::ShmStatus::ok) return py::none();
-    return py::int_(c);
-  }
-  aopredict::ShmReader& core() { return r_; }
-
- private:
-  aopredict::ShmReader r_;
-};
-
-class PyFilterPublisher {
- public:
-  PyFilterPublisher(const std::string& loop, int m_out, int m_in, int order, bool attach)
-      : p_(shm_call([&] {
-          return attach ? aopredict::FilterPublisher::open(loop, m_out, m_in, order)
-                        : aopredict::FilterPublisher::create(loop, m_out, m_in, order);
-        })),
-        m_out_(m_out), cols_(m_in * order) {}
-  std::uint64_t publish(const Array& matrix) {
-    check_matrix(matrix, m_out_, cols_, "matrix");
-    return p_.publish(matrix.data(), std::size_t(matrix.size()));
-  }
-  aopredict::FilterPublisher& core() { return p_; }
-
- private:
-  aopredict::FilterPublisher p_;
-  int m_out_, cols_;
-};
-
-class PyFilterConsumer {
- public:
-  PyFilterConsumer(const std::string& loop, int m_out, int m_in, int order)
-      : c_(shm_call([&] { return aopredict::FilterConsumer::open(loop, m_out, m_in, order); })),
-        staging_(std::vector<float>(std::size_t(m_out) * m_in * order, 0.f).data(), m_out, m_in, order) {}
-  // (generation, matrix (m_out, order*m_in)) for a new verified filter, else None.
-  py::object poll() {
-    std::uint64_t gen = 0;
-    aopredict::FilterStatus s;
-    {
-      py::gil_scoped_release nogil;
-      s = c_.poll(staging_, &gen);
-    }
-    last_ = s;
-    if (s != aopredict::FilterStatus::ok) return py::none();
-    py::array_t<float> out({py::ssize_t(staging_.m_out()), py::ssize_t(staging_.cols())});
-    staging_.copy_to(out.mutable_data());
-    return py::make_tuple(gen, out);
-  }
-  aopredict::FilterConsumer& core() { return c_; }
-  const char* last_status() const { return aopredict::to_string(last_); }
-
- private:
-  aopredict::FilterConsumer c_;
-  FilterMatrix staging_;
-  aopredict::FilterStatus last_ = aopredict::FilterStatus::no_update;
-};
-
 }  // namespace
 
 PYBIND11_MODULE(_core, mod) {
@@ -361,80 +230,5 @@ interaction_matrix : array (m, n_act) or None for the identity (n_act = m).)")
           "Per-frame timings in microseconds (predict, prepare, full frame, memory floor, hot F_0) "
           "of a C++ Predictor on synthetic frames; for benchmarks.");
 
-  py::class_<PyShmWriter>(mod, "ShmWriter", R"(Writer of the POSIX shm frame stream aopredict.<loop>.<stream>.
-
-Creates the segment (exclusive, mode 0600) with `slots` ring slots of `n`
-float32 values; ValueError if it exists or a parameter is invalid. The
-segment stays until shm_unlink(loop, stream).)")
-      .def(py::init<const std::string&, const std::string&, std::uint32_t, std::uint32_t>(), py::arg("loop"),
-           py::arg("stream"), py::arg("n"), py::arg("slots"))
-      .def("write", &PyShmWriter::write, py::arg("frame"), "Publish frame (n,) as the next frame.")
-      .def_property_readonly("n", [](PyShmWriter& w) { return w.core().n(); })
-      .def_property_readonly("slots", [](PyShmWriter& w) { return w.core().slots(); })
-      .def_property_readonly("frame_counter", [](PyShmWriter& w) { return w.core().frame_counter(); })
-      .def_property_readonly("name", [](PyShmWriter& w) { return w.core().name(); });
-
-  py::class_<PyShmReader>(mod, "ShmReader", R"(Reader of the shm frame stream aopredict.<loop>.<stream>.
-
-Every header field is validated at open; a bad magic, version, header size,
-element type, shape or size raises ValueError with the reason. n > 0 also
-requires that many values per frame.)")
-      .def(py::init<const std::string&, const std::string&, std::uint32_t>(), py::arg("loop"), py::arg("stream"),
-           py::arg("n") = 0)
-      .def("read_latest", &PyShmReader::read_latest,
-           "(frame_counter, ndarray (n,) float32) of the newest frame, (0, None) before the first.")
-      .def("wait_next", &PyShmReader::wait_next, py::arg("after"), py::arg("timeout_s"), py::arg("mode") = "spin",
-           "Wait until the frame counter exceeds `after` ('spin' or 'futex'); the new counter, or None on timeout.")
-      .def_property_readonly("n", [](PyShmReader& r) { return r.core().n(); })
-      .def_property_readonly("slots", [](PyShmReader& r) { return r.core().slots(); })
-      .def_property_readonly("frame_counter", [](PyShmReader& r) { return r.core().frame_counter(); })
-      .def_property_readonly("writer_pid", [](PyShmReader& r) { return r.core().writer_pid(); })
-      .def_property_readonly("name", [](PyShmReader& r) { return r.core().name(); });
-
-  mod.def(
-      "shm_unlink",
-      [](const std::string& loop, const std::string& stream) {
-        return shm_call([&] { return aopredict::shm_unlink(loop, stream); });
-      },
-      py::arg("loop"), py::arg("stream"), "Remove segment aopredict.<loop>.<stream>; True if it existed.");
-
-  py::class_<PyFilterPublisher>(mod, "FilterPublisher", R"(Trainer side of the two-slot filter channel aopredict.<loop>.filter.
-
-Creates the segment (0600; ValueError if it exists), or re-attaches with
-attach=True. publish(matrix) writes the slot that is not published, with its
-CRC-32, then publishes (slot, generation) atomically; returns the generation.)")
-      .def(py::init<const std::string&, int, int, int, bool>(), py::arg("loop"), py::arg("m_out"), py::arg("m_in"),
-           py::arg("order"), py::arg("attach") = false)
-      .def("publish", &PyFilterPublisher::publish, py::arg("matrix"),
-           "Publish matrix (m_out, order*m_in); returns its generation.")
-      .def_property_readonly("generation", [](PyFilterPublisher& p) { return p.core().generation(); })
-      .def_property_readonly("name", [](PyFilterPublisher& p) { return p.core().name(); });
-
-  py::class_<PyFilterConsumer>(mod, "FilterConsumer", R"(Daemon side of the filter channel aopredict.<loop>.filter.
-
-Opens and validates the segment (ValueError on a bad header or other dims).
-poll() returns (generation, matrix) for a new filter that passed every check
-(consistent copy, generation, count, CRC, finite values), else None; a failed
-check is counted in rejects and that generation is skipped.)")
-      .def(py::init<const std::string&, int, int, int>(), py::arg("loop"), py::arg("m_out"), py::arg("m_in"),
-           py::arg("order"))
-      .def("poll", &PyFilterConsumer::poll)
-      .def_property_readonly("rejects", [](PyFilterConsumer& c) { return c.core().rejects(); })
-      .def_property_readonly("accepted", [](PyFilterConsumer& c) { return c.core().accepted(); })
-      .def_property_readonly("last_reject", [](PyFilterConsumer& c) { return std::string(c.core().last_reject()); })
-      .def_property_readonly("last_status", [](PyFilterConsumer& c) { return std::string(c.last_status()); })
-      .def_property_readonly("generation", [](PyFilterConsumer& c) { return c.core().published_generation(); })
-      .def_property_readonly("name", [](PyFilterConsumer& c) { return c.core().name(); });
-
-  mod.def(
-      "filter_channel_unlink",
-      [](const std::string& loop) { return shm_call([&] { return aopredict::filter_channel_unlink(loop); }); },
-      py::arg("loop"), "Remove aopredict.<loop>.filter; True if it existed.");
-  mod.def(
-      "crc32",
-      [](py::bytes b) {
-        const std::string s = b;
-        return aopredict::crc32_ieee(s.data(), s.size());
-      },
-      py::arg("data"), "CRC-32 (IEEE) of bytes, as stored in the filter channel.");
+  bind_shm(mod);
 }

@@ -5,6 +5,7 @@
 #include <linux/futex.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
+#include <signal.h>
 #include <sys/syscall.h>
 #include <time.h>
 #include <unistd.h>
@@ -41,7 +42,7 @@ ShmSlot* slot_at(void* base, const ShmHeader* h, std::uint64_t i) {
   return reinterpret_cast<ShmSlot*>(static_cast<char*>(base) + h->payload_offset + i * h->slot_stride);
 }
 
-float* slot_data(ShmSlot* s) { return reinterpret_cast<float*>(reinterpret_cast<char*>(s) + sizeof(ShmSlot)); }
+char* slot_data(ShmSlot* s) { return reinterpret_cast<char*>(s) + sizeof(ShmSlot); }
 
 long futex(std::atomic<std::uint32_t>* addr, int op, std::uint32_t val, const timespec* ts) {
   // Shared (not FUTEX_PRIVATE): waiter and writer are different processes.
@@ -50,6 +51,33 @@ long futex(std::atomic<std::uint32_t>* addr, int op, std::uint32_t val, const ti
 
 }  // namespace
 
+std::uint32_t elem_size(std::uint32_t elem_type) noexcept {
+  switch (ElemType(elem_type)) {
+    case ElemType::float32: return 4;
+    case ElemType::float64: return 8;
+  }
+  return 0;
+}
+
+const char* elem_name(std::uint32_t elem_type) noexcept {
+  switch (ElemType(elem_type)) {
+    case ElemType::float32: return "float32";
+    case ElemType::float64: return "float64";
+  }
+  return "unknown";
+}
+
+bool process_alive(std::int32_t pid) noexcept {
+  if (pid <= 0) return false;
+  return ::kill(pid_t(pid), 0) == 0 || errno == EPERM;
+}
+
+std::uint64_t monotonic_ns() noexcept {
+  timespec t{};
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return std::uint64_t(t.tv_sec) * 1000000000ull + std::uint64_t(t.tv_nsec);
+}
+
 const char* to_string(ShmStatus s) noexcept {
   switch (s) {
     case ShmStatus::ok: return "ok";
@@ -57,6 +85,7 @@ const char* to_string(ShmStatus s) noexcept {
     case ShmStatus::size_mismatch: return "size_mismatch";
     case ShmStatus::busy: return "busy";
     case ShmStatus::timeout: return "timeout";
+    case ShmStatus::overwritten: return "overwritten";
   }
   return "unknown";
 }
@@ -67,12 +96,12 @@ std::string shm_name(const std::string& loop, const std::string& stream) {
   return "aopredict." + loop + "." + stream;
 }
 
-std::uint64_t shm_slot_stride(std::uint32_t n) noexcept {
-  return sizeof(ShmSlot) + round_up(std::uint64_t(n) * sizeof(float));
+std::uint64_t shm_slot_stride(std::uint32_t n, ElemType type) noexcept {
+  return sizeof(ShmSlot) + round_up(std::uint64_t(n) * elem_size(std::uint32_t(type)));
 }
 
-std::uint64_t shm_total_size(std::uint32_t n, std::uint32_t slots) noexcept {
-  return round_up(sizeof(ShmHeader)) + std::uint64_t(slots) * shm_slot_stride(n);
+std::uint64_t shm_total_size(std::uint32_t n, std::uint32_t slots, ElemType type) noexcept {
+  return round_up(sizeof(ShmHeader)) + std::uint64_t(slots) * shm_slot_stride(n, type);
 }
 
 std::string validate_header(const ShmHeader& h, std::uint64_t segment_size) {
@@ -86,18 +115,19 @@ std::string validate_header(const ShmHeader& h, std::uint64_t segment_size) {
   if (h.header_size != sizeof(ShmHeader))
     return "bad header size " + std::to_string(h.header_size) + " (expected " + std::to_string(sizeof(ShmHeader)) +
            ")";
-  if (h.elem_type != std::uint32_t(ElemType::float32))
-    return "unsupported element type " + std::to_string(h.elem_type) + " (only float32 = 1)";
+  if (elem_size(h.elem_type) == 0)
+    return "unsupported element type " + std::to_string(h.elem_type) + " (float32 = 1, float64 = 2)";
+  const auto type = ElemType(h.elem_type);
   if (h.n == 0 || h.n > kShmMaxN)
     return "bad shape: n = " + std::to_string(h.n) + " values per frame (1.." + std::to_string(kShmMaxN) + ")";
   if (h.slots == 0 || h.slots > kShmMaxSlots)
     return "bad slot count " + std::to_string(h.slots) + " (1.." + std::to_string(kShmMaxSlots) + ")";
-  if (h.slot_stride != shm_slot_stride(h.n))
+  if (h.slot_stride != shm_slot_stride(h.n, type))
     return "bad slot stride " + std::to_string(h.slot_stride) + " for n = " + std::to_string(h.n) + " (expected " +
-           std::to_string(shm_slot_stride(h.n)) + ")";
+           std::to_string(shm_slot_stride(h.n, type)) + ")";
   if (h.payload_offset != round_up(sizeof(ShmHeader)) || h.payload_offset % kAlign != 0)
     return "bad payload offset " + std::to_string(h.payload_offset);
-  const std::uint64_t want = shm_total_size(h.n, h.slots);
+  const std::uint64_t want = shm_total_size(h.n, h.slots, type);
   if (h.total_size != want)
     return "bad total size " + std::to_string(h.total_size) + " (expected " + std::to_string(want) + ")";
   if (segment_size != want)
@@ -170,13 +200,22 @@ ShmMapping::~ShmMapping() {
 ShmWriter::ShmWriter(std::string name, void* base, std::size_t size)
     : map_(std::move(name), base, size), hdr_(static_cast<ShmHeader*>(base)) {}
 
-ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, std::uint32_t n,
-                            std::uint32_t slots) {
-  const std::string name = shm_name(loop, stream);
+namespace {
+
+void check_shape(std::uint32_t n, std::uint32_t slots, ElemType type) {
   if (n == 0 || n > kShmMaxN) throw ShmError("n must be 1.." + std::to_string(kShmMaxN) + ", got " + std::to_string(n));
   if (slots == 0 || slots > kShmMaxSlots)
     throw ShmError("slots must be 1.." + std::to_string(kShmMaxSlots) + ", got " + std::to_string(slots));
-  const std::uint64_t size = shm_total_size(n, slots);
+  if (elem_size(std::uint32_t(type)) == 0) throw ShmError("unsupported element type");
+}
+
+}  // namespace
+
+ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, std::uint32_t n,
+                            std::uint32_t slots, ElemType type) {
+  const std::string name = shm_name(loop, stream);
+  check_shape(n, slots, type);
+  const std::uint64_t size = shm_total_size(n, slots, type);
 
   void* base = shm_create_mapped(name, size);
 
@@ -184,11 +223,11 @@ ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, 
   auto* h = static_cast<ShmHeader*>(base);
   h->version = kShmVersion;
   h->header_size = sizeof(ShmHeader);
-  h->elem_type = std::uint32_t(ElemType::float32);
+  h->elem_type = std::uint32_t(type);
   h->n = n;
   h->slots = slots;
   h->writer_pid = std::int32_t(getpid());
-  h->slot_stride = shm_slot_stride(n);
+  h->slot_stride = shm_slot_stride(n, type);
   h->payload_offset = round_up(sizeof(ShmHeader));
   h->total_size = size;
   // Magic last: a reader that sees it sees every field above.
@@ -196,15 +235,63 @@ ShmWriter ShmWriter::create(const std::string& loop, const std::string& stream, 
   return ShmWriter(name, base, std::size_t(size));
 }
 
-ShmStatus ShmWriter::write(const float* data, std::size_t n) noexcept {
-  if (n != hdr_->n) return ShmStatus::size_mismatch;
+ShmWriter ShmWriter::attach(const std::string& loop, const std::string& stream, std::uint32_t n,
+                            std::uint32_t slots, ElemType type) {
+  const std::string name = shm_name(loop, stream);
+  check_shape(n, slots, type);
+  struct stat st {};
+  const std::string path = "/dev/shm/" + name;
+  if (::stat(path.c_str(), &st) != 0 && errno == ENOENT) return create(loop, stream, n, slots, type);
+  std::uint64_t size = 0;
+  void* base = shm_open_mapped(name, sizeof(ShmHeader), &size);
+  auto* h = static_cast<ShmHeader*>(base);
+  (void)reinterpret_cast<const std::atomic<std::uint64_t>*>(&h->magic)->load(std::memory_order_acquire);
+  std::string why = validate_header(*h, size);
+  if (why.empty() && (h->n != n || h->slots != slots || h->elem_type != std::uint32_t(type)))
+    why = std::string("exists with another shape: n = ") + std::to_string(h->n) + ", slots = " +
+          std::to_string(h->slots) + ", " + elem_name(h->elem_type) + " (wanted n = " + std::to_string(n) +
+          ", slots = " + std::to_string(slots) + ", " + elem_name(std::uint32_t(type)) + ")";
+  if (why.empty() && h->writer_pid != std::int32_t(getpid()) && process_alive(h->writer_pid))
+    why = "its writer (pid " + std::to_string(h->writer_pid) + ") is still running";
+  if (!why.empty()) {
+    munmap(base, size);
+    throw ShmError("/" + name + ": cannot attach: " + why);
+  }
+  h->writer_pid = std::int32_t(getpid());
+  // A writer killed mid-frame leaves that slot's seq odd; make it even again
+  // (the slot is not published: frame_counter was not advanced for it).
+  for (std::uint32_t i = 0; i < h->slots; ++i) {
+    ShmSlot* s = slot_at(base, h, i);
+    const std::uint64_t seq = s->seq.load(std::memory_order_relaxed);
+    if (seq & 1u) s->seq.store(seq + 1, std::memory_order_release);
+  }
+  return ShmWriter(name, base, std::size_t(size));
+}
+
+ShmStatus ShmWriter::write(const float* data, std::size_t n, std::uint64_t tag, std::uint64_t aux,
+                           std::uint64_t source_ns) noexcept {
+  return write_bytes(data, n, ElemType::float32, tag, aux, source_ns);
+}
+
+ShmStatus ShmWriter::write(const double* data, std::size_t n, std::uint64_t tag, std::uint64_t aux,
+                           std::uint64_t source_ns) noexcept {
+  return write_bytes(data, n, ElemType::float64, tag, aux, source_ns);
+}
+
+ShmStatus ShmWriter::write_bytes(const void* data, std::size_t n, ElemType type, std::uint64_t tag,
+                                 std::uint64_t aux, std::uint64_t source_ns) noexcept {
+  if (n != hdr_->n || std::uint32_t(type) != hdr_->elem_type || data == nullptr) return ShmStatus::size_mismatch;
   const std::uint64_t frame = hdr_->frame_counter.load(std::memory_order_relaxed) + 1;
   ShmSlot* s = slot_at(map_.base(), hdr_, (frame - 1) % hdr_->slots);
   const std::uint64_t seq = s->seq.load(std::memory_order_relaxed);
   s->seq.store(seq + 1, std::memory_order_relaxed);  // odd: being written
   std::atomic_thread_fence(std::memory_order_release);  // orders the odd seq before the data
   s->frame = frame;
-  std::memcpy(slot_data(s), data, n * sizeof(float));
+  s->time_ns = monotonic_ns();
+  s->source_ns = source_ns;
+  s->tag = tag;
+  s->aux = aux;
+  std::memcpy(slot_data(s), data, n * elem_size(hdr_->elem_type));
   s->seq.store(seq + 2, std::memory_order_release);  // even: complete
   hdr_->frame_counter.store(frame, std::memory_order_release);
   hdr_->futex_word.store(std::uint32_t(frame), std::memory_order_seq_cst);
@@ -235,25 +322,67 @@ ShmReader ShmReader::open(const std::string& loop, const std::string& stream, st
   return ShmReader(name, base, std::size_t(size));
 }
 
-ShmStatus ShmReader::read_latest(float* out, std::size_t n, std::uint64_t* frame) noexcept {
-  if (n != hdr_->n) return ShmStatus::size_mismatch;
+ShmStatus ShmReader::copy_slot(std::uint64_t frame, void* out, FrameMeta* meta) noexcept {
+  ShmSlot* s = slot_at(map_.base(), hdr_, (frame - 1) % hdr_->slots);
+  const std::size_t bytes = std::size_t(hdr_->n) * elem_size(hdr_->elem_type);
   for (int attempt = 0; attempt < kReadRetries; ++attempt) {
-    const std::uint64_t c = hdr_->frame_counter.load(std::memory_order_acquire);
-    if (c == 0) return ShmStatus::no_frame;
-    ShmSlot* s = slot_at(map_.base(), hdr_, (c - 1) % hdr_->slots);
     const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
     if (s1 & 1u) {
       shm_util::cpu_relax();
       continue;
     }
-    const std::uint64_t f = s->frame;
-    std::memcpy(out, slot_data(s), n * sizeof(float));
+    const FrameMeta m{s->frame, s->time_ns, s->source_ns, s->tag, s->aux};
+    std::memcpy(out, slot_data(s), bytes);
     std::atomic_thread_fence(std::memory_order_acquire);  // orders the copy before the re-check
     if (s->seq.load(std::memory_order_relaxed) != s1) continue;  // overwritten while copying
-    if (frame) *frame = f;
+    if (m.frame != frame) return m.frame > frame ? ShmStatus::overwritten : ShmStatus::no_frame;
+    if (meta) *meta = m;
     return ShmStatus::ok;
   }
   return ShmStatus::busy;
+}
+
+ShmStatus ShmReader::read_latest_bytes(void* out, std::size_t n, ElemType type, FrameMeta* meta) noexcept {
+  if (n != hdr_->n || std::uint32_t(type) != hdr_->elem_type || out == nullptr) return ShmStatus::size_mismatch;
+  for (int attempt = 0; attempt < kReadRetries; ++attempt) {
+    const std::uint64_t c = hdr_->frame_counter.load(std::memory_order_acquire);
+    if (c == 0) return ShmStatus::no_frame;
+    const ShmStatus st = copy_slot(c, out, meta);
+    if (st != ShmStatus::overwritten) return st;  // lapped between the counter and the copy: retry
+  }
+  return ShmStatus::busy;
+}
+
+ShmStatus ShmReader::read_frame_bytes(std::uint64_t frame, void* out, std::size_t n, ElemType type,
+                                      FrameMeta* meta) noexcept {
+  if (n != hdr_->n || std::uint32_t(type) != hdr_->elem_type || out == nullptr) return ShmStatus::size_mismatch;
+  const std::uint64_t c = hdr_->frame_counter.load(std::memory_order_acquire);
+  if (frame == 0 || frame > c) return ShmStatus::no_frame;
+  if (c - frame >= hdr_->slots) return ShmStatus::overwritten;
+  return copy_slot(frame, out, meta);
+}
+
+ShmStatus ShmReader::read_latest(float* out, std::size_t n, FrameMeta* meta) noexcept {
+  return read_latest_bytes(out, n, ElemType::float32, meta);
+}
+
+ShmStatus ShmReader::read_latest(double* out, std::size_t n, FrameMeta* meta) noexcept {
+  return read_latest_bytes(out, n, ElemType::float64, meta);
+}
+
+ShmStatus ShmReader::read_latest(float* out, std::size_t n, std::uint64_t* frame) noexcept {
+  FrameMeta m;
+  const ShmStatus st = read_latest_bytes(out, n, ElemType::float32, &m);
+  if (st == ShmStatus::ok && frame) *frame = m.frame;
+  return st;
+}
+
+ShmStatus ShmReader::read_frame(std::uint64_t frame, float* out, std::size_t n, FrameMeta* meta) noexcept {
+  return read_frame_bytes(frame, out, n, ElemType::float32, meta);
+}
+
+ShmStatus ShmReader::read_frame(std::uint64_t frame, double* out, std::size_t n, FrameMeta* meta) noexcept {
+  return read_frame_bytes(frame, out, n, ElemType::float64, meta);
 }
 
 ShmStatus ShmReader::wait_next(std::uint64_t after, std::chrono::nanoseconds timeout, std::uint64_t* counter,

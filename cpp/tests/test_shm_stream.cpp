@@ -1,7 +1,9 @@
 // Shared-memory frame stream: round trip, header validation, seqlock under a
 // concurrent writer, permissions, futex wait.
 #include <gtest/gtest.h>
+#include <signal.h>
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -138,7 +140,7 @@ TEST_F(ShmCorrupt, HeaderSize) {
 }
 
 TEST_F(ShmCorrupt, ElementType) {
-  hdr()->elem_type = 2;
+  hdr()->elem_type = 3;
   put();
   EXPECT_NE(open_error(seg).find("element type"), std::string::npos) << open_error(seg);
 }
@@ -327,4 +329,116 @@ TEST(ShmValidate, RandomHeadersRefusedCleanly) {
     accepted += why.empty();
   }
   EXPECT_EQ(accepted, 0);
+}
+
+TEST(ShmStream, MetaAndReadFrame) {
+  Segment seg("meta");
+  auto w = ShmWriter::create(seg.loop, seg.stream, 3, 4);
+  auto r = ShmReader::open(seg.loop, seg.stream, 3);
+  std::vector<float> out(3);
+  FrameMeta m;
+  EXPECT_EQ(r.read_frame(1, out.data(), 3, &m), ShmStatus::no_frame);
+  const std::uint64_t t0 = monotonic_ns();
+  for (int k = 1; k <= 6; ++k) {
+    const float v[3] = {float(k), 0.f, -float(k)};
+    ASSERT_EQ(w.write(v, 3, 100 + k, 7, 42), ShmStatus::ok);
+  }
+  EXPECT_EQ(r.read_frame(2, out.data(), 3, &m), ShmStatus::overwritten);  // 4 slots: frames 3..6 remain
+  EXPECT_EQ(r.read_frame(7, out.data(), 3, &m), ShmStatus::no_frame);
+  for (std::uint64_t k = 3; k <= 6; ++k) {
+    ASSERT_EQ(r.read_frame(k, out.data(), 3, &m), ShmStatus::ok);
+    EXPECT_EQ(m.frame, k);
+    EXPECT_EQ(m.tag, 100 + k);
+    EXPECT_EQ(m.aux, 7u);
+    EXPECT_EQ(m.source_ns, 42u);
+    EXPECT_GE(m.time_ns, t0);
+    EXPECT_LE(m.time_ns, monotonic_ns());
+    EXPECT_EQ(out[0], float(k));
+  }
+  ASSERT_EQ(r.read_latest(out.data(), 3, &m), ShmStatus::ok);
+  EXPECT_EQ(m.frame, 6u);
+  double d[3];
+  EXPECT_EQ(r.read_latest(d, 3, &m), ShmStatus::size_mismatch);  // float32 stream read as float64
+}
+
+TEST(ShmStream, Float64) {
+  Segment seg("f64");
+  auto w = ShmWriter::create(seg.loop, seg.stream, 2, 2, ElemType::float64);
+  const double v[2] = {1e300, 1.0 + 1e-15};
+  const float f[2] = {1.f, 2.f};
+  EXPECT_EQ(w.write(f, 2), ShmStatus::size_mismatch);
+  ASSERT_EQ(w.write(v, 2), ShmStatus::ok);
+  auto r = ShmReader::open(seg.loop, seg.stream);
+  EXPECT_EQ(r.type(), ElemType::float64);
+  double out[2];
+  FrameMeta m;
+  ASSERT_EQ(r.read_latest(out, 2, &m), ShmStatus::ok);
+  EXPECT_EQ(out[0], v[0]);
+  EXPECT_EQ(out[1], v[1]);
+}
+
+TEST(ShmStream, AttachAfterWriterDied) {
+  Segment seg("att");
+  const pid_t child = fork();
+  if (child == 0) {  // a writer that dies mid-frame: counter 3, slot of frame 4 left odd
+    auto w = ShmWriter::create(seg.loop, seg.stream, 2, 4);
+    const float v[2] = {1.f, 2.f};
+    for (int k = 0; k < 3; ++k) w.write(v, 2);
+    _exit(0);
+  }
+  int status = 0;
+  waitpid(child, &status, 0);
+  ASSERT_TRUE(WIFEXITED(status));
+  {  // simulate the crash mid-frame: make the next slot's seq odd
+    auto r = ShmReader::open(seg.loop, seg.stream);
+    auto* base = reinterpret_cast<char*>(const_cast<ShmHeader*>(&r.header()));
+    auto* slot = reinterpret_cast<ShmSlot*>(base + r.header().payload_offset + 3 * r.header().slot_stride);
+    slot->seq.store(5);
+  }
+  EXPECT_THROW(ShmWriter::attach(seg.loop, seg.stream, 3, 4), ShmError);  // other shape
+  auto w = ShmWriter::attach(seg.loop, seg.stream, 2, 4);
+  EXPECT_EQ(w.frame_counter(), 3u);
+  auto r = ShmReader::open(seg.loop, seg.stream);
+  EXPECT_EQ(r.writer_pid(), getpid());
+  const float v[2] = {5.f, 6.f};
+  ASSERT_EQ(w.write(v, 2), ShmStatus::ok);
+  float out[2];
+  FrameMeta m;
+  ASSERT_EQ(r.read_latest(out, 2, &m), ShmStatus::ok);  // the slot is readable again
+  EXPECT_EQ(m.frame, 4u);
+  EXPECT_EQ(out[1], 6.f);
+}
+
+TEST(ShmStream, AttachRefusedWhileWriterAlive) {
+  Segment seg("live");
+  int pipefd[2];
+  ASSERT_EQ(pipe(pipefd), 0);
+  const pid_t child = fork();
+  if (child == 0) {
+    auto w = ShmWriter::create(seg.loop, seg.stream, 2, 4);
+    char c = 1;
+    (void)!write(pipefd[1], &c, 1);
+    pause();
+    _exit(0);
+  }
+  char c = 0;
+  ASSERT_EQ(read(pipefd[0], &c, 1), 1);
+  try {
+    ShmWriter::attach(seg.loop, seg.stream, 2, 4);
+    ADD_FAILURE() << "attached while the writer is alive";
+  } catch (const ShmError& e) {
+    EXPECT_NE(std::string(e.what()).find("still running"), std::string::npos) << e.what();
+  }
+  kill(child, SIGKILL);
+  waitpid(child, nullptr, 0);
+  EXPECT_NO_THROW(ShmWriter::attach(seg.loop, seg.stream, 2, 4));
+  close(pipefd[0]);
+  close(pipefd[1]);
+}
+
+TEST(ShmStream, AttachCreatesWhenMissing) {
+  Segment seg("new");
+  auto w = ShmWriter::attach(seg.loop, seg.stream, 4, 8);
+  EXPECT_EQ(w.frame_counter(), 0u);
+  EXPECT_EQ(w.n(), 4u);
 }
