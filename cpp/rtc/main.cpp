@@ -1,0 +1,177 @@
+// aopredict-rtc: the predictive AO real-time controller of one loop.
+// Usually started by `aopredict rtc --config loop.toml`, which reads the TOML
+// file and the FITS matrices and passes them here as flags and .npy files.
+#include <sched.h>
+#include <signal.h>
+#include <sys/mman.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <cerrno>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <map>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <thread>
+
+#include "aopredict/npy.hpp"
+#include "aopredict/rtc.hpp"
+
+namespace {
+
+std::atomic<bool> g_stop{false};
+
+void on_signal(int) { g_stop.store(true, std::memory_order_release); }
+
+const char* kUsage =
+    "usage: aopredict-rtc --loop NAME --n-wfs N --clip C [--n-act A] [--order K] [--lag L]\n"
+    "                     [--pol-delay D] [--wait futex|spin] [--cpu N] [--priority P]\n"
+    "                     [--filter F.npy] [--im IM.npy] [--cm CM.npy] [--wfs-stream NAME]\n"
+    "                     [--telemetry-slots N] [--filter-poll-us N] [--duration-s S]\n"
+    "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
+    "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
+    "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
+
+[[noreturn]] void usage_error(const std::string& why) {
+  std::fprintf(stderr, "aopredict-rtc: %s\n%s", why.c_str(), kUsage);
+  std::exit(2);
+}
+
+double number(const std::map<std::string, std::string>& a, const std::string& k, double dflt) {
+  const auto it = a.find(k);
+  if (it == a.end()) return dflt;
+  char* end = nullptr;
+  errno = 0;
+  const double v = std::strtod(it->second.c_str(), &end);
+  if (errno || end == it->second.c_str() || *end) usage_error("--" + k + ": not a number: '" + it->second + "'");
+  return v;
+}
+
+std::vector<float> matrix(const std::map<std::string, std::string>& a, const std::string& k, long rows, long cols) {
+  const auto it = a.find(k);
+  if (it == a.end()) return {};
+  const auto m = aopredict::read_npy_matrix(it->second);
+  if (m.rows != rows || m.cols != cols)
+    usage_error("--" + k + " " + it->second + ": shape (" + std::to_string(m.rows) + ", " + std::to_string(m.cols) +
+                "), expected (" + std::to_string(rows) + ", " + std::to_string(cols) + ")");
+  return m.data;
+}
+
+void realtime_setup(int cpu, int priority, const std::string& loop) {
+  if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0)
+    std::fprintf(stderr, "aopredict-rtc[%s]: warning: mlockall: %s (pages may fault)\n", loop.c_str(),
+                 std::strerror(errno));
+  if (cpu >= 0) {
+    cpu_set_t set;
+    CPU_ZERO(&set);
+    CPU_SET(cpu, &set);
+    if (sched_setaffinity(0, sizeof set, &set) != 0)
+      std::fprintf(stderr, "aopredict-rtc[%s]: warning: cannot pin to CPU %d: %s\n", loop.c_str(), cpu,
+                   std::strerror(errno));
+  }
+  if (priority > 0) {
+    sched_param p{};
+    p.sched_priority = priority;
+    if (sched_setscheduler(0, SCHED_FIFO, &p) != 0)
+      std::fprintf(stderr, "aopredict-rtc[%s]: warning: SCHED_FIFO priority %d not permitted: %s\n", loop.c_str(),
+                   priority, std::strerror(errno));
+  }
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::map<std::string, std::string> a;
+  for (int i = 1; i < argc; ++i) {
+    const std::string k = argv[i];
+    if (k == "-h" || k == "--help") {
+      std::fputs(kUsage, stdout);
+      return 0;
+    }
+    if (k.rfind("--", 0) != 0 || i + 1 >= argc) usage_error("bad argument '" + k + "'");
+    a[k.substr(2)] = argv[++i];
+  }
+  static const char* known[] = {"loop", "n-wfs", "n-act", "order", "lag", "pol-delay", "clip", "wait", "cpu",
+                                "priority", "filter", "im", "cm", "wfs-stream", "telemetry-slots",
+                                "filter-poll-us", "duration-s"};
+  for (const auto& kv : a) {
+    bool ok = false;
+    for (const char* k : known) ok = ok || kv.first == k;
+    if (!ok) usage_error("unknown option --" + kv.first);
+  }
+  if (!a.count("loop") || !a.count("n-wfs") || !a.count("clip")) usage_error("--loop, --n-wfs and --clip are required");
+
+  aopredict::RtcConfig cfg;
+  cfg.loop = a["loop"];
+  cfg.n_wfs = int(number(a, "n-wfs", 0));
+  cfg.n_act = int(number(a, "n-act", 0));
+  cfg.order = int(number(a, "order", 12));
+  cfg.lag = number(a, "lag", 2.0);
+  cfg.pol_delay = number(a, "pol-delay", cfg.lag);
+  cfg.clip = float(number(a, "clip", 0));
+  cfg.telemetry_slots = std::uint32_t(number(a, "telemetry-slots", 8192));
+  cfg.filter_poll_us = int(number(a, "filter-poll-us", 1000));
+  if (a.count("wfs-stream")) cfg.wfs_stream = a["wfs-stream"];
+  const std::string wait = a.count("wait") ? a["wait"] : "futex";
+  if (wait != "futex" && wait != "spin") usage_error("--wait must be futex or spin");
+  cfg.wait = wait == "spin" ? aopredict::WaitMode::spin : aopredict::WaitMode::futex;
+  const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
+  try {
+    cfg.filter = matrix(a, "filter", cfg.n_wfs, long(cfg.order) * cfg.n_wfs);
+    cfg.im = matrix(a, "im", cfg.n_wfs, n_act);
+    cfg.cm = matrix(a, "cm", n_act, cfg.n_wfs);
+  } catch (const aopredict::NpyError& e) {
+    usage_error(e.what());
+  }
+  const double duration_s = number(a, "duration-s", 0);
+
+  struct sigaction sa {};
+  sa.sa_handler = on_signal;
+  sigaction(SIGTERM, &sa, nullptr);
+  sigaction(SIGINT, &sa, nullptr);
+
+  // Wait for the WFS stream; refuse (and keep retrying) one of another shape.
+  std::unique_ptr<aopredict::Rtc> rtc;
+  std::string last_error;
+  while (!rtc && !g_stop.load(std::memory_order_acquire)) {
+    try {
+      rtc = std::make_unique<aopredict::Rtc>(cfg);
+    } catch (const std::invalid_argument& e) {
+      std::fprintf(stderr, "aopredict-rtc[%s]: %s\n", cfg.loop.c_str(), e.what());
+      return 2;
+    } catch (const std::exception& e) {
+      if (e.what() != last_error) std::fprintf(stderr, "aopredict-rtc[%s]: waiting: %s\n", cfg.loop.c_str(), e.what());
+      last_error = e.what();
+      std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    }
+  }
+  if (!rtc) return 0;
+
+  realtime_setup(int(number(a, "cpu", -1)), int(number(a, "priority", 0)), cfg.loop);
+  std::fprintf(stderr,
+               "aopredict-rtc[%s]: running (pid %d): n_wfs=%d n_act=%d order=%d lag=%g pol_delay=%g clip=%g "
+               "wait=%s filter=%s\n",
+               cfg.loop.c_str(), int(getpid()), cfg.n_wfs, n_act, cfg.order, cfg.lag, cfg.pol_delay, double(cfg.clip),
+               wait.c_str(), a.count("filter") ? a["filter"].c_str() : "identity");
+  std::thread timer;
+  if (duration_s > 0)
+    timer = std::thread([duration_s] {
+      const auto end = std::chrono::steady_clock::now() + std::chrono::duration<double>(duration_s);
+      while (!g_stop.load() && std::chrono::steady_clock::now() < end)
+        std::this_thread::sleep_for(std::chrono::milliseconds(10));
+      g_stop.store(true, std::memory_order_release);
+    });
+  rtc->run(g_stop);
+  if (timer.joinable()) timer.join();
+  std::fprintf(stderr,
+               "aopredict-rtc[%s]: stopped after %llu frames (missed %llu, bad %llu, clipped %llu, swaps %llu, "
+               "rejects %llu, generation %llu)\n",
+               cfg.loop.c_str(), (unsigned long long)rtc->frames(), (unsigned long long)rtc->missed(),
+               (unsigned long long)rtc->bad(), (unsigned long long)rtc->clipped(), (unsigned long long)rtc->swaps(),
+               (unsigned long long)rtc->rejects(), (unsigned long long)rtc->generation());
+  return 0;
+}
