@@ -177,7 +177,8 @@ std::uint64_t FilterPublisher::publish(const float* rowmajor, std::size_t n) {
   const std::uint64_t gen = (w >> 1) + 1;
   const std::uint64_t target = 1 - (w & 1u);  // never the published slot
   FilterSlot* s = slot_at(map_.base(), hdr_, target);
-  const std::uint64_t seq = s->seq.load(std::memory_order_relaxed);
+  // Even base: a publisher killed mid-write left this slot's seq odd.
+  const std::uint64_t seq = s->seq.load(std::memory_order_relaxed) & ~std::uint64_t(1);
   s->seq.store(seq + 1, std::memory_order_relaxed);  // odd: being written
   std::atomic_thread_fence(std::memory_order_release);  // orders the odd seq before the data
   s->generation = gen;

@@ -203,7 +203,7 @@ void Rtc::helper_loop() {
   scratch.reserve(kSamples);
   const auto period = std::chrono::milliseconds(cfg_.status_period_ms);
   auto next_status = std::chrono::steady_clock::now();
-  auto next_log = next_status;
+  auto next_log = next_status, next_reject_log = next_status;
   std::uint64_t logged_rejects = 0, verified = 0;
   while (!helper_stop_.load(std::memory_order_acquire)) {
     if (!ready_.load(std::memory_order_acquire)) {
@@ -220,17 +220,19 @@ void Rtc::helper_loop() {
       publish_status(scratch);
       next_status = now + period;
     }
-    if (now >= next_log) {  // at most one line per second: a rejected filter is never silent
-      if (consumer_.rejects() > logged_rejects) {
-        std::fprintf(stderr, "aopredict-rtc[%s]: rejected filter: %s (%llu rejects in all)\n", cfg_.loop.c_str(),
-                     consumer_.last_reject(), (unsigned long long)consumer_.rejects());
-        logged_rejects = consumer_.rejects();
-      }
-      if (verified > 0) {
-        std::fprintf(stderr, "aopredict-rtc[%s]: filter generation %llu verified\n", cfg_.loop.c_str(),
-                     (unsigned long long)staging_generation_);
-        verified = 0;
-      }
+    // A rejected filter is never silent (at most ten lines a second); accepted
+    // ones are summed up once a second.
+    if (consumer_.rejects() > logged_rejects && now >= next_reject_log) {
+      std::fprintf(stderr, "aopredict-rtc[%s]: rejected filter: %s (%llu rejects in all)\n", cfg_.loop.c_str(),
+                   consumer_.last_reject(), (unsigned long long)consumer_.rejects());
+      logged_rejects = consumer_.rejects();
+      next_reject_log = now + std::chrono::milliseconds(100);
+    }
+    if (now >= next_log) {
+      if (verified > 0)
+        std::fprintf(stderr, "aopredict-rtc[%s]: filter generation %llu verified (%llu in the last second)\n",
+                     cfg_.loop.c_str(), (unsigned long long)staging_generation_, (unsigned long long)verified);
+      verified = 0;
       next_log = now + std::chrono::seconds(1);
     }
     if (cfg_.filter_poll_us > 0) std::this_thread::sleep_for(std::chrono::microseconds(cfg_.filter_poll_us));

@@ -283,7 +283,7 @@ ShmStatus ShmWriter::write_bytes(const void* data, std::size_t n, ElemType type,
   if (n != hdr_->n || std::uint32_t(type) != hdr_->elem_type || data == nullptr) return ShmStatus::size_mismatch;
   const std::uint64_t frame = hdr_->frame_counter.load(std::memory_order_relaxed) + 1;
   ShmSlot* s = slot_at(map_.base(), hdr_, (frame - 1) % hdr_->slots);
-  const std::uint64_t seq = s->seq.load(std::memory_order_relaxed);
+  const std::uint64_t seq = s->seq.load(std::memory_order_relaxed) & ~std::uint64_t(1);
   s->seq.store(seq + 1, std::memory_order_relaxed);  // odd: being written
   std::atomic_thread_fence(std::memory_order_release);  // orders the odd seq before the data
   s->frame = frame;

@@ -9,10 +9,7 @@ import sys
 def _bench(args) -> int:
     from . import benchmark
 
-    if args.target == "core":
-        result = benchmark.core(quick=args.quick)
-    else:  # argparse restricts the choices
-        raise AssertionError(args.target)
+    result = benchmark.core(quick=args.quick)
     if args.json:
         print(json.dumps(result))
     else:
@@ -21,11 +18,6 @@ def _bench(args) -> int:
     return 0
 
 
-def _demo(args) -> int:
-    from . import demo
-
-    demo.main()
-    return 0
 
 
 def _paper(args) -> int:
@@ -37,18 +29,46 @@ def _paper(args) -> int:
     return 0
 
 
+def _hook(parser, module: str) -> None:
+    """Arguments and entry point of aopredict.rtc.<module>, imported only when chosen."""
+    import importlib
+
+    if parser.prog.split()[-1] not in _chosen:
+        return
+    mod = importlib.import_module(f".rtc.{module}", __package__)
+    mod.add_arguments(parser)
+    parser.set_defaults(func=mod.main)
+
+
+_chosen: set[str] = set()
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    _chosen.clear()
+    _chosen.update(a for a in argv[:2] if not a.startswith("-"))
     parser = argparse.ArgumentParser(prog="aopredict", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    bench = sub.add_parser("bench", help="measure speed and memory")
-    bench.add_argument("target", choices=["core"], help="core: training and predictor latency")
-    bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
-    bench.set_defaults(func=_bench)
+    bench = sub.add_parser("bench", help="measure speed and memory").add_subparsers(
+        dest="target", required=True)
+    core = bench.add_parser("core", help="training and predictor latency")
+    core.add_argument("--json", action="store_true", help="print one JSON object")
+    core.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
+    core.set_defaults(func=_bench)
+    _hook(bench.add_parser("rtc", help="daemon latency: WFS frame written -> DM command visible"),
+          "bench")
 
-    demo = sub.add_parser("demo", help="train and predict on a simulated tip-tilt sequence")
-    demo.set_defaults(func=_demo)
+    _hook(sub.add_parser("demo", help="plant, daemon and live trainer together for ~90 s"), "demo")
+    _hook(sub.add_parser("rtc", help="start the aopredict-rtc daemon from a loop TOML file"),
+          "config")
+    _hook(sub.add_parser("plant", help="simulated AO bench (frozen flow, WFS noise, DM lag)"),
+          "plant")
+    train = sub.add_parser("train", help="live trainer: telemetry -> filters -> filter channel")
+    train.add_argument("--live", action="store_true", required=True,
+                       help="train continuously on the daemon's telemetry ring")
+    _hook(train, "trainer")
+    _hook(sub.add_parser("shm", help="list, show or remove shared-memory segments"), "shm_tool")
 
     paper = sub.add_parser("paper", help="reproduce every result of Guyon & Males (2017)")
     paper.add_argument("--out", required=True, help="output directory for figures and results")

@@ -1,0 +1,1 @@
+"""The real-time system around the C++ core: shared-memory tools, trainer, plant (docs/rtc.md)."""

@@ -1,0 +1,240 @@
+"""``aopredict demo``: the whole predictive loop, as separate processes, for about 90 s.
+
+The plant (frozen-flow atmosphere, WFS noise, 2-frame DM lag) drives the daemon at
+1 kHz; the daemon starts on the identity filter (the unity-gain integrator on POL
+telemetry); the live trainer publishes filters as soon as they beat the one in use.
+The demo watches the plant's true residual and the daemon's status, prints one
+status line, and writes ``demo.png`` and ``demo.json``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .._core import ShmReader
+from ..sim.pupil import Pupil
+from .config import LoopConfig, daemon_command
+from .shm_tool import remove_loop
+
+#: Seconds after the start that are left out of the integrator level (loop settling).
+SETTLE_S = 2.0
+#: The predictive level is measured over this many final seconds.
+FINAL_S = 20.0
+STATUS = {"frames": 0, "missed": 1, "generation": 3, "p50_us": 6, "p99_us": 7}
+
+
+def _python(*args: str) -> list[str]:
+    return [sys.executable, "-m", "aopredict.cli", *args]
+
+
+def _niced(increment: int):
+    """preexec_fn: change the child's nice value when permitted (lower needs root)."""
+    def apply():
+        try:
+            os.nice(increment)
+        except OSError:
+            pass
+    return apply
+
+
+def _stop(procs: dict[str, subprocess.Popen], timeout_s: float = 5.0) -> dict[str, int]:
+    """SIGTERM every process, then SIGKILL what is left; exit codes."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    codes = {}
+    for name, p in procs.items():
+        try:
+            codes[name] = p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[name] = p.wait()
+    return codes
+
+
+def _open(loop: str, stream: str, timeout_s: float) -> ShmReader:
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            return ShmReader(loop, stream)
+        except ValueError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.05)
+
+
+class _Watch:
+    """Reads truth, telemetry and status as they come (never blocks the daemon)."""
+
+    def __init__(self, loop: str, n_wfs: int):
+        self.n_wfs = n_wfs
+        self.truth = _open(loop, "truth", 60.0)
+        self.telemetry = _open(loop, "telemetry", 30.0)
+        self.status = _open(loop, "status", 30.0)
+        self.t_ns: list[np.ndarray] = []
+        self.rms_nm: list[np.ndarray] = []
+        self.first_filter_ns: int | None = None
+        self._truth_next = self._tele_next = 1
+        self.last_status = np.zeros(18)
+
+    def poll(self) -> None:
+        frames, meta = self.truth.read_range(self._truth_next, self.truth.frame_counter)
+        if len(frames):
+            self._truth_next = int(meta[-1, 0]) + 1
+            self.t_ns.append(meta[:, 1].astype(np.int64))
+            self.rms_nm.append(np.sqrt(np.var(frames.astype(np.float64), axis=1)))
+        frames, meta = self.telemetry.read_range(self._tele_next, self.telemetry.frame_counter)
+        if len(meta):
+            self._tele_next = int(meta[-1, 0]) + 1
+            if self.first_filter_ns is None and np.any(meta[:, 4] > 0):
+                self.first_filter_ns = int(meta[np.argmax(meta[:, 4] > 0), 1])
+        _, status = self.status.read_latest()
+        if status is not None:
+            self.last_status = status
+
+    def series(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.t_ns:
+            return np.zeros(0), np.zeros(0)
+        return np.concatenate(self.t_ns), np.concatenate(self.rms_nm)
+
+
+def _level(t_s: np.ndarray, rms: np.ndarray, lo: float, hi: float) -> float:
+    sel = (t_s >= lo) & (t_s < hi)
+    return float(np.sqrt(np.mean(rms[sel] ** 2))) if np.any(sel) else float("nan")
+
+
+def _plot(path: Path, t_s, rms, first_s, levels) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    n = len(t_s) // 100 * 100
+    ax.plot(t_s[:n].reshape(-1, 100).mean(1), np.sqrt((rms[:n].reshape(-1, 100) ** 2).mean(1)),
+            lw=1, label="true residual (0.1 s RMS)")
+    if first_s is not None:
+        ax.axvline(first_s, color="k", ls=":", label=f"first trained filter ({first_s:.1f} s)")
+    ax.axhline(levels[0], color="C1", ls="--", label=f"integrator {levels[0]:.1f} nm")
+    ax.axhline(levels[1], color="C2", ls="--", label=f"predictive {levels[1]:.1f} nm")
+    ax.set_yscale("log")
+    ax.set_xlabel("time since the first WFS frame (s)")
+    ax.set_ylabel("residual wavefront error (nm RMS)")
+    ax.set_title("aopredict demo: plant + aopredict-rtc + live trainer, 1 kHz")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_dir=".",
+        quiet: bool = False) -> dict:
+    """Run the demo; returns the summary written to ``demo.json``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n_wfs = Pupil(n_across=n_across).n_elements
+    # SCHED_FIFO for the daemon where permitted (it warns otherwise): on two shared cores
+    # the trainer's solves must never delay a frame.
+    config = LoopConfig(name=loop, n_wfs=n_wfs, command_clip=20000.0, order=12, lag=2.0,
+                        priority=50)
+    remove_loop(loop)
+    logs = {name: open(out_dir / f"demo_{name}.log", "w") for name in ("plant", "rtc", "trainer")}
+    procs: dict[str, subprocess.Popen] = {}
+    watch, t0_ns = None, None
+    try:
+        procs["plant"] = subprocess.Popen(
+            _python("plant", "--loop", loop, "--n-across", str(n_across),
+                    "--duration-s", str(duration_s + 30), "--quiet"),
+            stdout=logs["plant"], stderr=subprocess.STDOUT, preexec_fn=_niced(-10))
+        procs["rtc"] = subprocess.Popen(daemon_command(config, out_dir / "demo_matrices"),
+                                        stdout=logs["rtc"], stderr=subprocess.STDOUT)
+        watch = _Watch(loop, n_wfs)  # the daemon's segments exist from here on
+        # One BLAS thread, low priority: training is background work.
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        procs["trainer"] = subprocess.Popen(
+            _python("train", "--live", "--loop", loop), stdout=logs["trainer"],
+            stderr=subprocess.STDOUT, env=env, preexec_fn=_niced(10))
+        while True:
+            time.sleep(0.25)
+            for name, p in procs.items():
+                if p.poll() is not None:
+                    raise RuntimeError(f"the {name} exited early (code {p.returncode}); "
+                                       f"see {out_dir / f'demo_{name}.log'}")
+            watch.poll()
+            t, rms = watch.series()
+            if t0_ns is None and len(t):
+                t0_ns = int(t[0])
+            if t0_ns is None:
+                continue
+            elapsed = (time.monotonic_ns() - t0_ns) * 1e-9
+            s = watch.last_status
+            if not quiet:
+                recent = rms[-200:]
+                print(f"\r t={elapsed:5.1f} s  residual {np.sqrt(np.mean(recent ** 2)):7.1f} nm  "
+                      f"filter gen {int(s[STATUS['generation']]):3d}  latency p50 "
+                      f"{s[STATUS['p50_us']]:5.1f} us p99 {s[STATUS['p99_us']]:6.1f} us  "
+                      f"frames {int(s[STATUS['frames']]):6d}", end="", flush=True)
+            if elapsed >= duration_s:
+                break
+    except KeyboardInterrupt:
+        if not quiet:
+            print("\ninterrupted: stopping plant, daemon and trainer")
+    finally:
+        codes = _stop(procs)
+        for f in logs.values():
+            f.close()
+        remove_loop(loop)
+    if not quiet:
+        print()
+    if watch is None or t0_ns is None:
+        raise RuntimeError("stopped before the first WFS frame")
+    t, rms = watch.series()
+    t_s = (t - t0_ns) * 1e-9
+    first_s = None if watch.first_filter_ns is None else (watch.first_filter_ns - t0_ns) * 1e-9
+    end_s = float(t_s[-1])
+    integrator = _level(t_s, rms, SETTLE_S, first_s if first_s is not None else end_s)
+    predictive = (_level(t_s, rms, max(first_s, end_s - FINAL_S), end_s + 1)
+                  if first_s is not None else float("nan"))
+    s = watch.last_status
+    summary = {
+        "first_filter_s": first_s,
+        "integrator_residual_nm": integrator,
+        "predictive_residual_nm": predictive,
+        "gain": integrator / predictive if first_s is not None else None,
+        "frames": int(s[STATUS["frames"]]),
+        "missed_frames": int(s[STATUS["missed"]]),
+        "filter_generation": int(s[STATUS["generation"]]),
+        "latency_p50_us": float(s[STATUS["p50_us"]]),
+        "latency_p99_us": float(s[STATUS["p99_us"]]),
+        "n_wfs": n_wfs,
+        "duration_s": end_s,
+        "exit_codes": codes,
+    }
+    (out_dir / "demo.json").write_text(json.dumps(summary, indent=2))
+    _plot(out_dir / "demo.png", t_s, rms, first_s, (integrator, predictive))
+    return summary
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--loop", default="demo", help="loop name (segments aopredict.<loop>.*)")
+    parser.add_argument("--duration-s", type=float, default=90.0, help="run time (90 s)")
+    parser.add_argument("--n-across", type=int, default=12,
+                        help="WFS elements across the pupil (12: 100 elements)")
+    parser.add_argument("--out", default=".", help="where demo.png and demo.json go")
+    parser.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def main(args) -> int:
+    summary = run(args.loop, args.duration_s, args.n_across, args.out, args.quiet)
+    print(json.dumps({k: summary[k] for k in ("first_filter_s", "integrator_residual_nm",
+                                              "predictive_residual_nm", "gain", "frames",
+                                              "missed_frames")}, indent=2))
+    print(f"wrote {Path(args.out) / 'demo.png'} and {Path(args.out) / 'demo.json'}")
+    return 0

@@ -1,0 +1,546 @@
+"""``aopredict plant``: a simulated AO bench that drives the daemon through the shm streams.
+
+The plant plays the part of the hardware (docs/rtc.md): at ``rate_hz`` it writes a WFS frame
+``s(t)`` on the ``wfs`` stream, reads the daemon's commands from ``dm``, applies each command
+``lag`` frames after the WFS frame it answers, and publishes the true residual ``r(t)`` (which
+only a simulation knows) on ``truth``.
+
+Conventions (DESIGN.md, zonal §5 case: interaction and control matrices are the identity, all
+values in nm of optical path):
+
+- ``r(t) = φ(t) − u_applied(t)``, ``s(t) = r(t) + n(t)`` with white noise ``n`` of
+  ``noise_nm`` RMS;
+- ``u_applied(t) = (1−f)·e(t−i) + f·e(t−i−1)``, ``i = floor(lag)``, ``f = lag − i``,
+  where ``e(k)`` is the command the daemon computed at step k (its answer to the WFS frame of step
+  k), or, when that answer has not arrived by the time it is due, the previous ``e(k−1)``
+  (the DM holds its last command; counted in ``late_commands``). ``e(k) = 0`` for ``k < 0``.
+
+Three layers, so that the logic is testable without a clock or shared memory:
+
+- :class:`Plant` — the physics: atmosphere, noise, DM delay, ``step(t)`` and statistics;
+- :class:`PlantStreams` — the shm glue: ``wfs``/``truth`` writers, the ``dm`` reader that
+  polls, survives a missing or restarted daemon, and maps WFS frame numbers to steps;
+- :class:`Pacer` — absolute deadlines ``t0 + t / rate_hz``, sleeping (no busy spin).
+
+:func:`run` ties them together; :func:`add_arguments` / :func:`main` are the command line.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+from ..sim.atmosphere import PAPER_PROFILE, FrozenFlowAtmosphere, rms_nm, scale_to_rms_nm
+from ..sim.pupil import Pupil
+
+#: Slots of the plant's streams (docs/rtc.md).
+WFS_SLOTS = 64
+TRUTH_SLOTS = 64
+#: Frames of WFS noise drawn at a time.
+NOISE_BLOCK_FRAMES = 256
+
+
+class Plant:
+    """The simulated bench: frozen-flow atmosphere, WFS noise and a DM with a loop delay.
+
+    Parameters
+    ----------
+    loop : str
+        Loop name (the shm segments are ``aopredict.<loop>.<stream>``); only used by the glue.
+    n_across : int
+        Pupil elements across the 8 m diameter; 12 gives 100 elements (the paper's 24: 404).
+    rate_hz : float
+        Frame rate in Hz.
+    lag : float
+        Loop delay in frames (≥ 1): the command answering the WFS frame of step k is applied
+        at step ``k + lag`` (fractional lags interpolate, as in DESIGN.md).
+    noise_nm : float
+        RMS of the white WFS noise per element and frame, in nm (§5.1: 1.51 nm).
+    input_rms_nm : float
+        Piston-removed RMS of the open-loop phase over the whole sequence, in nm (§5: 2 µm);
+        the same scaling rule as :mod:`aopredict.paper.wavefront`. ``None`` keeps the
+        atmosphere's own amplitude (set by ``r0_m``).
+    r0_m : float
+        Fried parameter at 0.5 µm of the paper's profile (table 1) before the scaling.
+    seed : int
+        Seeds the atmosphere (``seed``) and the noise (``[seed, 1]``).
+    duration_s : float
+        Length of the precomputed, continuous frozen-flow sequence in s; the plant runs
+        ``round(duration_s · rate_hz)`` steps.
+    phases_nm : ndarray (n_frames, n_wfs), optional
+        An open-loop phase to play instead of the atmosphere (tests); used as given.
+
+    Attributes
+    ----------
+    phases_nm : ndarray (n_frames, n_wfs) float32
+        φ(t), nm.
+    frames : int
+        Steps done.
+    late_commands : int
+        Steps at which the command due had not arrived (the previous one was held).
+    discarded_commands : int
+        Commands that arrived after they were due, or answer no step of this run.
+    overruns : int
+        Frames started more than one period after their deadline (set by :func:`run`).
+    applied_nm : ndarray (n_wfs,) float32
+        ``u_applied`` of the last step, nm.
+    atmosphere_s : float
+        Seconds spent generating the atmosphere.
+    """
+
+    def __init__(self, loop: str = "plant", n_across: int = 12, rate_hz: float = 1000.0,
+                 lag: float = 2.0, noise_nm: float = 1.51, input_rms_nm: float | None = 2000.0,
+                 r0_m: float = 0.2, seed: int = 1, duration_s: float = 60.0,
+                 phases_nm: np.ndarray | None = None):
+        if not (np.isfinite(lag) and lag >= 1):
+            raise ValueError(f"lag must be ≥ 1 frame, got {lag}")
+        if not (rate_hz > 0 and noise_nm >= 0):
+            raise ValueError(f"need rate_hz > 0 and noise_nm >= 0, got {rate_hz}, {noise_nm}")
+        self.loop, self.rate_hz, self.lag = loop, float(rate_hz), float(lag)
+        self.noise_nm, self.seed = float(noise_nm), int(seed)
+        self.input_rms_nm, self.r0_m = input_rms_nm, float(r0_m)
+        t0 = time.perf_counter()
+        if phases_nm is None:
+            self.pupil = Pupil(n_across=n_across)
+            self.phases_nm = frozen_flow_nm(self.pupil, duration_s, rate_hz, r0_m, seed,
+                                            input_rms_nm)
+        else:
+            self.pupil = None
+            self.phases_nm = np.ascontiguousarray(phases_nm, dtype=np.float32)
+            if self.phases_nm.ndim != 2 or len(self.phases_nm) < 1:
+                raise ValueError(f"phases_nm must be (n_frames, n_wfs), got {phases_nm.shape}")
+        self.atmosphere_s = time.perf_counter() - t0
+        self.n_frames, self.n_wfs = self.phases_nm.shape
+        self._i = int(np.floor(self.lag))
+        self._f = np.float32(self.lag - self._i)
+        self._rng = np.random.default_rng([self.seed, 1])
+        # e(k) ring: e(t−i) and e(t−i−1) are needed at step t.
+        self._depth = self._i + 2
+        self._effective = np.zeros((self._depth, self.n_wfs), dtype=np.float32)
+        self._arrived: dict[int, np.ndarray] = {}
+        self._resolved = -1  # highest k whose e(k) is fixed
+        self._recent = np.zeros((max(1, int(round(self.rate_hz))), self.n_wfs),
+                                dtype=np.float32)  # the last second of r(t)
+        self._noise_block = np.zeros((0, self.n_wfs), dtype=np.float32)
+        self._noise_next = 0
+        self.applied_nm = np.zeros(self.n_wfs, dtype=np.float32)
+        self.frames = self.late_commands = self.discarded_commands = self.overruns = 0
+
+    # -- commands ------------------------------------------------------------------------
+    def deliver(self, step: int, command_nm: np.ndarray) -> bool:
+        """Hand the plant the command computed at ``step`` (the answer to its WFS frame).
+
+        Returns False (and counts it in ``discarded_commands``) if it is too late — its step's
+        slot in the DM delay line has already been decided — or answers a future step.
+        A second answer to the same step replaces the first while it is still pending.
+        """
+        if step <= self._resolved or step >= self.frames:
+            self.discarded_commands += 1
+            return False
+        command = np.asarray(command_nm, dtype=np.float32).reshape(self.n_wfs)
+        self._arrived[step] = command.copy()
+        return True
+
+    def _resolve(self, k: int) -> None:
+        """Fix e(k): the command answering step k if it arrived, else hold e(k−1)."""
+        previous = self._effective[(k - 1) % self._depth]
+        command = self._arrived.pop(k, None)
+        if command is None:
+            command = previous
+            self.late_commands += 1
+        self._effective[k % self._depth] = command
+        self._resolved = k
+        for stale in [s for s in self._arrived if s < k]:  # empty unless misuse
+            del self._arrived[stale]
+
+    def _effective_at(self, k: int) -> np.ndarray:
+        return self._effective[k % self._depth] if k >= 0 else self._zeros()
+
+    def _zeros(self) -> np.ndarray:
+        return np.zeros(self.n_wfs, dtype=np.float32)
+
+    # -- physics -------------------------------------------------------------------------
+    def step(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """Advance to step ``t`` (0, 1, 2, … in order): apply the due command, measure.
+
+        Returns
+        -------
+        residual_nm, wfs_nm : ndarray (n_wfs,) float32
+            The true residual ``r(t) = φ(t) − u_applied(t)`` and the measurement
+            ``s(t) = r(t) + n(t)``, nm.
+        """
+        if t != self.frames:
+            raise ValueError(f"steps must come in order: expected {self.frames}, got {t}")
+        if t >= self.n_frames:
+            raise IndexError(f"step {t} is past the sequence ({self.n_frames} frames)")
+        k = t - self._i
+        if k >= 0:
+            self._resolve(k)
+        applied = self._effective_at(k)
+        if self._f:
+            applied = (1 - self._f) * applied + self._f * self._effective_at(k - 1)
+        self.applied_nm = np.array(applied, dtype=np.float32)
+        residual = self.phases_nm[t] - self.applied_nm
+        wfs = residual + self._next_noise()
+        self._recent[t % len(self._recent)] = residual
+        self.frames = t + 1
+        return residual, wfs
+
+    def _next_noise(self) -> np.ndarray:
+        """This step's WFS noise (nm, float32), drawn in blocks of frames to keep steps short
+        (the sequence does not depend on the block size)."""
+        if self._noise_next == len(self._noise_block):
+            self._noise_block = self.noise((NOISE_BLOCK_FRAMES, self.n_wfs))
+            self._noise_next = 0
+        self._noise_next += 1
+        return self._noise_block[self._noise_next - 1]
+
+    def noise(self, shape) -> np.ndarray:
+        """The next values (nm, float32, ``shape``) of this plant's white-noise sequence."""
+        values = self._rng.standard_normal(shape, dtype=np.float32)
+        values *= np.float32(self.noise_nm)
+        return values
+
+    # -- statistics ----------------------------------------------------------------------
+    @property
+    def residual_rms_nm(self) -> float:
+        """Residual WFE over the last second (≤ ``rate_hz`` frames), nm: RMS over frames and
+        elements, piston removed (each frame's mean). NaN before the first step."""
+        n = min(self.frames, len(self._recent))
+        if n == 0:
+            return float("nan")
+        return rms_nm(self._recent[:n], remove_piston=True)
+
+    def stats(self) -> dict:
+        """Counters and the last-second residual, as a dict of plain numbers."""
+        return {"frames": self.frames, "late_commands": self.late_commands,
+                "discarded_commands": self.discarded_commands, "overruns": self.overruns,
+                "residual_rms_nm": self.residual_rms_nm}
+
+
+def frozen_flow_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
+                   r0_m: float = 0.2, seed: int = 1,
+                   input_rms_nm: float | None = 2000.0) -> np.ndarray:
+    """The paper's §5 open-loop phase: one continuous frozen-flow run (table 1 profile).
+
+    Parameters
+    ----------
+    pupil : Pupil
+        The elements.
+    duration_s, rate_hz : float
+        Sequence length in s and frame rate in Hz.
+    r0_m : float
+        Fried parameter at 0.5 µm.
+    seed : int
+        Atmosphere seed.
+    input_rms_nm : float or None
+        Piston-removed RMS of the whole sequence in nm (None: unscaled).
+
+    Returns
+    -------
+    ndarray (round(duration_s · rate_hz), n_elements) float32, nm.
+
+    Notes
+    -----
+    The whole duration is generated at once (the screens are sized for the run, so chunks
+    would not join): for 100 elements, 120 s takes ~2 s and ~0.35 GB peak on a 2-core VM
+    (~12 bytes per element-frame transient, 4 kept).
+    """
+    n_frames = int(round(duration_s * rate_hz))
+    if n_frames < 1:
+        raise ValueError(f"duration_s · rate_hz must be ≥ 1 frame, got {duration_s}, {rate_hz}")
+    atmosphere = FrozenFlowAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
+                                      seed=seed)
+    phase = atmosphere.phases_nm(n_frames, dtype=np.float32)
+    if input_rms_nm is not None:
+        phase = scale_to_rms_nm(phase, input_rms_nm, remove_piston=True).astype(np.float32)
+    return phase
+
+
+class Pacer:
+    """Absolute deadlines ``t0 + t / rate_hz`` on a monotonic clock, met by sleeping.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Frame rate in Hz.
+    clock, sleep : callables
+        ``time.perf_counter`` (CLOCK_MONOTONIC) and ``time.sleep``; injectable for tests.
+    """
+
+    def __init__(self, rate_hz: float, clock=time.perf_counter, sleep=time.sleep):
+        self.period_s = 1.0 / float(rate_hz)
+        self.clock, self.sleep = clock, sleep
+        self.t0 = clock()
+
+    def deadline_s(self, t: int) -> float:
+        """Clock time at which step ``t`` is due, s."""
+        return self.t0 + t * self.period_s
+
+    def wait(self, t: int) -> float:
+        """Sleep until step ``t`` is due; returns how late it starts, s (≥ 0)."""
+        deadline = self.deadline_s(t)
+        now = self.clock()
+        if now < deadline:
+            self.sleep(deadline - now)
+            now = self.clock()
+        return max(0.0, now - deadline)
+
+
+def _core_module():
+    from .. import _core
+    return _core
+
+
+class PlantStreams:
+    """The plant's end of the shm streams (docs/rtc.md).
+
+    Creates or re-attaches ``wfs`` and ``truth`` (float32, ``n_wfs``, 64 slots, tag = step),
+    and follows ``dm``: opened when it appears, re-opened when its writer changes, its
+    segment is replaced, or reading fails; absent or silent, the plant just sees no commands.
+
+    Parameters
+    ----------
+    loop : str
+        Loop name.
+    n_wfs : int
+        Values per WFS frame (= DM actuators, zonal).
+    check_interval_s : float
+        How often the ``dm`` segment is re-checked (opened if missing, writer pid, inode).
+    core : module, optional
+        Provides ``ShmWriter``/``ShmReader`` (default ``aopredict._core``).
+    log : callable, optional
+        Receives one-line messages (dm opened/lost).
+
+    Attributes
+    ----------
+    dm_opens : int
+        Times the ``dm`` stream was (re-)opened.
+    dm_pid : int
+        Writer pid of the open ``dm`` stream (0 when none).
+    """
+
+    def __init__(self, loop: str, n_wfs: int, check_interval_s: float = 0.1, core=None,
+                 log=None):
+        self.core = core if core is not None else _core_module()
+        self.loop, self.n_wfs = loop, int(n_wfs)
+        self.check_interval_s = float(check_interval_s)
+        self.log = log or (lambda message: None)
+        self.wfs = self.core.ShmWriter(loop, "wfs", self.n_wfs, WFS_SLOTS, attach=True)
+        self.truth = self.core.ShmWriter(loop, "truth", self.n_wfs, TRUTH_SLOTS, attach=True)
+        self._offset: int | None = None  # wfs frame number − step
+        self._dm = None
+        self._dm_inode = None
+        self._dm_last = 0  # last dm frame number read
+        self._next_check = 0.0
+        self._dm_error = ""
+        self.dm_opens = 0
+        self.dm_pid = 0
+
+    @property
+    def dm_path(self) -> str:
+        return f"/dev/shm/aopredict.{self.loop}.dm"
+
+    def publish(self, t: int, wfs_nm: np.ndarray, residual_nm: np.ndarray) -> int:
+        """Write step ``t``'s measurement and true residual; returns the wfs frame number."""
+        self.wfs.write(wfs_nm, tag=t)
+        frame = int(self.wfs.frame_counter)
+        if self._offset is None:
+            self._offset = frame - t
+        self.truth.write(residual_nm, tag=t)
+        return frame
+
+    def step_of(self, wfs_frame: int) -> int | None:
+        """The step whose WFS frame number is ``wfs_frame`` (None if not of this run)."""
+        if self._offset is None or wfs_frame < self._offset:
+            return None
+        return wfs_frame - self._offset
+
+    def poll(self, now_s: float) -> list[tuple[int, np.ndarray]]:
+        """New ``dm`` commands as (step answered, command) pairs, oldest first.
+
+        Commands that answer no WFS frame of this run (a previous run's, or tag 0) are
+        dropped here. ``now_s`` (monotonic, s) paces the segment checks.
+        """
+        if now_s >= self._next_check:
+            self._next_check = now_s + self.check_interval_s
+            self._check_dm()
+        if self._dm is None:
+            return []
+        try:
+            counter = int(self._dm.frame_counter)
+            if counter < self._dm_last:  # counter went back: a new segment in place
+                self._dm_last = max(0, counter - int(self._dm.slots))
+            if counter == self._dm_last:
+                return []
+            frames, meta = self._dm.read_range(self._dm_last + 1, counter)
+        except Exception as error:  # noqa: BLE001 - any failure: drop it, re-open later
+            self._drop_dm(f"dm read failed: {error}")
+            return []
+        self._dm_last = counter
+        out = []
+        for values, tag in zip(frames, meta[:, 3]):
+            step = self.step_of(int(tag))
+            if step is not None:
+                out.append((step, values))
+        return out
+
+    def _check_dm(self) -> None:
+        """Open ``dm`` if closed; re-open if its writer pid or its segment changed."""
+        inode = self._segment_id()
+        if inode is None:
+            if self._dm is not None:
+                self._drop_dm("dm segment removed")
+            return
+        if self._dm is not None and inode == self._dm_inode:
+            try:
+                if int(self._dm.writer_pid) == self.dm_pid:
+                    return
+            except Exception:  # noqa: BLE001
+                pass
+            self.log(f"dm writer changed ({self.dm_pid} -> {self._dm.writer_pid}), re-opening")
+        self._open_dm(inode)
+
+    def _segment_id(self) -> int | None:
+        """Inode of the ``dm`` segment (None if absent): a new one means a new segment."""
+        try:
+            return os.stat(self.dm_path).st_ino
+        except OSError:
+            return None
+
+    def _open_dm(self, inode: int) -> None:
+        try:
+            reader = self.core.ShmReader(self.loop, "dm", self.n_wfs)
+        except ValueError as error:
+            if str(error) != self._dm_error:
+                self._dm_error = str(error)
+                self.log(f"dm not usable: {error}")
+            self._dm = None
+            return
+        replaced = self._dm is None or inode != self._dm_inode
+        self._dm, self._dm_inode, self.dm_pid = reader, inode, int(reader.writer_pid)
+        self._dm_error = ""
+        self.dm_opens += 1
+        counter = int(reader.frame_counter)
+        if replaced or counter < self._dm_last:
+            # Read what the ring still holds: answers to our frames are kept by step_of.
+            self._dm_last = max(0, counter - int(reader.slots))
+        self.log(f"dm opened (writer pid {self.dm_pid}, frame {counter})")
+
+    def _drop_dm(self, why: str) -> None:
+        if why != self._dm_error:  # say it once, not every check
+            self._dm_error = why
+            self.log(why)
+        self._dm, self._dm_inode, self.dm_pid = None, None, 0
+
+    def unlink(self) -> None:
+        """Remove this plant's own segments (``wfs``, ``truth``)."""
+        for stream in ("wfs", "truth"):
+            self.core.shm_unlink(self.loop, stream)
+
+
+def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event | None = None,
+        quiet: bool = False, unlink: bool = False, out=None) -> dict:
+    """Drive ``plant`` in real time through the shm streams until its sequence ends or
+    ``stop`` is set; returns :meth:`Plant.stats` plus ``dm_opens`` and ``elapsed_s``.
+
+    Each frame: wait for the deadline, take the new ``dm`` commands, step, write ``wfs`` and
+    ``truth``. A status line per second unless ``quiet``. Segments are left in place (the
+    orchestrator removes them) unless ``unlink``.
+    """
+    stop = stop or threading.Event()
+    def log(message: str) -> None:
+        if not quiet:
+            print(message, file=out or sys.stdout, flush=True)
+
+    streams = streams or PlantStreams(plant.loop, plant.n_wfs, log=log)
+    period = 1.0 / plant.rate_hz
+    per_second = max(1, int(round(plant.rate_hz)))
+    pacer = Pacer(plant.rate_hz)
+    work_s = 0.0
+    try:
+        for t in range(plant.frames, plant.n_frames):
+            if stop.is_set():
+                break
+            late_s = pacer.wait(t)
+            if late_s > period:
+                plant.overruns += 1
+            start = time.perf_counter()
+            for step, command in streams.poll(start):
+                plant.deliver(step, command)
+            residual, wfs = plant.step(t)
+            streams.publish(t, wfs, residual)
+            work_s += time.perf_counter() - start
+            if not quiet and (t + 1) % per_second == 0:
+                log(status_line(plant, streams, work_s / per_second))
+                work_s = 0.0
+    finally:
+        if unlink:
+            streams.unlink()
+    result = plant.stats()
+    result.update(dm_opens=streams.dm_opens, elapsed_s=time.perf_counter() - pacer.t0)
+    return result
+
+
+def status_line(plant: Plant, streams: PlantStreams, work_s: float) -> str:
+    """One line: time, counters, residual of the last second, dm state, work per frame."""
+    s = plant.stats()
+    dm = f"dm pid {streams.dm_pid}" if streams.dm_pid else "dm absent"
+    return (f"t={plant.frames / plant.rate_hz:7.1f} s  frames {s['frames']}  "
+            f"late {s['late_commands']}  overruns {s['overruns']}  "
+            f"residual {s['residual_rms_nm']:8.2f} nm  {dm}  work {work_s * 1e6:5.0f} µs/frame")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``aopredict plant``."""
+    parser.add_argument("--loop", required=True, help="loop name (shm aopredict.<loop>.*)")
+    parser.add_argument("--duration-s", type=float, default=60.0,
+                        help="run length in s; the atmosphere is precomputed for all of it")
+    parser.add_argument("--rate-hz", type=float, default=1000.0, help="frame rate")
+    parser.add_argument("--lag", type=float, default=2.0, help="DM delay in frames (≥ 1)")
+    parser.add_argument("--noise-nm", type=float, default=1.51, help="WFS noise RMS, nm")
+    parser.add_argument("--n-across", type=int, default=12,
+                        help="pupil elements across (12: 100 elements, 24: 404)")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--input-rms-nm", type=float, default=2000.0,
+                        help="open-loop WFE (piston removed), nm")
+    parser.add_argument("--r0-m", type=float, default=0.2, help="Fried parameter at 0.5 µm")
+    parser.add_argument("--quiet", action="store_true", help="no status lines")
+    parser.add_argument("--unlink", action="store_true",
+                        help="remove the plant's wfs and truth segments at exit")
+
+
+def main(args: argparse.Namespace) -> int:
+    """``aopredict plant``: build the plant, run it until done or SIGINT/SIGTERM."""
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
+    try:
+        plant = Plant(loop=args.loop, n_across=args.n_across, rate_hz=args.rate_hz,
+                      lag=args.lag, noise_nm=args.noise_nm, input_rms_nm=args.input_rms_nm,
+                      r0_m=args.r0_m, seed=args.seed, duration_s=args.duration_s)
+        if not args.quiet:
+            print(f"plant {args.loop}: {plant.n_wfs} elements, {plant.n_frames} frames at "
+                  f"{plant.rate_hz:g} Hz, lag {plant.lag:g}, atmosphere in "
+                  f"{plant.atmosphere_s:.1f} s", flush=True)
+        result = run(plant, stop=stop, quiet=args.quiet, unlink=args.unlink)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if not args.quiet:
+        print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                       for k, v in result.items()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(prog="aopredict plant", description=__doc__)
+    add_arguments(_parser)
+    sys.exit(main(_parser.parse_args()))

@@ -1,0 +1,705 @@
+"""Live trainer: `aopredict train --live --loop NAME` (docs/rtc.md, issue 4).
+
+The trainer reads the daemon's telemetry ring without ever blocking it, accumulates the normal
+equations of the EOF least-squares problem one block (default 1 s) at a time, and after each
+block solves, checks and maybe publishes a new filter through the filter channel.
+
+Two layers:
+
+* :class:`LiveTrainer` is pure numpy, without shared memory: feed it consecutive
+  pseudo-open-loop (POL) frames with :meth:`LiveTrainer.add`, tell it about lost frames with
+  :meth:`LiveTrainer.break_sequence`; it returns one :class:`Decision` per completed block.
+* :func:`run_live` is the shared-memory glue over ``aopredict._core``; :func:`add_arguments`
+  and :func:`main` are its command line.
+
+Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
+
+1. ``b_n`` is the held-out check set: no filter judged on it has seen it.
+2. λ (Tikhonov, relative to the mean diagonal of ``DᵀD``) is chosen by
+   :func:`aopredict.tuning.search_lambda` on the residual over ``b_{n-1}`` of filters fit on
+   the training blocks before it (the ``regularization="auto"`` of :func:`aopredict.fit`).
+3. The filter is refit with that λ on all training blocks (``b_{n-W} … b_{n-1}``, W =
+   ``window_blocks``), and the last ``average`` such filters are averaged (§3.3).
+4. The average is published only if its coefficients are finite, its noise gain ΣF² (§2.4) is
+   at most ``noise_gain_max`` on every output, and its residual on ``b_n`` is lower than that of
+   the filter in use. Residuals come from the block's normal equations
+   (:meth:`NormalEquations.residual_power`): exact, without a prediction pass over the frames.
+
+Normal equations are additive over training rows, so the window is a running sum: each new
+training block is added and the one leaving the window subtracted (recomputed from its stored
+frames, bit for bit the same). A second sum restarted every W blocks replaces the running one
+once it covers the window, so round-off never builds up over more than W additions.
+
+Memory: the window's frames (float64: 48 MB for m=100 and 60 s at 1 kHz, 194 MB for m=404)
+and about six ``q×q`` matrices, q = order·m (the two sums, the two newest blocks, the solver's
+copies: 70 MB for q=1200, 1.1 GB for q=4848).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from ..filter import Filter, average as average_filters
+from ..gram import NormalEquations, normal_equations, row_range
+from ..solve import solve
+from ..training import _tuning_outputs
+from ..tuning import LOG_LAMBDA_START, search_lambda
+
+#: Default largest noise gain ΣF² of any output row (§2.4): white measurement noise of variance
+#: σ² comes out of the filter with variance ``noise_gain·σ²``. The integrator (identity) has 1;
+#: a regularised predictor of smooth turbulence usually stays below 2. 10 (√10 ≈ 3.2× the
+#: noise RMS) only stops filters that extrapolate wildly (under-regularised or on bad data).
+NOISE_GAIN_MAX = 10.0
+#: Default training window: the most recent seconds of telemetry summed for a solve.
+WINDOW_S = 60.0
+#: Default number of training blocks before the first solve (λ tuning needs at least 2).
+MIN_TRAIN_BLOCKS = 3
+#: Default number of recent block filters averaged (§3.3).
+AVERAGE = 3
+#: Status stream fields (docs/rtc.md), in order.
+STATUS_FIELDS = (
+    "frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps", "p50_us",
+    "p99_us", "p999_us", "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex",
+    "accepted", "lag", "order",
+)
+#: Telemetry meta columns (``ShmReader.read_range``).
+META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX = range(5)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the trainer did with one completed block.
+
+    Attributes
+    ----------
+    block : int
+        Index of the block (0 for the first one received).
+    published : bool
+        True if ``filter`` passed every check and is now the filter in use.
+    reason : str
+        Why it was (not) published, for the log.
+    lam : float or None
+        Relative Tikhonov λ chosen on this block's tuning set (None before a solve).
+    residual_rms : float or None
+        Per-element RMS prediction error of the candidate on the held-out newest block, in the
+        telemetry's units (nm): ``sqrt(Σ residual / (n_rows·m))``.
+    current_rms : float or None
+        The same for the filter in use before this decision.
+    noise_gain : float or None
+        Largest ΣF² over the candidate's output rows.
+    filter : Filter or None
+        The candidate (the average of the last ``average`` block filters), if one was solved.
+    solve_s : float
+        Wall time of tuning, refit and checks, in seconds (0 before a solve).
+    """
+
+    block: int
+    published: bool
+    reason: str
+    lam: float | None = None
+    residual_rms: float | None = None
+    current_rms: float | None = None
+    noise_gain: float | None = None
+    filter: Filter | None = None
+    solve_s: float = 0.0
+
+
+@dataclass
+class _Block:
+    """One completed block: its runs of consecutive frames and (while recent) their sum."""
+
+    runs: list
+    neq: NormalEquations | None
+
+
+class LiveTrainer:
+    """Accumulates POL telemetry block by block and proposes checked filters.
+
+    Parameters
+    ----------
+    m : int
+        Values per telemetry frame (the filter's m_out = m_in).
+    order : int
+        Frames in the filter's history.
+    lag : float
+        Prediction lag in frames (≥ 0; fractional lags interpolate the target).
+    rate_hz : float
+        Frame rate in Hz; with ``block_s`` it sets the frames per block.
+    block_s : float
+        Block length in seconds: one decision per block.
+    window_blocks : int, optional
+        Training blocks summed for a solve (the newest block is held out on top of them);
+        default ``round(60 s / block_s)``.
+    average : int
+        Recent block filters averaged into a candidate (§3.3).
+    noise_gain_max : float
+        Largest ΣF² allowed on any output (see :data:`NOISE_GAIN_MAX`).
+    min_train_blocks : int
+        Training blocks needed before the first solve (≥ 2: λ is tuned on the newest of them).
+    current : Filter, optional
+        The filter in use; default :meth:`Filter.identity`, the unity-gain integrator.
+
+    Notes
+    -----
+    Block boundaries are exact: the last ``order - 1 + ceil(lag)`` frames of each block are
+    carried into the next, so every training row (full history and known target) is counted
+    once, and the sum of the blocks' normal equations is that of the whole sequence. A
+    :meth:`break_sequence` drops the carried frames: only rows whose history or target would
+    straddle the gap are lost.
+
+    Frames holding NaN or Inf are refused by :meth:`add` (``ValueError``, nothing consumed):
+    the caller drops them and calls :meth:`break_sequence`, as :func:`run_live` does. A block
+    whose normal equations overflow (absurdly large values) is discarded with a refusal.
+    """
+
+    def __init__(self, m: int, order: int, lag: float, *, rate_hz: float = 1000.0,
+                 block_s: float = 1.0, window_blocks: int | None = None,
+                 average: int = AVERAGE, noise_gain_max: float = NOISE_GAIN_MAX,
+                 min_train_blocks: int = MIN_TRAIN_BLOCKS, current: Filter | None = None):
+        self.m, self.order, self.lag = int(m), int(order), float(lag)
+        if self.m < 1 or self.order < 1 or not (self.lag >= 0 and math.isfinite(self.lag)):
+            raise ValueError(f"need m ≥ 1, order ≥ 1 and a finite lag ≥ 0, got "
+                             f"m={m}, order={order}, lag={lag}")
+        #: Frames per block.
+        self.block_frames = int(round(rate_hz * block_s))
+        #: Frames carried across a block boundary (history plus target reach).
+        self.context = self.order - 1 + math.ceil(self.lag)
+        if self.block_frames <= self.context:
+            raise ValueError(f"a block of {self.block_frames} frames (rate_hz·block_s) must be "
+                             f"longer than order - 1 + ceil(lag) = {self.context}")
+        if window_blocks is None:
+            window_blocks = max(min_train_blocks, int(round(WINDOW_S / block_s)))
+        if not 2 <= min_train_blocks <= window_blocks:
+            raise ValueError(f"need 2 ≤ min_train_blocks ≤ window_blocks, got "
+                             f"{min_train_blocks} and {window_blocks}")
+        if average < 1:
+            raise ValueError(f"average must be ≥ 1, got {average}")
+        if not noise_gain_max > 0:
+            raise ValueError(f"noise_gain_max must be > 0, got {noise_gain_max}")
+        self.window_blocks, self.min_train_blocks = int(window_blocks), int(min_train_blocks)
+        self.noise_gain_max = float(noise_gain_max)
+        self._current = Filter.identity(self.m, self.order, self.lag)
+        if current is not None:
+            self.set_current(current)
+        self._outputs = _tuning_outputs(self.m)
+        self._log_lam = LOG_LAMBDA_START  # the λ search starts at the last block's choice
+        # The current block: a buffer for the run being received, and the closed runs.
+        self._buf = np.empty((self.context + self.block_frames, self.m))
+        self._fill = 0  # frames in _buf (carried frames included)
+        self._new = 0  # frames of the current block received so far
+        self._runs: list[np.ndarray] = []
+        self._blocks: collections.deque[_Block] = collections.deque()
+        self._filters: collections.deque[Filter] = collections.deque(maxlen=int(average))
+        self._sum: NormalEquations | None = None  # the training blocks (all but the newest)
+        self._fresh: NormalEquations | None = None  # restarted sum, replaces _sum when full
+        self._fresh_blocks = 0
+        #: Blocks completed, sequence breaks seen.
+        self.n_blocks = 0
+        self.n_breaks = 0
+
+    # --- state ---
+
+    @property
+    def current(self) -> Filter:
+        """The filter in use, against which candidates are judged."""
+        return self._current
+
+    def set_current(self, filt: Filter) -> None:
+        """Declare the filter in use (e.g. the one the daemon already applies)."""
+        if (filt.m_out, filt.m_in, filt.order) != (self.m, self.m, self.order):
+            raise ValueError(f"filter in use has m_out={filt.m_out}, m_in={filt.m_in}, "
+                             f"order={filt.order}; the trainer needs {self.m}, {self.m}, "
+                             f"{self.order}")
+        self._current = filt
+
+    @property
+    def training(self) -> NormalEquations | None:
+        """Sum of the training blocks' normal equations (all held blocks but the newest)."""
+        return self._sum
+
+    def block_normal_equations(self) -> list[NormalEquations]:
+        """Normal equations of every held block, oldest first (recomputed; for tests)."""
+        return [_sum_runs(b.runs, self.m, self.order, self.lag) for b in self._blocks]
+
+    # --- input ---
+
+    def add(self, frames) -> list[Decision]:
+        """Append consecutive POL frames; one :class:`Decision` per block they complete.
+
+        Parameters
+        ----------
+        frames : array_like (k, m)
+            Frames in time order, the first following the last one added (unless
+            :meth:`break_sequence` was called in between), in the telemetry's units (nm).
+
+        Raises
+        ------
+        ValueError
+            On a wrong shape or a NaN/Inf value (nothing is consumed then).
+        """
+        w = np.asarray(frames, dtype=np.float64)
+        if w.ndim != 2 or w.shape[1] != self.m:
+            raise ValueError(f"expected frames of shape (k, {self.m}), got {w.shape}")
+        bad = ~np.isfinite(w).all(axis=1)
+        if bad.any():
+            raise ValueError(f"frame {int(np.argmax(bad))} of {len(w)} holds NaN or Inf; drop "
+                             f"it and call break_sequence()")
+        decisions = []
+        pos = 0
+        while pos < len(w):
+            take = min(len(w) - pos, self.block_frames - self._new)
+            self._buf[self._fill : self._fill + take] = w[pos : pos + take]
+            self._fill += take
+            self._new += take
+            pos += take
+            if self._new == self.block_frames:
+                decisions.append(self._close_block())
+        return decisions
+
+    def break_sequence(self) -> None:
+        """Frames were lost: the next frame does not follow the last one added.
+
+        The run received so far is closed (its complete rows still count in the current block)
+        and nothing is carried over the gap.
+        """
+        self._close_run()
+        self.n_breaks += 1
+
+    def _close_run(self) -> None:
+        if self._fill > self.context:  # only then does the run hold a complete row
+            self._runs.append(self._buf[: self._fill].copy())
+        self._fill = 0
+
+    # --- blocks ---
+
+    def _close_block(self) -> Decision:
+        run = self._buf[: self._fill]
+        keep = min(self._fill, self.context)
+        if self._fill > self.context:
+            self._runs.append(run.copy())
+        self._buf[:keep] = run[self._fill - keep :].copy()
+        self._fill, self._new = keep, 0
+        runs, self._runs = self._runs, []
+        index = self.n_blocks
+        self.n_blocks += 1
+        neq = _sum_runs(runs, self.m, self.order, self.lag)
+        if neq is None:
+            return Decision(index, False, f"block {index}: no complete training row "
+                                          f"(frames lost); block skipped")
+        if not _finite(neq):
+            return Decision(index, False, f"block {index}: normal equations not finite "
+                                          f"(telemetry values too large); block discarded")
+        self._push(_Block(runs, neq))
+        return self._decide(index)
+
+    def _push(self, block: _Block) -> None:
+        """Make ``block`` the newest; the previous newest joins the training sum."""
+        if self._blocks:
+            previous = self._blocks[-1]
+            self._sum = _accumulate(self._sum, previous.neq)
+            self._fresh = _accumulate(self._fresh, previous.neq)
+            self._fresh_blocks += 1
+            if len(self._blocks) >= 2:
+                self._blocks[-2].neq = None  # older than the tuning block: frames suffice
+        self._blocks.append(block)
+        if len(self._blocks) > self.window_blocks + 1:
+            old = self._blocks.popleft()
+            if old.neq is None:  # recomputed from its frames: the same numbers as added
+                old.neq = _sum_runs(old.runs, self.m, self.order, self.lag)
+            self._sum = _accumulate(self._sum, old.neq, -1.0)
+        if self._fresh_blocks == len(self._blocks) - 1:  # covers the whole training window
+            self._sum, self._fresh, self._fresh_blocks = self._fresh, None, 0
+
+    def _decide(self, index: int) -> Decision:
+        n_train = len(self._blocks) - 1
+        if n_train < self.min_train_blocks:
+            return Decision(index, False, f"collecting: {n_train} of {self.min_train_blocks} "
+                                          f"training blocks")
+        t0 = time.perf_counter()
+        check, tune = self._blocks[-1].neq, self._blocks[-2].neq
+        try:
+            lam = self._tune(tune)
+            matrix = solve(self._sum, lam, None)
+        except np.linalg.LinAlgError as exc:
+            return Decision(index, False, f"solve failed: {exc}",
+                            solve_s=time.perf_counter() - t0)
+        if not np.isfinite(matrix).all():
+            return Decision(index, False, "refused: the solved filter holds NaN or Inf", lam=lam,
+                            solve_s=time.perf_counter() - t0)
+        self._filters.append(Filter(matrix, self.order, self.lag, regularization=lam,
+                                    n_train=self._sum.n_rows))
+        candidate = average_filters(self._filters)
+        return self._judge(index, candidate, check, lam, t0)
+
+    def _tune(self, tune: NormalEquations) -> float:
+        """λ minimising the residual on the tuning block of a fit on the blocks before it.
+
+        The search starts at the previous block's λ: when λ is steady (the usual case) it ends
+        after two or three evaluations instead of five or six.
+        """
+        outputs = self._outputs
+        earlier = _difference(self._sum, tune).select_outputs(outputs)
+        target = tune.select_outputs(outputs)
+
+        def residual(lam: float) -> float:
+            return float(np.sum(target.residual_power(solve(earlier, lam, None))))
+
+        lam = search_lambda(residual, start=self._log_lam)[0]
+        self._log_lam = math.log10(lam)
+        return lam
+
+    def _judge(self, index, candidate: Filter, check: NormalEquations, lam, t0) -> Decision:
+        """The checks: noise gain, then the held-out residual against the filter in use."""
+        rms_new = _rms(check, candidate.matrix)
+        rms_old = _rms(check, self._current.matrix)
+        gain = float(candidate.noise_gain.max())
+        result = dict(lam=lam, residual_rms=rms_new, current_rms=rms_old, noise_gain=gain,
+                      filter=candidate)
+        if not math.isfinite(rms_new):
+            reason = "refused: held-out residual not finite"
+        elif gain > self.noise_gain_max:
+            reason = (f"refused: noise gain {gain:.3g} above the limit "
+                      f"{self.noise_gain_max:.3g}")
+        elif not rms_new < rms_old:
+            reason = (f"refused: not better than the filter in use on the newest block "
+                      f"({rms_new:.4g} vs {rms_old:.4g} RMS)")
+        else:
+            self._current = candidate
+            return Decision(index, True, f"published: {rms_new:.4g} vs {rms_old:.4g} RMS "
+                                         f"on the newest block", **result,
+                            solve_s=time.perf_counter() - t0)
+        return Decision(index, False, reason, **result, solve_s=time.perf_counter() - t0)
+
+
+# --- normal-equation helpers ---
+
+def _sum_runs(runs, m: int, order: int, lag: float) -> NormalEquations | None:
+    """Normal equations of every complete row of runs of consecutive frames; None if none."""
+    total = None
+    with np.errstate(over="ignore", invalid="ignore"):  # the caller checks for finite sums
+        for run in runs:
+            start, stop = row_range(len(run), order, lag)
+            if stop > start:
+                total = _accumulate(total, normal_equations(run, m, order, lag, start, stop))
+    return total
+
+
+def _accumulate(total: NormalEquations | None, neq: NormalEquations,
+                sign: float = 1.0) -> NormalEquations:
+    """``total + sign·neq`` in place (a copy of ``neq`` when ``total`` is None)."""
+    if total is None:
+        if sign != 1.0:
+            raise ValueError("cannot subtract from nothing")
+        return replace(neq, gram=neq.gram.copy(), cross=neq.cross.copy(),
+                       target_power=neq.target_power.copy())
+    op = np.add if sign > 0 else np.subtract
+    op(total.gram, neq.gram, out=total.gram)
+    op(total.cross, neq.cross, out=total.cross)
+    op(total.target_power, neq.target_power, out=total.target_power)
+    total.n_rows += neq.n_rows if sign > 0 else -neq.n_rows
+    return total
+
+
+def _difference(a: NormalEquations, b: NormalEquations) -> NormalEquations:
+    """``a - b`` as a new set of normal equations (rows of ``a`` not in ``b``)."""
+    return _accumulate(_accumulate(None, a), b, -1.0)
+
+
+def _finite(neq: NormalEquations) -> bool:
+    return bool(np.isfinite(neq.gram).all() and np.isfinite(neq.cross).all()
+                and np.isfinite(neq.target_power).all())
+
+
+def _rms(neq: NormalEquations, matrix: np.ndarray) -> float:
+    """Per-element RMS prediction error of ``matrix`` over the rows of ``neq``."""
+    power = float(np.sum(neq.residual_power(matrix)))
+    return math.sqrt(max(power, 0.0) / (neq.n_rows * neq.m_out))
+
+
+# --- shared-memory glue ---
+
+def contiguous_runs(values: np.ndarray, tags: np.ndarray, last_tag: int | None):
+    """Split telemetry rows into runs of consecutive, finite frames.
+
+    Parameters
+    ----------
+    values : ndarray (k, m)
+        POL frames as read.
+    tags : ndarray (k,)
+        The WFS frame number each row answers (telemetry ``tag``).
+    last_tag : int or None
+        Tag of the last frame fed before these (None: unknown, the first run starts a sequence).
+
+    Returns
+    -------
+    list of (ndarray, bool)
+        ``(run, broken)``: frames of one run and whether a gap (a skipped tag or a dropped
+        NaN/Inf frame) precedes it.
+    """
+    tags = np.asarray(tags, dtype=np.int64)
+    finite = np.isfinite(values).all(axis=1)
+    runs = []
+    previous = None if last_tag is None else int(last_tag)
+    gap = False
+    start = None
+    for i in range(len(values) + 1):
+        end = i == len(values) or not finite[i] or (
+            previous is not None and int(tags[i]) != previous + 1)
+        if end and start is not None:
+            runs.append((values[start:i], gap))
+            start, gap = None, False
+        if i == len(values):
+            break
+        if not finite[i]:
+            gap = True
+        elif start is None:
+            gap = gap or (previous is not None and int(tags[i]) != previous + 1)
+            start = i
+        previous = int(tags[i])
+    return runs
+
+
+def _stopper(stop) -> Callable[[], bool]:
+    if stop is None:
+        return lambda: False
+    if hasattr(stop, "is_set"):
+        return stop.is_set
+    return stop
+
+
+def _status(core, loop: str) -> dict:
+    """The daemon's latest status values by name."""
+    _, values = core.ShmReader(loop, "status").read_latest()
+    if values is None:
+        raise RuntimeError(f"loop {loop!r}: the daemon has not written a status frame yet")
+    return dict(zip(STATUS_FIELDS, (float(v) for v in values)))
+
+
+def _filter_in_use(core, loop, m_out, m_in, order, lag, log) -> Filter:
+    """The filter the daemon applies, read from the channel; the identity if none was published."""
+    try:
+        got = core.FilterConsumer(loop, m_out, m_in, order).poll()
+    except (ValueError, RuntimeError) as exc:
+        log(f"cannot read the published filter ({exc}); judging against the integrator")
+        got = None
+    if got is None:
+        return Filter.identity(m_out, order, lag, m_extra=m_in - m_out)
+    generation, matrix = got
+    log(f"filter in use: generation {generation}")
+    return Filter(np.asarray(matrix, dtype=np.float64), order, lag)
+
+
+def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
+             average: int = AVERAGE, window_s: float = WINDOW_S,
+             noise_gain_max: float = NOISE_GAIN_MAX, save_dir=None,
+             duration_s: float | None = None, log: Callable[[str], None] = print,
+             stop=None, poll_s: float = 0.01, core=None) -> dict:
+    """Train on loop ``loop``'s telemetry and publish checked filters until stopped.
+
+    Parameters
+    ----------
+    loop : str
+        Loop name: segments ``aopredict.<loop>.{telemetry,status,filter}``.
+    lag : float, optional
+        Prediction lag in frames; default the daemon's (status ``lag``).
+    interval_s : float
+        Seconds of telemetry per block, i.e. between solves.
+    average : int
+        Block filters averaged into a candidate (§3.3).
+    window_s : float
+        Seconds of telemetry summed for a solve.
+    noise_gain_max : float
+        Largest ΣF² of any output row of a published filter.
+    save_dir : path, optional
+        Write each published filter to ``save_dir/filter_<generation>.fits``.
+    duration_s : float, optional
+        Stop after this many seconds.
+    log : callable
+        Receives one line per decision.
+    stop : threading.Event or callable, optional
+        Stop when set (or when it returns True).
+    poll_s : float
+        Sleep between reads of the telemetry ring, in seconds.
+    core : module, optional
+        The ``aopredict._core`` module (for tests).
+
+    Returns
+    -------
+    dict
+        ``blocks``, ``published``, ``refused``, ``lost_frames``, ``breaks``, ``generation``.
+
+    Notes
+    -----
+    Only reads the telemetry and status streams; the filter channel is the only segment
+    written. The filter channel must exist (the daemon creates it); its m_out, m_in, order are
+    the filter's shape, and the first m_in telemetry values (POL w) are the filter's inputs.
+    The first candidate is judged against the filter the channel holds (the identity if none).
+
+    Cost per block, on a 2-core VM with one BLAS thread: m=100, order 12 (q=1200) about 0.05 s
+    of normal equations and 0.5 s of tuning, refit and checks; m=404, order 12 (q=4848) about
+    1 s and 20 s: not real time at 1-s blocks (frames keep arriving in the 8192-slot ring
+    during a solve; beyond 8 s at 1 kHz they are counted lost and the sequence broken).
+    Run the trainer with a BLAS limited to the cores the daemon does not use (e.g.
+    ``OPENBLAS_NUM_THREADS=1``): a multi-threaded BLAS competing for the cores with other
+    busy processes (a spinning daemon) was ten times slower here.
+    """
+    if core is None:
+        from .. import _core as core
+    try:
+        info = core.shm_inspect(f"aopredict.{loop}.filter")
+    except (ValueError, RuntimeError, OSError) as exc:
+        raise RuntimeError(f"loop {loop!r}: no filter channel ({exc}); is the daemon "
+                           f"running?") from exc
+    if not info.get("valid", False):
+        raise RuntimeError(f"loop {loop!r}: no valid filter channel: {info.get('error', info)}")
+    m_out, m_in, order = int(info["m_out"]), int(info["m_in"]), int(info["order"])
+    if m_out != m_in:
+        raise RuntimeError(f"the live trainer predicts its own inputs; the filter channel has "
+                           f"m_out={m_out}, m_in={m_in}")
+    status = _status(core, loop)
+    if lag is None:
+        lag = status["lag"]
+    if int(status.get("order", order)) != order:
+        log(f"warning: status order {status['order']:g} differs from the filter channel's "
+            f"{order}; using {order}")
+    rate_hz = status["rate_hz"] if status.get("rate_hz", 0) > 0 else 1000.0
+    telemetry = core.ShmReader(loop, "telemetry")
+    if telemetry.n < m_in:
+        raise RuntimeError(f"telemetry frames hold {telemetry.n} values, fewer than m_in={m_in}")
+    publisher = core.FilterPublisher(loop, m_out, m_in, order, attach=True)
+    trainer = LiveTrainer(m_in, order, lag, rate_hz=rate_hz, block_s=interval_s,
+                          window_blocks=max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s))),
+                          average=average, noise_gain_max=noise_gain_max,
+                          current=_filter_in_use(core, loop, m_out, m_in, order, lag, log))
+    if save_dir is not None:
+        os.makedirs(save_dir, exist_ok=True)
+    log(f"live training on loop {loop!r}: m={m_in} order={order} lag={lag:g} frames, "
+        f"{trainer.block_frames} frames per block, window {trainer.window_blocks} blocks, "
+        f"average {average}")
+
+    stopped = _stopper(stop)
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    counts = dict(blocks=0, published=0, refused=0, lost_frames=0, breaks=0,
+                  generation=publisher.generation)
+    in_use = {"filter": trainer.current}  # the last filter the channel accepted
+    slots = telemetry.slots
+    cursor = max(1, telemetry.frame_counter - slots + 2)  # start from the oldest safe frame
+    last_tag = None
+    while not stopped() and (deadline is None or time.monotonic() < deadline):
+        newest = telemetry.frame_counter
+        if newest < cursor:
+            time.sleep(poll_s)
+            continue
+        oldest_safe = newest - slots + 2
+        if cursor < oldest_safe:  # fell behind by more than the ring
+            counts["lost_frames"] += oldest_safe - cursor
+            cursor, last_tag = oldest_safe, None
+            trainer.break_sequence()
+        frames, meta = telemetry.read_range(cursor, newest)
+        if len(frames) == 0:
+            time.sleep(poll_s)
+            continue
+        meta = np.asarray(meta)
+        first = int(meta[0, META_FRAME])
+        if first > cursor:  # overwritten while we read
+            counts["lost_frames"] += first - cursor
+            last_tag = None
+            trainer.break_sequence()
+        cursor = int(meta[-1, META_FRAME]) + 1
+        values = np.asarray(frames)[:, :m_in]
+        tags = meta[:, META_TAG]
+        for run, broken in contiguous_runs(values, tags, last_tag):
+            if broken:
+                trainer.break_sequence()
+            for decision in trainer.add(run):
+                _report(decision, trainer, publisher, counts, in_use, save_dir, log)
+        last_tag = int(tags[-1])
+        time.sleep(poll_s)
+    counts["breaks"] = trainer.n_breaks
+    counts["generation"] = publisher.generation
+    return counts
+
+
+def _report(decision: Decision, trainer: LiveTrainer, publisher, counts, in_use, save_dir,
+            log) -> None:
+    """Publish a passing candidate, count and log the decision.
+
+    If publishing fails the trainer goes back to judging against the filter still in use.
+    """
+    counts["blocks"] += 1
+    if not decision.published:
+        if decision.filter is not None:
+            counts["refused"] += 1
+        log(f"block {decision.block}: {decision.reason}")
+        return
+    filt = decision.filter
+    try:
+        generation = publisher.publish(np.ascontiguousarray(filt.matrix, dtype=np.float32))
+    except (ValueError, RuntimeError) as exc:
+        trainer.set_current(in_use["filter"])
+        log(f"block {decision.block}: publish failed: {exc}")
+        return
+    in_use["filter"] = filt
+    counts["published"] += 1
+    counts["generation"] = generation
+    log(f"generation={generation} lambda={decision.lam:.3g} "
+        f"residual_nm={decision.residual_rms:.4g} (in use {decision.current_rms:.4g}) "
+        f"noise_gain={decision.noise_gain:.3g} solve_s={decision.solve_s:.3f}")
+    if save_dir is not None:
+        filt.save(os.path.join(save_dir, f"filter_{generation:06d}.fits"), overwrite=True)
+
+
+# --- command line ---
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``aopredict train --live`` (``--live`` itself is the caller's)."""
+    parser.add_argument("--loop", required=True, help="loop name (segments aopredict.<loop>.*)")
+    parser.add_argument("--lag", type=float, default=None,
+                        help="prediction lag in frames (default: the daemon's)")
+    parser.add_argument("--interval-s", type=float, default=1.0,
+                        help="seconds of telemetry per block, between solves (default 1)")
+    parser.add_argument("--average", type=int, default=AVERAGE,
+                        help=f"block filters averaged into a candidate (default {AVERAGE})")
+    parser.add_argument("--window-s", type=float, default=WINDOW_S,
+                        help=f"seconds of telemetry per solve (default {WINDOW_S:g})")
+    parser.add_argument("--noise-gain-max", type=float, default=NOISE_GAIN_MAX,
+                        help=f"largest ΣF² of a published filter row "
+                             f"(default {NOISE_GAIN_MAX:g})")
+    parser.add_argument("--save-dir", default=None,
+                        help="write each published filter to DIR/filter_<generation>.fits")
+    parser.add_argument("--duration-s", type=float, default=None,
+                        help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run :func:`run_live` from parsed :func:`add_arguments` options; SIGINT/SIGTERM stop it."""
+    stop = threading.Event()
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handlers[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        counts = run_live(args.loop, lag=args.lag, interval_s=args.interval_s,
+                          average=args.average, window_s=args.window_s,
+                          noise_gain_max=args.noise_gain_max, save_dir=args.save_dir,
+                          duration_s=args.duration_s, stop=stop,
+                          log=lambda line: print(line, flush=True))
+    except (RuntimeError, ValueError) as exc:
+        print(f"aopredict train --live: {exc}", flush=True)
+        return 1
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    print(f"stopped: {counts['blocks']} blocks, {counts['published']} published, "
+          f"{counts['refused']} refused, {counts['lost_frames']} frames lost, "
+          f"generation {counts['generation']}", flush=True)
+    return 0

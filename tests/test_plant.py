@@ -1,0 +1,330 @@
+"""The simulated bench (aopredict plant): DM delay, held commands, POL identity, the frozen-flow
+input, pacing, and the shm glue (with a fake core, and against real segments when the bindings
+have re-attach and read_range)."""
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from aopredict import _core
+from aopredict.rtc import plant as plant_mod
+from aopredict.rtc.plant import Pacer, Plant, PlantStreams
+from aopredict.sim.atmosphere import rms_nm
+
+N = 100  # n_across=12
+
+
+@pytest.fixture(scope="module")
+def phase():
+    """2 s of the §5 atmosphere on 100 elements (generated once)."""
+    return Plant(duration_s=2.0, seed=3).phases_nm
+
+
+def close_loop(plant, controller, n_steps=None):
+    """Run ``plant`` step by step; ``controller(k, s, applied)`` returns the command computed
+    at step k (None: no answer). Returns residuals and measurements, (T, n)."""
+    n_steps = n_steps or plant.n_frames
+    r_all, s_all = np.empty((2, n_steps, plant.n_wfs), dtype=np.float32)
+    for t in range(n_steps):
+        r_all[t], s_all[t] = plant.step(t)
+        u = controller(t, s_all[t], plant.applied_nm)
+        if u is not None:
+            assert plant.deliver(t, u)
+    return r_all, s_all
+
+
+def test_input_has_configured_rms_and_is_frozen_flow(phase):
+    assert phase.shape == (2000, N) and phase.dtype == np.float32
+    assert rms_nm(phase, remove_piston=True) == pytest.approx(2000.0, rel=1e-4)
+    # Continuous: a frame moves the screens by v/fs ≈ 7 mm ≪ the 0.67 m pitch.
+    step = rms_nm(np.diff(phase, axis=0), remove_piston=True)
+    assert 0 < step < 0.05 * 2000
+    again = Plant(duration_s=2.0, seed=3, input_rms_nm=500.0).phases_nm
+    np.testing.assert_allclose(again, phase / 4, rtol=1e-5, atol=1e-3)
+
+
+def test_zero_command_truth_is_phase(phase):
+    plant = Plant(phases_nm=phase[:500], noise_nm=2.0)
+    r, s = close_loop(plant, lambda k, s, a: np.zeros(N, np.float32))
+    np.testing.assert_array_equal(r, phase[:500])
+    assert np.std(s - r) == pytest.approx(2.0, rel=0.02)
+    assert plant.late_commands == 0 and plant.frames == 500
+    assert plant.residual_rms_nm == pytest.approx(rms_nm(phase[:500], True), rel=1e-5)
+
+
+@pytest.mark.parametrize("lag", [1, 2, 3])
+def test_oracle_cancels_the_phase(phase, lag):
+    plant = Plant(phases_nm=phase[:400], lag=lag, noise_nm=1.5)
+    r, _ = close_loop(plant, lambda k, s, a: phase[k + lag] if k + lag < 400 else None)
+    np.testing.assert_array_equal(r[:lag], phase[:lag])  # nothing applied yet
+    assert np.abs(r[lag:]).max() == 0.0
+    assert plant.late_commands == 0
+
+
+@pytest.mark.parametrize("lag", [1, 2])
+def test_pol_integrator_residual_is_lag_error_plus_noise(phase, lag):
+    plant = Plant(phases_nm=phase, lag=lag, noise_nm=3.0, seed=7)
+    r, s = close_loop(plant, lambda k, s, applied: s + applied)  # u(k) = w(k)
+    noise = s - r
+    expected = phase[lag:] - phase[:-lag] - noise[:-lag]
+    assert np.abs(r[lag:] - expected).max() < 1e-3  # float32 rounding of 2 µm values
+    assert rms_nm(r[lag:], True) < 0.1 * 2000  # the loop is closed
+
+
+def test_fractional_lag_interpolates(phase):
+    plant = Plant(phases_nm=phase[:50], lag=1.5, noise_nm=0.0)
+    commands = np.arange(1, 51, dtype=np.float32)[:, None] * np.ones(N, np.float32)
+    r, _ = close_loop(plant, lambda k, s, a: commands[k])  # e(k) = k + 1
+    applied = phase[:50] - r
+    # u_applied(t) = ½ e(t − 1) + ½ e(t − 2) = ½ (t + t − 1)
+    np.testing.assert_allclose(applied[2:, 0], 0.5 * (np.arange(2, 50) + np.arange(1, 49)),
+                               atol=1e-3)
+    np.testing.assert_allclose(applied[:2, 0], [0.0, 0.5], atol=1e-3)
+
+
+def test_late_commands_are_held_and_counted(phase):
+    plant = Plant(phases_nm=phase[:20], lag=2, noise_nm=0.0)
+    answered = {0, 1, 2, 5, 9}  # the daemon misses steps 3, 4, 6, 7, 8
+    applied = []
+    for t in range(20):
+        plant.step(t)
+        applied.append(plant.applied_nm[0])
+        if t in answered:
+            assert plant.deliver(t, np.full(N, 10.0 * (t + 1), np.float32))
+        if t == 8:  # the answer to step 4 arrives when step 6 has already used e(4)
+            assert not plant.deliver(4, np.full(N, -1.0, np.float32))
+            assert not plant.deliver(9, np.zeros(N, np.float32))  # a step not yet taken
+    e = [10, 20, 30, 30, 30, 60, 60, 60, 60, 100] + [100] * 8  # e(k), held when missing
+    np.testing.assert_array_equal(applied, [0, 0] + e)
+    # Late: steps 3, 4, 6, 7, 8 and 10..17 (resolved at steps 5..19).
+    assert plant.late_commands == 5 + 8
+    assert plant.discarded_commands == 2
+
+
+def test_steps_must_be_in_order(phase):
+    plant = Plant(phases_nm=phase[:3])
+    plant.step(0)
+    with pytest.raises(ValueError, match="in order"):
+        plant.step(2)
+    plant.step(1), plant.step(2)
+    with pytest.raises(IndexError):
+        plant.step(3)
+    with pytest.raises(ValueError, match="lag"):
+        Plant(phases_nm=phase[:3], lag=0.5)
+
+
+def test_pacer_uses_absolute_deadlines():
+    now = [10.0]
+    slept = []
+
+    def sleep(dt):
+        slept.append(dt)
+        now[0] += dt + 0.0002  # every sleep overshoots by 0.2 ms
+
+    pacer = Pacer(1000.0, clock=lambda: now[0], sleep=sleep)
+    lateness = [pacer.wait(t) for t in range(1, 101)]
+    # The overshoots do not accumulate: each deadline is t0 + t/rate.
+    assert now[0] == pytest.approx(10.0 + 0.1 + 0.0002)
+    assert max(lateness) == pytest.approx(0.0002)
+    now[0] += 0.005  # a 5 ms stall: the next frames start late, without sleeping
+    n = len(slept)
+    assert pacer.wait(101) == pytest.approx(0.0052 - 0.001)
+    assert len(slept) == n
+
+
+# -- the shm glue, with an in-memory core ---------------------------------------------------
+class FakeStream:
+    def __init__(self, n, slots, pid):
+        self.n, self.slots, self.writer_pid = n, slots, pid
+        self.frame_counter, self.frames = 0, {}
+
+
+class FakeCore:
+    """ShmWriter/ShmReader over dicts, with segment ids standing in for inodes."""
+
+    def __init__(self):
+        self.segments, self.ids, self.next_id = {}, {}, 1
+
+    def create(self, stream, n, slots, pid):
+        self.segments[stream] = FakeStream(n, slots, pid)
+        self.ids[stream], self.next_id = self.next_id, self.next_id + 1
+        return self.segments[stream]
+
+    def ShmWriter(self, loop, stream, n, slots, attach=False):
+        seg = self.segments.get(stream) or self.create(stream, n, slots, os.getpid())
+
+        class Writer:
+            def write(self, values, tag=0, aux=0, source_ns=0):
+                seg.frame_counter += 1
+                seg.frames[seg.frame_counter] = (np.array(values, np.float32), tag)
+
+            frame_counter = property(lambda self: seg.frame_counter)
+        return Writer()
+
+    def ShmReader(self, loop, stream, expected_n=0):
+        if stream not in self.segments:
+            raise ValueError("cannot open")
+        seg = self.segments[stream]
+
+        class Reader:
+            n, slots = seg.n, seg.slots
+            frame_counter = property(lambda self: seg.frame_counter)
+            writer_pid = property(lambda self: seg.writer_pid)
+
+            def read_range(self, first, last):
+                keys = [k for k in range(max(first, last - seg.slots + 1), last + 1)]
+                frames = np.array([seg.frames[k][0] for k in keys]).reshape(-1, seg.n)
+                meta = np.array([[k, 0, 0, seg.frames[k][1], 0] for k in keys],
+                                dtype=np.uint64).reshape(-1, 5)
+                return frames, meta
+        return Reader()
+
+    def daemon_write(self, values, tag):
+        seg = self.segments["dm"]
+        seg.frame_counter += 1
+        seg.frames[seg.frame_counter] = (np.asarray(values, np.float32), tag)
+
+
+def fake_streams(fake, n=4):
+    streams = PlantStreams("fake", n, check_interval_s=0.0, core=fake)
+    streams._segment_id = lambda: fake.ids.get("dm") if "dm" in fake.segments else None
+    return streams
+
+
+def test_streams_map_frames_to_steps_and_follow_the_daemon():
+    fake = FakeCore()
+    fake.create("wfs", 4, 64, os.getpid())
+    fake.segments["wfs"].frame_counter = 40  # re-attached: frame numbers continue
+    streams = fake_streams(fake)
+    assert streams.poll(0.0) == []  # no dm yet
+    for t in range(3):
+        assert streams.publish(t, np.zeros(4), np.zeros(4)) == 41 + t
+        assert fake.segments["truth"].frames[t + 1][1] == t  # tag = step
+    assert streams.step_of(41) == 0 and streams.step_of(40) is None
+    fake.create("dm", 4, 64, pid=111)
+    fake.daemon_write(np.full(4, 9.0), tag=17)  # answers a previous run's frame: dropped
+    fake.daemon_write(np.full(4, 1.0), tag=41)
+    fake.daemon_write(np.full(4, 2.0), tag=42)
+    got = streams.poll(1.0)
+    assert [s for s, _ in got] == [0, 1] and got[1][1][0] == 2.0
+    assert streams.dm_pid == 111 and streams.dm_opens == 1
+    assert streams.poll(1.1) == []
+    # The daemon restarts and re-attaches (same segment, new pid, counter continues).
+    fake.segments["dm"].writer_pid = 222
+    fake.daemon_write(np.full(4, 3.0), tag=43)
+    assert [s for s, _ in streams.poll(2.0)] == [2]
+    assert streams.dm_pid == 222 and streams.dm_opens == 2
+    # It is removed, then recreated from scratch (new segment, counter from 0).
+    del fake.segments["dm"]
+    assert streams.poll(3.0) == [] and streams.dm_pid == 0
+    fake.create("dm", 4, 64, pid=333)
+    streams.publish(3, np.zeros(4), np.zeros(4))
+    fake.daemon_write(np.full(4, 4.0), tag=44)
+    assert [s for s, _ in streams.poll(4.0)] == [3]
+    assert streams.dm_opens == 3
+
+
+def test_run_loop_with_fake_core_and_integrator_daemon(phase):
+    """The real-time loop end to end (pacing included) with a daemon answering in time."""
+    fake = FakeCore()
+    streams = fake_streams(fake, N)
+    fake.create("dm", N, 64, pid=5)
+    plant = Plant(phases_nm=phase[:300], lag=2, noise_nm=1.0)
+    commands = {}
+    original = streams.publish
+
+    def publish_and_answer(t, wfs, residual):  # the "daemon" answers before the next frame
+        frame = original(t, wfs, residual)
+        k = frame - 1
+        commands[k] = wfs + commands.get(k - 2, 0.0)  # POL integrator u = s + u(k − lag)
+        fake.daemon_write(commands[k], tag=frame)
+        return frame
+
+    streams.publish = publish_and_answer
+    result = plant_mod.run(plant, streams, quiet=True)
+    assert result["frames"] == 300 and result["late_commands"] == 0
+    assert 0.29 < result["elapsed_s"] < 2.0  # paced at 1 kHz
+    truth = np.array([fake.segments["truth"].frames[t + 1][0] for t in range(300)])
+    wfs = np.array([fake.segments["wfs"].frames[t + 1][0] for t in range(300)])
+    noise = wfs - truth
+    expected = phase[2:300] - phase[:298] - noise[:298]
+    assert np.abs(truth[2:] - expected).max() < 1e-3
+    assert result["residual_rms_nm"] == pytest.approx(rms_nm(truth, True), rel=1e-5)
+
+
+# -- real segments (needs the re-attach / read_range bindings) ------------------------------
+needs_shm_api = pytest.mark.skipif(not hasattr(_core, "shm_inspect"),
+                                   reason="bindings without attach/read_range yet")
+
+
+@pytest.fixture
+def loop_name():
+    name = f"plant{os.getpid()}"
+    yield name
+    for stream in ("wfs", "truth", "dm"):
+        _core.shm_unlink(name, stream)
+
+
+def fake_daemon(loop, n, lag, stop, restart_at=None):
+    """Reads wfs, writes dm = the POL integrator answer, tag = the wfs frame number.
+    At ``restart_at`` frames it removes and recreates its dm segment."""
+    while not stop.is_set():
+        try:
+            wfs = _core.ShmReader(loop, "wfs", n)
+            break
+        except ValueError:
+            time.sleep(0.005)
+    dm = _core.ShmWriter(loop, "dm", n, 64, attach=True)
+    history, last = {}, wfs.frame_counter
+    while not stop.is_set():
+        counter = wfs.wait_next(last, 0.05, mode="futex")
+        if counter is None:
+            continue
+        frames, meta = wfs.read_range(last + 1, counter)
+        last = counter
+        for values, frame in zip(frames, meta[:, 0]):
+            frame = int(frame)
+            history[frame] = values + history.get(frame - lag, 0.0)
+            dm.write(history[frame].astype(np.float32), tag=frame)
+            if restart_at and frame == restart_at:
+                del dm
+                _core.shm_unlink(loop, "dm")
+                dm = _core.ShmWriter(loop, "dm", n, 64)
+
+
+@needs_shm_api
+def test_against_real_segments(loop_name):
+    plant = Plant(loop=loop_name, duration_s=1.5, seed=2)
+    stop = threading.Event()
+    daemon = threading.Thread(target=fake_daemon, args=(loop_name, N, 2, stop, 700))
+    daemon.start()
+    try:
+        result = plant_mod.run(plant, quiet=True)
+    finally:
+        stop.set()
+        daemon.join(5)
+    assert result["frames"] == 1500
+    assert result["dm_opens"] >= 2  # found the dm, then its replacement
+    assert result["late_commands"] < 0.2 * 1500
+    assert result["residual_rms_nm"] < 0.2 * 2000
+    truth = _core.ShmReader(loop_name, "truth", N)
+    values, meta = truth.read_latest_meta()
+    assert meta["tag"] == 1499 and truth.frame_counter == 1500
+    np.testing.assert_array_equal(values, plant._recent[1499 % len(plant._recent)])
+    assert os.path.exists(f"/dev/shm/aopredict.{loop_name}.wfs")  # left for the orchestrator
+
+
+@needs_shm_api
+def test_main_runs_and_unlinks(loop_name, capsys):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    plant_mod.add_arguments(parser)
+    args = parser.parse_args(["--loop", loop_name, "--duration-s", "1.2", "--unlink"])
+    assert plant_mod.main(args) == 0
+    out = capsys.readouterr().out
+    assert "dm absent" in out and "late_commands=" in out
+    assert not os.path.exists(f"/dev/shm/aopredict.{loop_name}.wfs")
+    assert not os.path.exists(f"/dev/shm/aopredict.{loop_name}.truth")
