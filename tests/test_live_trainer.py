@@ -298,7 +298,7 @@ def test_run_live_reads_the_ring_and_publishes_through_the_filter_channel(tmp_pa
 
         writer.start()
         counts = run_live(loop, interval_s=1.0, save_dir=tmp_path, log=log, stop=stop,
-                          duration_s=20.0, poll_s=0.005)
+                          duration_s=20.0, poll_s=0.005, backlog=True)
         writer.join()
         in_use = core.FilterConsumer(loop, n_wfs, n_wfs, order).poll()
         restart = []  # a restarted trainer judges against the published filter

@@ -37,7 +37,8 @@ def _hook(parser, module: str) -> None:
         return
     mod = importlib.import_module(f".rtc.{module}", __package__)
     mod.add_arguments(parser)
-    parser.set_defaults(func=mod.main)
+    # Some entry points return their result (a dict): that is success.
+    parser.set_defaults(func=lambda args: (lambda rc: rc if isinstance(rc, int) else 0)(mod.main(args)))
 
 
 _chosen: set[str] = set()

@@ -156,6 +156,10 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
         procs["rtc"] = subprocess.Popen(daemon_command(config, out_dir / "demo_matrices"),
                                         stdout=logs["rtc"], stderr=subprocess.STDOUT)
         watch = _Watch(loop, n_wfs)  # the daemon's segments exist from here on
+        # The trainer joins once the loop has settled (its first second is a transient).
+        while watch.last_status[STATUS["frames"]] < 1000 * SETTLE_S:
+            time.sleep(0.1)
+            watch.poll()
         # One BLAS thread, low priority: training is background work.
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         procs["trainer"] = subprocess.Popen(

@@ -367,7 +367,9 @@ class PlantStreams:
         Commands that answer no WFS frame of this run (a previous run's, or tag 0) are
         dropped here. ``now_s`` (monotonic, s) paces the segment checks.
         """
-        if now_s >= self._next_check:
+        # Until the daemon's dm stream is open, look for it every frame: commands held
+        # at zero while the daemon assumes they were applied corrupt its POL telemetry.
+        if self._dm is None or now_s >= self._next_check:
             self._next_check = now_s + self.check_interval_s
             self._check_dm()
         if self._dm is None:

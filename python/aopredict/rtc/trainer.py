@@ -55,10 +55,12 @@ from ..training import _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
 
 #: Default largest noise gain ΣF² of any output row (§2.4): white measurement noise of variance
-#: σ² comes out of the filter with variance ``noise_gain·σ²``. The integrator (identity) has 1;
-#: a regularised predictor of smooth turbulence usually stays below 2. 10 (√10 ≈ 3.2× the
-#: noise RMS) only stops filters that extrapolate wildly (under-regularised or on bad data).
-NOISE_GAIN_MAX = 10.0
+#: σ² comes out of the filter with variance ``noise_gain·σ²``. The integrator (identity) has 1.
+#: The held-out check is the quality test; this limit only stops filters that extrapolate
+#: wildly (under-regularised, or on bad data). Measured: the demo's 100-element frozen-flow
+#: filters have 3–15 while they already beat the integrator 5–8× (10 held the first one back
+#: for a minute), so the default is 50 (√50 ≈ 7× the noise RMS).
+NOISE_GAIN_MAX = 50.0
 #: Default training window: the most recent seconds of telemetry summed for a solve.
 WINDOW_S = 60.0
 #: Default number of training blocks before the first solve (λ tuning needs at least 2).
@@ -502,7 +504,7 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
              average: int = AVERAGE, window_s: float = WINDOW_S,
              noise_gain_max: float = NOISE_GAIN_MAX, save_dir=None,
              duration_s: float | None = None, log: Callable[[str], None] = print,
-             stop=None, poll_s: float = 0.01, core=None) -> dict:
+             stop=None, poll_s: float = 0.01, core=None, backlog: bool = False) -> dict:
     """Train on loop ``loop``'s telemetry and publish checked filters until stopped.
 
     Parameters
@@ -531,6 +533,9 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         Sleep between reads of the telemetry ring, in seconds.
     core : module, optional
         The ``aopredict._core`` module (for tests).
+    backlog : bool
+        Also train on the frames already in the ring (default: only frames from now on, as
+        the backlog may hold a start-up transient).
 
     Returns
     -------
@@ -592,7 +597,9 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
                   generation=publisher.generation)
     in_use = {"filter": trainer.current}  # the last filter the channel accepted
     slots = telemetry.slots
-    cursor = max(1, telemetry.frame_counter - slots + 2)  # start from the oldest safe frame
+    # By default start with the next frame: the ring's backlog may hold a start-up transient.
+    cursor = (max(1, telemetry.frame_counter - slots + 2) if backlog
+              else telemetry.frame_counter + 1)
     last_tag = None
     while not stopped() and (deadline is None or time.monotonic() < deadline):
         newest = telemetry.frame_counter
