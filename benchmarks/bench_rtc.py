@@ -1,0 +1,190 @@
+"""Write the "## RTC latency" (and, with --soak, "## Soak") sections of BENCHMARKS.md.
+
+Usage: python benchmarks/bench_rtc.py [--out BENCHMARKS.md] [--repeats 3] [--frames 20000]
+                                      [--png docs/figures/rtc_latency.png] [--quick]
+                                      [--soak] [--soak-s 600]
+
+Not a test: CI does not run it. Runs ``aopredict.rtc.bench.bench_rtc`` (400 × 12: the 1 kHz
+latency ``--repeats`` times, the maximum rate, the futex-wait run) and, with ``--soak``, the
+soak (``--soak-s`` seconds at 1 kHz, a filter swap every second). Each section is replaced in
+place below the marker of bench_core.py, or appended; the other sections are kept.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import re
+import subprocess
+
+from aopredict.rtc import bench
+
+MARKER = "<!-- sections below are written by other benchmark scripts -->"
+LATENCY_HEADING = "## RTC latency"
+SOAK_HEADING = "## Soak"
+
+
+def replace_section(text: str, heading: str, body: str) -> str:
+    """Replace the section starting with ``heading`` (to the next ``## `` or the end) below
+    MARKER, or append it; the marker is added when missing."""
+    if MARKER not in text:
+        text = text.rstrip("\n") + "\n\n" + MARKER + "\n"
+    head, tail = text.split(MARKER, 1)
+    pattern = re.compile(rf"^{re.escape(heading)}\b.*?(?=^## |\Z)", re.S | re.M)
+    block = body.rstrip("\n") + "\n\n"
+    if pattern.search(tail):
+        tail = pattern.sub(lambda _: block, tail, count=1)
+    else:
+        tail = tail.rstrip("\n") + "\n\n" + block
+    return head + MARKER + tail.rstrip("\n") + "\n"
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "**missed**"
+
+
+def _machine(m: dict) -> str:
+    return f"{m['cpu']}, {m['cores']} cores, load average at start {m['loadavg_at_start'][0]:.2f}"
+
+
+def latency_section(r: dict, png: str, commit: str, note: str = "") -> str:
+    d = r["detail"]
+    c = d["config"]
+    rep = d["at_rate"].get("over_repeats", {})
+    fx = d.get("futex")
+    top = d["max_rate"]
+    t = bench.TARGETS
+    missed_pct = 100.0 * r["missed_frames"] / max(r["frames"], 1)
+    lines = [
+        f"{LATENCY_HEADING} (`benchmarks/bench_rtc.py`, {datetime.date.today()}, commit `{commit}`)",
+        "",
+        f"Machine: {_machine(d['machine'])} (load average at end {d['loadavg_at_end'][0]:.2f}); "
+        "shared 2-core VM, other jobs running: figures are noisy.",
+        "",
+        *([note, ""] if note else []),
+        f"Method: `aopredict-rtc` ({c['n_wfs']} WFS values, {c['n_wfs']} actuators, order "
+        f"{c['order']}, identity filter, {c['wait']} wait, pinned to CPU {c['daemon_cpu']}) and "
+        f"`aopredict-wfs-emulator` (pinned to CPU {c['emulator_cpu']}) on a loop of their own. "
+        "The emulator writes a WFS frame and spins on the `dm` stream until the command "
+        "answering that frame is visible: latency = frame written → command visible, one "
+        "clock (CLOCK_MONOTONIC), one process. "
+        f"{c['repeats']} runs of {c['frames_per_run']} frames at {c['rate_hz']:g} Hz after "
+        f"{c['warmup_frames']} warm-up frames; percentiles over the answered frames; missed = "
+        "not answered within 5 ms plus the daemon's `missed_frames`. Maximum rate: closed "
+        f"loop (`--rate-hz 0`, the next frame as soon as the command is seen), {top['frames']} "
+        "frames. The futex-wait daemon is measured the same way (one run, its own daemon).",
+        "",
+        f"| figure ({c['rate_hz']:g} Hz, {c['wait']} wait) | min | median | max | pooled | unit | target |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    names = [("p50", "p50_us", f"≤ {t['p50_us']:g} µs: {_met(r['p50_us'] <= t['p50_us'])}"),
+             ("p99", "p99_us", ""),
+             ("p99.9", "p999_us", f"≤ {t['p999_us']:g} µs: {_met(r['p999_us'] <= t['p999_us'])}"),
+             ("max", "max_us", "")]
+    pooled = d["at_rate"]["pooled"]
+    for label, key, target in names:
+        s = rep.get(key, {"min": pooled[key], "median": pooled[key], "max": pooled[key]})
+        lines.append(f"| frame written → command visible, {label} | {s['min']:.1f} | "
+                     f"{s['median']:.1f} | {s['max']:.1f} | {pooled[key]:.1f} | µs | {target} |")
+    lines += [
+        f"| missed frames | | | | {r['missed_frames']} of {r['frames']} ({missed_pct:.3f} %) | | |",
+        f"| maximum rate (closed loop) | | | | {r['max_rate_hz']:.0f} | Hz | "
+        f"≥ {t['max_rate_hz']:g} Hz: {_met(r['max_rate_hz'] >= t['max_rate_hz'])} |",
+        "",
+        f"- Maximum-rate run: p50 {top['p50_us']:.1f} µs, p99 {top['p99_us']:.1f} µs, p99.9 "
+        f"{top['p999_us']:.1f} µs, {top['missed']} frames not answered within 5 ms.",
+    ]
+    if fx:
+        fp = fx["pooled"]
+        lines.append(
+            f"- Futex wait at {c['rate_hz']:g} Hz ({fx['frames']} frames): p50 {fp['p50_us']:.1f} µs, "
+            f"p99 {fp['p99_us']:.1f} µs, p99.9 {fp['p999_us']:.1f} µs, max {fp['max_us']:.1f} µs, "
+            f"missed {fx['missed_frames']}. Futex wake-ups are expensive on VMs; the targets apply "
+            "to the spin-wait daemon.")
+    ct = d.get("control")
+    if ct:
+        cp = ct["pooled"]
+        lines.append(
+            f"- Control in the same benchmark, order {ct['order']} (no partial sum to prepare), "
+            f"{c['wait']} wait, {ct['frames']} frames at {c['rate_hz']:g} Hz: p50 {cp['p50_us']:.1f} µs, "
+            f"p99 {cp['p99_us']:.1f} µs, p99.9 {cp['p999_us']:.1f} µs, missed {ct['missed_frames']}; "
+            f"maximum rate {ct['max_rate_hz']:.0f} Hz. It separates the harness and the machine "
+            "from the cost of the order.")
+    lines.append("- Per run: " + "; ".join(
+        f"p50 {x['p50_us']:.1f} / p99 {x['p99_us']:.1f} / p99.9 {x['p999_us']:.1f} µs, "
+        f"missed {x['emulator_missed'] + x['daemon_missed']}" for x in d["at_rate"]["runs"]) + ".")
+    if png:
+        lines += ["", f"![latency histogram]({png})"]
+    lines += ["", "Raw figures:", "", "```json", json.dumps(r, indent=1, default=float), "```"]
+    return "\n".join(lines)
+
+
+def soak_section(s: dict, commit: str, note: str = "") -> str:
+    rss = s["rss_kb"]
+    lat = s["latency"]
+    ok_missed = s["missed_pct"] <= 0.1
+    lines = [
+        f"{SOAK_HEADING} (`benchmarks/bench_rtc.py --soak`, {datetime.date.today()}, commit `{commit}`)",
+        "",
+        f"Machine: {_machine(s['machine'])}.",
+        "",
+        *([note, ""] if note else []),
+        f"Method: `aopredict-rtc` (400 × 12, spin wait, CPU 1) and the WFS emulator (CPU 0) at "
+        f"{s['rate_hz']:g} Hz for {s['duration_s']:g} s ({s['frames']} frames); the benchmark "
+        "process publishes a finite random filter (two alternating matrices, entries ~1e-5) "
+        "through the daemon's filter channel every second and samples the daemon's VmRSS every "
+        "10 s.",
+        "",
+        "| figure | value | target |",
+        "|---|---|---|",
+        f"| missed frames | {s['missed_frames']} of {s['frames']} ({s['missed_pct']:.3f} %; "
+        f"emulator {s['emulator_missed']}, daemon {s['daemon_missed']}) | ≤ 0.1 %: {_met(ok_missed)} |",
+        f"| filters published / swapped / rejected | {s['published']} / {s['swaps']} / "
+        f"{s['rejects']} | one swap per second |",
+        f"| daemon RSS first / last / max | {rss['first']} / {rss['last']} / {rss['max']} kB "
+        f"(growth {rss['growth']} kB) | flat: {_met(s['memory_flat'])} |",
+        f"| latency p50 / p99 / p99.9 / max | {lat['p50_us']:.1f} / {lat['p99_us']:.1f} / "
+        f"{lat['p999_us']:.1f} / {lat['max_us']:.1f} µs | |",
+        f"| emulator rate | {s['emulator_rate_hz']:.1f} Hz | |",
+        f"| daemon exit code after SIGTERM | {s['daemon_exit_code']} | 0 |",
+        "",
+        "RSS samples (s, kB): " + ", ".join(f"{t:g}: {k}" for t, k in rss["samples"]) + ".",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="BENCHMARKS.md")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=bench.FULL_FRAMES)
+    ap.add_argument("--png", default="docs/figures/rtc_latency.png")
+    ap.add_argument("--quick", action="store_true", help=f"{bench.QUICK_FRAMES} frames, 1 repeat")
+    ap.add_argument("--soak", action="store_true", help="also run the soak")
+    ap.add_argument("--soak-s", type=float, default=600.0)
+    ap.add_argument("--soak-only", action="store_true", help="run the soak alone")
+    ap.add_argument("--note", default="", help="a paragraph added to each section written")
+    args = ap.parse_args()
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    sections = []
+    if not args.soak_only:
+        frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
+        r = bench.bench_rtc(frames=frames, repeats=repeats, png=args.png)
+        sections.append((LATENCY_HEADING, latency_section(r, args.png, commit, args.note)))
+        print(bench._fmt(r))
+    if args.soak or args.soak_only:
+        s = bench.soak(duration_s=args.soak_s)
+        sections.append((SOAK_HEADING, soak_section(s, commit, args.note)))
+        print(json.dumps({k: v for k, v in s.items() if k != "machine"}, default=float))
+    text = open(args.out).read() if os.path.exists(args.out) else "# Benchmarks\n"
+    for heading, body in sections:
+        text = replace_section(text, heading, body)
+    with open(args.out, "w") as fh:
+        fh.write(text)
+    print(f"wrote {', '.join(h for h, _ in sections)} in {args.out}")
+
+
+if __name__ == "__main__":
+    main()
