@@ -63,10 +63,14 @@ NpyMatrix read_npy_matrix(const std::string& path) {
   static const std::regex one(R"(\(\s*(\d+)\s*,\s*\))"), two(R"(\(\s*(\d+)\s*,\s*(\d+)\s*,?\s*\))");
   std::smatch m;
   NpyMatrix out;
+  const auto dim = [&](const std::string& v) {
+    if (v.size() > 9) bad(path, "bad shape " + shape);  // > 1e9: never a matrix we take
+    return std::stol(v);
+  };
   if (std::regex_match(shape, m, two)) {
-    out.rows = std::stol(m[1]), out.cols = std::stol(m[2]);
+    out.rows = dim(m[1]), out.cols = dim(m[2]);
   } else if (std::regex_match(shape, m, one)) {
-    out.rows = 1, out.cols = std::stol(m[1]);
+    out.rows = 1, out.cols = dim(m[1]);
   } else {
     bad(path, "shape " + shape + " is not 1-D or 2-D");
   }
