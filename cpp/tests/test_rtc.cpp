@@ -423,7 +423,7 @@ TEST(Rtc, FilterTortureNoMixedFilterIsEverUsed) {
   std::uint64_t frames = 0, last_gen = 0, changes = 0, mixed = 0, decreasing = 0, meta_errors = 0;
   std::string first_bad;
   const auto t0 = std::chrono::steady_clock::now();
-  const auto deadline = t0 + 60s;
+  const auto deadline = t0 + 240s;  // 3-7 s on a quiet 2-core VM; far slower when it is shared
   rtc.start_helper();
   while (rtc.swaps() < target && std::chrono::steady_clock::now() < deadline) {
     ASSERT_EQ(wfs.write(ones.data(), n), ShmStatus::ok);
