@@ -328,6 +328,7 @@ class Filter:
         """
         path = os.fspath(path)
         try:
+            _check_primary_header(path)
             # astropy only warns on a failed checksum or a truncated file.
             with warnings.catch_warnings():
                 warnings.simplefilter("error", AstropyWarning)
@@ -338,8 +339,7 @@ class Filter:
             raise
         except FilterError as exc:
             raise FilterError(f"{path}: {exc}") from None
-        except (OSError, ValueError, TypeError, KeyError, IndexError,
-                EOFError, OverflowError, AstropyWarning) as exc:
+        except Exception as exc:  # astropy raises many types for a corrupt file
             found = " ".join(f"{type(exc).__name__}: {exc}".split())
             raise FilterError(f"{path}: expected a FITS filter file with valid "
                               f"checksums, found {found}") from exc
@@ -395,6 +395,29 @@ class Filter:
 
 
 # --- filter averaging (§3.3) ---
+
+def _check_primary_header(path):
+    """Refuse, before astropy parses it, a header whose NAXIS or data size cannot be a
+    filter in this file (astropy would loop over 10⁹ axes or allocate the array)."""
+    with open(path, "rb") as f:
+        head = f.read(2880 * 16)
+        size = os.fstat(f.fileno()).st_size
+    end = head.find(b"END" + b" " * 77)
+    if end < 0 or end % 80:
+        raise FilterError("no END card in the first 16 header blocks")
+    header = fits.Header.fromstring(head[:end + 80].decode("ascii", errors="replace"))
+    naxis = header.get("NAXIS", 0)
+    if not isinstance(naxis, int) or not 0 <= naxis <= 2:
+        raise FilterError(f"NAXIS = {naxis!r}, a filter file has 2")
+    n = abs(int(header.get("BITPIX", 8))) // 8
+    for k in range(1, naxis + 1):
+        axis = header.get(f"NAXIS{k}", 0)
+        if not isinstance(axis, int) or axis < 0:
+            raise FilterError(f"NAXIS{k} = {axis!r}")
+        n *= axis
+    if n > size:
+        raise FilterError(f"the header declares {n} data bytes, the file has {size}")
+
 
 def _check_compatible(filters):
     """Raise ValueError unless all filters share order, lag, m_in and m_out."""
