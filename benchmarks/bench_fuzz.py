@@ -101,13 +101,14 @@ def section(results: list[dict], args, known: str) -> str:
                      f"{rate:.0f} | {r['cov'][0]} / {r['cov'][1]} | {result} |")
     lines += [
         "",
-        "Found by these targets (reproduced in tests/test_fuzz.py, strict xfail until fixed): "
-        "`Filter.load` lets astropy's `VerifyError` (unparsable card value) and `AttributeError` "
-        "(second SIMPLE card) escape instead of `FilterError`, raises `MemoryError` for a header that "
-        "declares a huge array and allocates (and checksums) whatever array the header declares before "
-        "comparing it with the file, and loops for minutes on `NAXIS = 1000000000`; a `FilterPublisher` "
-        "re-attached after a publisher died mid-write published into a slot with an odd seqlock, which "
-        "the consumer refused as busy forever (fixed in the C++ since; now a regression test).",
+        "Found by these targets, all fixed since and pinned by regression tests in tests/test_fuzz.py: "
+        "`Filter.load` let astropy's `VerifyError` (unparsable card value) and `AttributeError` "
+        "(second SIMPLE card) escape instead of `FilterError`, raised `MemoryError` for a header that "
+        "declares a huge array (it allocated and checksummed whatever the header declared before "
+        "comparing it with the file), and looped for minutes on `NAXIS = 1000000000` (commit `e4c72f5`); "
+        "a `FilterPublisher` re-attached after a publisher died mid-write published into a slot whose "
+        "seqlock was left odd, which the consumer refused as busy forever, so every other generation was "
+        "lost (commit `fd24489`).",
         "",
     ]
     return "\n".join(lines)

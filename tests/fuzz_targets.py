@@ -319,10 +319,13 @@ def rechecksum(data: bytes) -> bytes | None:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            with fits.open(io.BytesIO(data), mode="readonly", memmap=False, lazy_load_hdus=False,
-                           ignore_missing_end=True, checksum=False) as hdul:
+            # Only the first HDU is read and rewritten: astropy can spin for minutes reading
+            # "HDUs" out of the rest of a mangled file (ignore_missing_end too). The raw inputs
+            # cover multi-HDU files.
+            with fits.open(io.BytesIO(data), mode="readonly", memmap=False, lazy_load_hdus=True,
+                           checksum=False) as hdul:
                 out = io.BytesIO()
-                hdul.writeto(out, checksum=True, output_verify="ignore")
+                fits.HDUList([hdul[0]]).writeto(out, checksum=True, output_verify="ignore")
                 return out.getvalue()
     except Exception:  # noqa: BLE001 - not the code under test; the raw bytes are tried instead
         return None

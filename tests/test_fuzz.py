@@ -4,9 +4,9 @@ Each target of tests/fuzz_targets.py runs for RUNS inputs in a subprocess with a
 seed; a crash, an unexpected exception or a broken invariant is a nonzero exit and fails
 the test with the fuzzer's output. benchmarks/bench_fuzz.py runs them longer.
 
-The bugs the fuzzers found are pinned by the regression tests below (all fixed in
-Filter.load). KNOWN (see fuzz_targets.py) skips inputs declaring huge arrays, on which the
-harness's own astropy re-checksumming hangs; the regression tests cover Filter.load on them.
+The bugs the fuzzers found are pinned by the regression tests below (all fixed). KNOWN
+(see fuzz_targets.py) would let reported, unfixed bugs pass; none is open, so it is empty.
+The harness's own re-checksumming skips inputs declaring huge arrays whatever KNOWN says.
 """
 import base64
 import glob
@@ -28,7 +28,7 @@ pytest.importorskip("atheris", reason="atheris not installed (pip install '.[tes
 
 HERE = pathlib.Path(__file__).resolve().parent
 RUNS = int(os.environ.get("AOPREDICT_FUZZ_RUNS", "2000"))
-KNOWN = "fits:MemoryError,fits:VerifyError,fits:AttributeError,fits-naxis-hang"  # see the docstring
+KNOWN = ""  # see the docstring
 
 
 def run_target(target, runs, seed, work, known=KNOWN, timeout=600):
@@ -49,12 +49,7 @@ def run_target(target, runs, seed, work, known=KNOWN, timeout=600):
     return proc.returncode, out
 
 
-@pytest.mark.parametrize("target", [
-    "stream", "filter",
-    pytest.param("fits", marks=pytest.mark.skip(
-        reason="open: the harness's own re-checksumming (astropy, fuzz_targets.rechecksum) can "
-               "hang past libFuzzer's 20 s per input; Filter.load's fixes are pinned below")),
-])
+@pytest.mark.parametrize("target", ["stream", "filter", "fits"])
 def test_fuzz_short(target, tmp_path):
     rc, out = run_target(target, RUNS, seed=12345, work=tmp_path)
     tail = "\n".join(line for line in out.splitlines() if not line.startswith(("#", "INFO:")))[-6000:]
