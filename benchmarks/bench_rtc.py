@@ -113,7 +113,11 @@ def latency_section(r: dict, png: str, commit: str, note: str = "") -> str:
             "from the cost of the order.")
     lines.append("- Per run: " + "; ".join(
         f"p50 {x['p50_us']:.1f} / p99 {x['p99_us']:.1f} / p99.9 {x['p999_us']:.1f} µs, "
-        f"missed {x['emulator_missed'] + x['daemon_missed']}" for x in d["at_rate"]["runs"]) + ".")
+        f"missed {x['emulator_missed'] + x['daemon_missed']}, "
+        f"{x.get('over_150us', 0)} frames over 150 µs, VM steal {x.get('steal_ms', 0):.0f} ms"
+        for x in d["at_rate"]["runs"]) + ". VM steal is the CPU time the hypervisor took "
+        "from this VM during the run (/proc/stat): the slow frames come in bursts while it "
+        "steals.")
     if png:
         lines += ["", f"![latency histogram]({png})"]
     lines += ["", "Raw figures:", "", "```json", json.dumps(r, indent=1, default=float), "```"]

@@ -61,6 +61,23 @@ std::vector<float> matrix(const std::map<std::string, std::string>& a, const std
   return m.data;
 }
 
+// RT throttling (sched_rt_runtime_us < period) stops a SCHED_FIFO task for the
+// rest of each period: harmless when it sleeps (futex), a stall when it spins.
+void warn_spin_fifo(bool spin, int priority, const std::string& loop) {
+  if (!spin || priority <= 0) return;
+  long runtime = 0;
+  if (FILE* f = std::fopen("/proc/sys/kernel/sched_rt_runtime_us", "r")) {
+    if (std::fscanf(f, "%ld", &runtime) != 1) runtime = 0;
+    std::fclose(f);
+  }
+  if (runtime >= 0)
+    std::fprintf(stderr,
+                 "aopredict-rtc[%s]: warning: spin wait under SCHED_FIFO with RT throttling on "
+                 "(sched_rt_runtime_us = %ld): the loop is stopped for part of every second; use "
+                 "--wait futex, priority 0, or set sched_rt_runtime_us to -1\n",
+                 loop.c_str(), runtime);
+}
+
 void realtime_setup(int cpu, int priority, const std::string& loop) {
   if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0)
     std::fprintf(stderr, "aopredict-rtc[%s]: warning: mlockall: %s (pages may fault)\n", loop.c_str(),
@@ -151,12 +168,13 @@ int main(int argc, char** argv) {
   }
   if (!rtc) return 0;
 
-  realtime_setup(int(number(a, "cpu", -1)), int(number(a, "priority", 0)), cfg.loop);
   std::fprintf(stderr,
                "aopredict-rtc[%s]: running (pid %d): n_wfs=%d n_act=%d order=%d lag=%g pol_delay=%g clip=%g "
                "wait=%s filter=%s\n",
                cfg.loop.c_str(), int(getpid()), cfg.n_wfs, n_act, cfg.order, cfg.lag, cfg.pol_delay, double(cfg.clip),
                wait.c_str(), a.count("filter") ? a["filter"].c_str() : "identity");
+  // Threads started before realtime_setup keep normal scheduling on any CPU: a
+  // timer pinned beside a spinning SCHED_FIFO loop would never run.
   std::thread timer;
   if (duration_s > 0)
     timer = std::thread([duration_s] {
@@ -165,6 +183,8 @@ int main(int argc, char** argv) {
         std::this_thread::sleep_for(std::chrono::milliseconds(10));
       g_stop.store(true, std::memory_order_release);
     });
+  realtime_setup(int(number(a, "cpu", -1)), int(number(a, "priority", 0)), cfg.loop);
+  warn_spin_fifo(cfg.wait == aopredict::WaitMode::spin, int(number(a, "priority", 0)), cfg.loop);
   rtc->run(g_stop);
   if (timer.joinable()) timer.join();
   std::fprintf(stderr,

@@ -1,6 +1,8 @@
 // The real-time controller: per-frame path, filter hand-over, status.
 #include "aopredict/rtc.hpp"
 
+#include <pthread.h>
+#include <sched.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -188,6 +190,19 @@ void Rtc::start_helper() {
   if (helper_.joinable()) return;
   helper_stop_.store(false, std::memory_order_release);
   helper_ = std::thread([this] { helper_loop(); });
+  // A thread inherits its creator's CPU mask: keep the helper off a pinned
+  // real-time CPU (it would share it with a spinning loop) when there are others.
+  cpu_set_t rt, rest;
+  if (sched_getaffinity(0, sizeof rt, &rt) == 0 && CPU_COUNT(&rt) == 1) {
+    CPU_ZERO(&rest);
+    const long n = sysconf(_SC_NPROCESSORS_ONLN);
+    for (int c = 0; c < n && c < CPU_SETSIZE; ++c)
+      if (!CPU_ISSET(c, &rt)) CPU_SET(c, &rest);
+    if (CPU_COUNT(&rest) > 0) pthread_setaffinity_np(helper_.native_handle(), sizeof rest, &rest);
+  }
+  // Nor does it inherit SCHED_FIFO: verification and status are background work.
+  sched_param normal{};
+  pthread_setschedparam(helper_.native_handle(), SCHED_OTHER, &normal);
 }
 
 void Rtc::stop_helper() {
@@ -244,9 +259,11 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   const std::uint64_t now = monotonic_ns();
   const std::uint64_t f = frames_.load(std::memory_order_acquire);
   scratch.clear();
-  for (std::uint64_t k = f > kSamples ? f - kSamples : 0; k < f; ++k)
-    if (sample_t_[k % kSamples].load(std::memory_order_relaxed) + 1000000000ull >= now)
-      scratch.push_back(sample_ns_[k % kSamples].load(std::memory_order_relaxed));
+  // Newest first, back to one second ago (or the whole sample ring).
+  for (std::uint64_t k = f; k > 0 && f - k < kSamples; --k) {
+    if (sample_t_[(k - 1) % kSamples].load(std::memory_order_relaxed) + 1000000000ull < now) break;
+    scratch.push_back(sample_ns_[(k - 1) % kSamples].load(std::memory_order_relaxed));
+  }
   double v[kStatusFields] = {};
   const auto pct = [&scratch](double q) {
     if (scratch.empty()) return 0.0;

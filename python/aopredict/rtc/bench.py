@@ -236,6 +236,13 @@ def emulate(loop: str, n: int, frames: int, rate_hz: float, cpu: int | None = No
     return line, lat
 
 
+def steal_ms() -> float:
+    """CPU time the hypervisor took from this VM so far (all CPUs, /proc/stat), ms."""
+    with open("/proc/stat") as f:
+        fields = f.readline().split()
+    return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def _answered_us(lat: np.ndarray) -> np.ndarray:
     return lat[lat != MISSED].astype(np.float64) * 1e-3
 
@@ -259,14 +266,17 @@ def measure_rate(loop: str, n_wfs: int, frames: int, rate_hz: float, repeats: in
     runs, pooled = [], []
     for _ in range(repeats):
         before = _settle_status(loop, 0, 0.0)
+        steal0 = steal_ms()
         line, lat = emulate(loop, n_wfs, frames, rate_hz, emu_cpu)
+        stolen = steal_ms() - steal0
         after = _settle_status(loop, (before or {}).get("frames", 0) + frames - line["missed"])
         us = _answered_us(lat)
         pooled.append(us)
         daemon_missed = int((after or {}).get("missed_frames", 0) - (before or {}).get("missed_frames", 0))
         runs.append({**percentiles(us), "frames": frames, "emulator_missed": int(line["missed"]),
                      "daemon_missed": daemon_missed, "rate_hz": float(line["rate_hz"]),
-                     "elapsed_s": float(line["elapsed_s"])})
+                     "elapsed_s": float(line["elapsed_s"]), "steal_ms": stolen,
+                     "over_150us": int(np.sum(us > 150.0))})
     us = np.concatenate(pooled)
     res = {"pooled": percentiles(us), "runs": runs,
            "frames": frames * repeats,
