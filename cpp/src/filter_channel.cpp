@@ -164,8 +164,19 @@ FilterPublisher FilterPublisher::open(const std::string& loop, int m_out, int m_
   checked_capacity(m_out, m_in, order);
   std::uint64_t size = 0;
   void* base = open_validated(name, m_out, m_in, order, &size);
-  static_cast<FilterHeader*>(base)->writer_pid = std::int32_t(getpid());
+  auto* h = static_cast<FilterHeader*>(base);
+  // A killed publisher leaves its pid behind: only a live one blocks us.
+  if (h->writer_pid != 0 && h->writer_pid != std::int32_t(getpid()) && process_alive(h->writer_pid)) {
+    const std::int32_t pid = h->writer_pid;
+    munmap(base, size);
+    throw ShmError("/" + name + ": another publisher (pid " + std::to_string(pid) + ") is attached");
+  }
+  h->writer_pid = std::int32_t(getpid());
   return FilterPublisher(name, base, std::size_t(size));
+}
+
+FilterPublisher::~FilterPublisher() {
+  if (map_.base() && hdr_->writer_pid == std::int32_t(getpid())) hdr_->writer_pid = 0;
 }
 
 std::uint64_t FilterPublisher::publish(const float* rowmajor, std::size_t n) {

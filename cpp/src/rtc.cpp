@@ -66,8 +66,6 @@ FilterConsumer open_filter_channel(const std::string& loop, int m, int order) {
   }
 }
 
-
-
 }  // namespace
 
 Rtc::Rtc(RtcConfig cfg)

@@ -1,7 +1,9 @@
 // Two-slot filter channel: round trip, CRC / NaN / dims refused, and a
 // publisher thread racing a polling consumer (no torn filter ever accepted).
 #include <gtest/gtest.h>
+#include <signal.h>
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -225,4 +227,34 @@ TEST(FilterChannel, TortureNoTornFilterIsEverAccepted) {
   EXPECT_GT(accepted, 1u);
   std::printf("torture: %llu generations, %llu polls, %llu accepted, %llu busy\n", (unsigned long long)kGens,
               (unsigned long long)polls, (unsigned long long)accepted, (unsigned long long)busy);
+}
+
+TEST(FilterChannel, OnePublisherAtATime) {
+  Channel ch("one");
+  { auto created = FilterPublisher::create(ch.loop, kOut, kIn, kOrder); }  // as the daemon does: detached again
+  int pipefd[2];
+  ASSERT_EQ(pipe(pipefd), 0);
+  const pid_t child = fork();
+  if (child == 0) {  // a live trainer
+    auto p = FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
+    char c = 1;
+    (void)!write(pipefd[1], &c, 1);
+    pause();
+    _exit(0);
+  }
+  char c = 0;
+  ASSERT_EQ(read(pipefd[0], &c, 1), 1);
+  try {
+    FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
+    ADD_FAILURE() << "a second publisher attached while the first is alive";
+  } catch (const ShmError& e) {
+    EXPECT_NE(std::string(e.what()).find("another publisher"), std::string::npos) << e.what();
+  }
+  kill(child, SIGKILL);  // killed: its pid stays behind, dead
+  waitpid(child, nullptr, 0);
+  auto p = FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
+  const auto v = ramp(1.f);
+  EXPECT_EQ(p.publish(v.data(), v.size()), 1u);
+  close(pipefd[0]);
+  close(pipefd[1]);
 }

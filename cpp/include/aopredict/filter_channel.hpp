@@ -72,8 +72,12 @@ class FilterPublisher {
   // Creates the segment (O_EXCL, 0600); throws ShmError if it exists or the dims are bad.
   static FilterPublisher create(const std::string& loop, int m_out, int m_in, int order);
   // Re-attaches to an existing segment of these dims (generations continue).
+  // Throws ShmError if another publisher process is still attached: the
+  // channel has one writer.
   static FilterPublisher open(const std::string& loop, int m_out, int m_in, int order);
   FilterPublisher(FilterPublisher&& o) noexcept = default;
+  // Detaches: writer_pid goes back to 0, so that the next publisher may open.
+  ~FilterPublisher();
   FilterPublisher& operator=(FilterPublisher&&) = delete;
   FilterPublisher(const FilterPublisher&) = delete;
 
