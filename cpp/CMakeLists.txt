@@ -7,6 +7,7 @@ add_library(aopredict_core STATIC
   src/shm_stream.cpp
   src/filter_channel.cpp
   src/npy.cpp
+  src/frame_stream.cpp
   src/rtc.cpp
 )
 target_include_directories(aopredict_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

@@ -68,12 +68,27 @@ FilterConsumer open_filter_channel(const std::string& loop, int m, int order) {
 
 }  // namespace
 
-Rtc::Rtc(RtcConfig cfg)
-    : cfg_(checked(std::move(cfg))),
-      wfs_(ShmReader::open(cfg_.loop, cfg_.wfs_stream, std::uint32_t(cfg_.n_wfs))),
-      dm_(ShmWriter::attach(cfg_.loop, "dm", std::uint32_t(cfg_.n_act), kDmSlots)),
-      telemetry_(ShmWriter::attach(cfg_.loop, "telemetry", std::uint32_t(cfg_.n_wfs + cfg_.n_act),
-                                   cfg_.telemetry_slots)),
+Rtc::Streams Rtc::shm_streams(RtcConfig cfg) {
+  cfg = checked(std::move(cfg));
+  Streams s{cfg, nullptr, nullptr, nullptr};
+  s.wfs = std::make_unique<ShmFrameSource>(cfg.loop, cfg.wfs_stream, std::uint32_t(cfg.n_wfs));
+  s.dm = std::make_unique<ShmFrameSink>(cfg.loop, "dm", std::uint32_t(cfg.n_act), kDmSlots);
+  s.telemetry = std::make_unique<ShmFrameSink>(cfg.loop, "telemetry", std::uint32_t(cfg.n_wfs + cfg.n_act),
+                                               cfg.telemetry_slots);
+  return s;
+}
+
+Rtc::Rtc(RtcConfig cfg) : Rtc(shm_streams(std::move(cfg))) {}
+
+Rtc::Rtc(RtcConfig cfg, std::unique_ptr<FrameSource> wfs, std::unique_ptr<FrameSink> dm,
+         std::unique_ptr<FrameSink> telemetry)
+    : Rtc(Streams{checked(std::move(cfg)), std::move(wfs), std::move(dm), std::move(telemetry)}) {}
+
+Rtc::Rtc(Streams st)
+    : cfg_(std::move(st.cfg)),
+      wfs_(std::move(st.wfs)),
+      dm_(std::move(st.dm)),
+      telemetry_(std::move(st.telemetry)),
       status_(ShmWriter::attach(cfg_.loop, "status", kStatusFields, kStatusSlots, ElemType::float64)),
       consumer_(open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order)),
       pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act),
@@ -87,6 +102,10 @@ Rtc::Rtc(RtcConfig cfg)
       staging_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
       sample_t_(kSamples),
       sample_ns_(kSamples) {
+  require(wfs_ && wfs_->n() == std::uint32_t(cfg_.n_wfs), "the WFS source must give n_wfs values per frame");
+  require(dm_ && dm_->n() == std::uint32_t(cfg_.n_act), "the DM sink must take n_act values per frame");
+  require(telemetry_ && telemetry_->n() == std::uint32_t(cfg_.n_wfs + cfg_.n_act),
+          "the telemetry sink must take n_wfs + n_act values per frame");
   if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_wfs);
   last_wfs_ = wfs_->frame_counter();  // start with the next frame, not the backlog
   start_ns_ = monotonic_ns();
@@ -136,11 +155,11 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   if (clipped) clipped_.store(clipped_.load(std::memory_order_relaxed) + 1, std::memory_order_relaxed);
   // 5. DM stream.
   const std::uint64_t gen = generation_.load(std::memory_order_relaxed);
-  dm_.write(command_.data(), a, meta.frame, gen, t_in);
+  dm_->write(command_.data(), a, meta.frame, gen, t_in);
   const std::uint64_t t_out = monotonic_ns();
   // 6. Telemetry [POL | command].
   std::memcpy(record_.data() + n, command_.data(), a * sizeof(float));
-  telemetry_.write(record_.data(), n + a, meta.frame, gen, t_in);
+  telemetry_->write(record_.data(), n + a, meta.frame, gen, t_in);
   const std::uint64_t f = frames_.load(std::memory_order_relaxed);
   sample_t_[f % kSamples].store(t_out, std::memory_order_relaxed);
   sample_ns_[f % kSamples].store(std::uint32_t(std::min<std::uint64_t>(t_out - t_in, 0xffffffffu)),
@@ -159,17 +178,6 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   return true;
 }
 
-bool Rtc::reopen_wfs() noexcept {
-  try {
-    ShmReader r = ShmReader::open(cfg_.loop, cfg_.wfs_stream, std::uint32_t(cfg_.n_wfs));
-    if (r.frame_counter() < last_wfs_) last_wfs_ = r.frame_counter();
-    wfs_.emplace(std::move(r));
-    return true;
-  } catch (...) {
-    return false;
-  }
-}
-
 void Rtc::run(const std::atomic<bool>& stop) {
   start_helper();
   int idle = 0;
@@ -177,7 +185,8 @@ void Rtc::run(const std::atomic<bool>& stop) {
     if (step(std::chrono::milliseconds(100))) {
       idle = 0;
     } else if (++idle >= 10) {  // a second without frames: the plant may have recreated its stream
-      reopen_wfs();
+      wfs_->reconnect();
+      if (wfs_->frame_counter() < last_wfs_) last_wfs_ = wfs_->frame_counter();
       idle = 0;
     }
   }

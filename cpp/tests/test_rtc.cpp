@@ -619,3 +619,73 @@ TEST(Npy, RefusesWhatItCannotRead) {
                                    data), "bad shape");
   EXPECT_NE(npy_error("/nonexistent/aopredict.npy").find("cannot open"), std::string::npos);
 }
+
+namespace {
+
+// An in-memory WFS source and DM sink: what an adapter to another stream
+// library (ImageStreamIO/cacao, a camera SDK) plugs in.
+struct VectorSource final : FrameSource {
+  std::uint32_t n_;
+  std::vector<std::vector<float>> frames;  // frame k+1 is frames[k]
+  explicit VectorSource(std::uint32_t n) : n_(n) {}
+  std::uint32_t n() const noexcept override { return n_; }
+  std::uint64_t frame_counter() const noexcept override { return frames.size(); }
+  ShmStatus wait_next(std::uint64_t after, std::chrono::nanoseconds, std::uint64_t* c, WaitMode) noexcept override {
+    if (frames.size() <= after) return ShmStatus::timeout;
+    *c = frames.size();
+    return ShmStatus::ok;
+  }
+  ShmStatus read_latest(float* out, std::size_t n, FrameMeta* meta) noexcept override {
+    if (frames.empty() || n != n_) return ShmStatus::no_frame;
+    std::copy(frames.back().begin(), frames.back().end(), out);
+    meta->frame = frames.size();
+    return ShmStatus::ok;
+  }
+};
+
+struct VectorSink final : FrameSink {
+  std::uint32_t n_;
+  std::vector<std::vector<float>> written;
+  std::vector<std::uint64_t> tags;
+  explicit VectorSink(std::uint32_t n) : n_(n) { written.reserve(64), tags.reserve(64); }
+  std::uint32_t n() const noexcept override { return n_; }
+  ShmStatus write(const float* d, std::size_t n, std::uint64_t tag, std::uint64_t, std::uint64_t) noexcept override {
+    written.emplace_back(d, d + n);  // a test sink may allocate; the Rtc itself does not
+    tags.push_back(tag);
+    return ShmStatus::ok;
+  }
+};
+
+}  // namespace
+
+TEST(Rtc, RunsOnOtherStreamsThroughTheFrameInterface) {
+  Loop loop("iface");
+  constexpr int n = 4;
+  auto cfg = base_config(loop.name, n, 2);
+  auto src = std::make_unique<VectorSource>(n);
+  auto dm = std::make_unique<VectorSink>(n);
+  auto tel = std::make_unique<VectorSink>(2 * n);
+  VectorSource* s = src.get();
+  VectorSink* d = dm.get();
+  VectorSink* t = tel.get();
+  EXPECT_THROW(Rtc(cfg, std::make_unique<VectorSource>(n + 1), std::make_unique<VectorSink>(n),
+                   std::make_unique<VectorSink>(2 * n)),
+               std::invalid_argument);
+  Rtc rtc(cfg, std::move(src), std::move(dm), std::move(tel));
+  EXPECT_FALSE(rtc.step(1ms));
+  // Identity filter, identity IM, POL delay 2: the plant r = phi - u(t-2).
+  std::vector<float> phi(n);
+  for (int k = 0; k < 10; ++k) {
+    for (int i = 0; i < n; ++i) phi[i] = float(k * 10 + i);
+    std::vector<float> r = phi;
+    if (d->written.size() >= 2)
+      for (int i = 0; i < n; ++i) r[i] -= d->written[d->written.size() - 2][i];
+    s->frames.push_back(r);
+    ASSERT_TRUE(rtc.step(1ms));
+    ASSERT_EQ(t->written.size(), std::size_t(k + 1));
+    for (int i = 0; i < n; ++i) EXPECT_FLOAT_EQ(t->written.back()[i], phi[i]) << "POL at frame " << k;
+    EXPECT_EQ(d->written.back(), std::vector<float>(t->written.back().begin() + n, t->written.back().end()));
+    EXPECT_EQ(d->tags.back(), std::uint64_t(k + 1));
+  }
+  EXPECT_EQ(rtc.frames(), 10u);
+}

@@ -13,7 +13,7 @@
 #include <atomic>
 #include <chrono>
 #include <cstdint>
-#include <optional>
+#include <memory>
 #include <string>
 #include <thread>
 #include <vector>
@@ -22,6 +22,7 @@
 
 #include "aopredict/filter_channel.hpp"
 #include "aopredict/filter_matrix.hpp"
+#include "aopredict/frame_stream.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
 #include "aopredict/shm_stream.hpp"
@@ -59,6 +60,11 @@ class Rtc {
   // of another shape), attaches or creates dm, telemetry, status and the
   // filter channel. Throws std::invalid_argument / ShmError with the reason.
   explicit Rtc(RtcConfig cfg);
+  // The same loop on other WFS/DM/telemetry streams (an adapter to another
+  // stream library); status and the filter channel stay aopredict.<loop>.*.
+  // n must be n_wfs, n_act and n_wfs + n_act (std::invalid_argument).
+  Rtc(RtcConfig cfg, std::unique_ptr<FrameSource> wfs, std::unique_ptr<FrameSink> dm,
+      std::unique_ptr<FrameSink> telemetry);
   ~Rtc();
   Rtc(const Rtc&) = delete;
   Rtc& operator=(const Rtc&) = delete;
@@ -70,8 +76,6 @@ class Rtc {
   // Start / stop the helper thread alone (run() does both).
   void start_helper();
   void stop_helper();
-  // Re-open the WFS stream (after the plant recreated it); false if it fails.
-  bool reopen_wfs() noexcept;
 
   std::uint64_t frames() const noexcept { return frames_.load(std::memory_order_acquire); }
   std::uint64_t missed() const noexcept { return missed_.load(std::memory_order_relaxed); }
@@ -84,12 +88,20 @@ class Rtc {
   const RtcConfig& config() const noexcept { return cfg_; }
 
  private:
+  struct Streams {
+    RtcConfig cfg;
+    std::unique_ptr<FrameSource> wfs;
+    std::unique_ptr<FrameSink> dm, telemetry;
+  };
+  static Streams shm_streams(RtcConfig cfg);
+  explicit Rtc(Streams s);
   void helper_loop();
   void publish_status(std::vector<std::uint32_t>& scratch);
 
   RtcConfig cfg_;
-  std::optional<ShmReader> wfs_;
-  ShmWriter dm_, telemetry_, status_;
+  std::unique_ptr<FrameSource> wfs_;
+  std::unique_ptr<FrameSink> dm_, telemetry_;
+  ShmWriter status_;
   FilterConsumer consumer_;
   PolReconstructor pol_;
   Predictor predictor_;

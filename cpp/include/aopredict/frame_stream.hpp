@@ -1,0 +1,77 @@
+#pragma once
+// The real-time loop's view of its frame streams. The Rtc reads WFS frames
+// from a FrameSource and writes DM commands and telemetry to FrameSinks; the
+// shared-memory streams are one implementation (ShmFrameSource/ShmFrameSink),
+// and an ImageStreamIO/cacao or camera-SDK adapter is another, without any
+// change to the loop. Per-frame calls must not allocate, lock or throw.
+#include <chrono>
+#include <cstddef>
+#include <cstdint>
+#include <optional>
+#include <string>
+
+#include "aopredict/shm_stream.hpp"
+
+namespace aopredict {
+
+class FrameSource {
+ public:
+  virtual ~FrameSource() = default;
+  virtual std::uint32_t n() const noexcept = 0;
+  // Frames published so far (the newest frame's number).
+  virtual std::uint64_t frame_counter() const noexcept = 0;
+  // Wait until frame_counter() > after; ok, or timeout.
+  virtual ShmStatus wait_next(std::uint64_t after, std::chrono::nanoseconds timeout, std::uint64_t* counter,
+                              WaitMode mode) noexcept = 0;
+  // Copy the newest frame (n values) and its metadata.
+  virtual ShmStatus read_latest(float* out, std::size_t n, FrameMeta* meta) noexcept = 0;
+  // Called after a second without frames: reconnect if the producer restarted.
+  virtual void reconnect() noexcept {}
+};
+
+class FrameSink {
+ public:
+  virtual ~FrameSink() = default;
+  virtual std::uint32_t n() const noexcept = 0;
+  virtual ShmStatus write(const float* data, std::size_t n, std::uint64_t tag, std::uint64_t aux,
+                          std::uint64_t source_ns) noexcept = 0;
+};
+
+// aopredict.<loop>.<stream> read with ShmReader; reconnect() re-opens it (the
+// plant may have recreated it).
+class ShmFrameSource final : public FrameSource {
+ public:
+  // Throws ShmError if the stream is missing, invalid or not n values per frame.
+  ShmFrameSource(std::string loop, std::string stream, std::uint32_t n);
+  std::uint32_t n() const noexcept override { return reader_->n(); }
+  std::uint64_t frame_counter() const noexcept override { return reader_->frame_counter(); }
+  ShmStatus wait_next(std::uint64_t after, std::chrono::nanoseconds timeout, std::uint64_t* counter,
+                      WaitMode mode) noexcept override {
+    return reader_->wait_next(after, timeout, counter, mode);
+  }
+  ShmStatus read_latest(float* out, std::size_t n, FrameMeta* meta) noexcept override {
+    return reader_->read_latest(out, n, meta);
+  }
+  void reconnect() noexcept override;
+
+ private:
+  std::string loop_, stream_;
+  std::optional<ShmReader> reader_;
+};
+
+// aopredict.<loop>.<stream> written with ShmWriter::attach (re-attached after a crash).
+class ShmFrameSink final : public FrameSink {
+ public:
+  ShmFrameSink(const std::string& loop, const std::string& stream, std::uint32_t n, std::uint32_t slots)
+      : writer_(ShmWriter::attach(loop, stream, n, slots)) {}
+  std::uint32_t n() const noexcept override { return writer_.n(); }
+  ShmStatus write(const float* data, std::size_t n, std::uint64_t tag, std::uint64_t aux,
+                  std::uint64_t source_ns) noexcept override {
+    return writer_.write(data, n, tag, aux, source_ns);
+  }
+
+ private:
+  ShmWriter writer_;
+};
+
+}  // namespace aopredict
