@@ -111,23 +111,28 @@ def test_load_huge_naxis1_is_filter_error(tmp_path):
         aopredict.Filter.load(path)
 
 
-def test_load_huge_naxis_returns_quickly(tmp_path):
-    path = filter_file(tmp_path, "NAXIS", "1000000000")
+class TooLong(BaseException):  # not an Exception: Filter.load would turn that into FilterError
+    pass
 
-    class TooLong(BaseException):  # not an OSError: Filter.load would turn that into FilterError
-        pass
 
+def load_within(path, seconds=5.0):
+    """Filter.load(path), failing (not hanging) if it runs longer than ``seconds``."""
     def too_long(signum, frame):
-        raise TooLong("Filter.load still running after 5 s")
+        raise TooLong(f"Filter.load still running after {seconds} s")
 
     old = signal.signal(signal.SIGALRM, too_long)
-    signal.setitimer(signal.ITIMER_REAL, 5.0)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
     try:
-        with pytest.raises(aopredict.FilterError):
-            aopredict.Filter.load(path)
+        return aopredict.Filter.load(path)
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
+
+
+def test_load_huge_naxis_returns_quickly(tmp_path):
+    path = filter_file(tmp_path, "NAXIS", "1000000000")
+    with pytest.raises(aopredict.FilterError):
+        load_within(path)
 
 
 def test_attach_after_crash_mid_publish(tmp_path):
@@ -154,3 +159,20 @@ def test_attach_after_crash_mid_publish(tmp_path):
             assert got is not None and got[0] == gen, f"generation {gen}: {con.last_status}"
     finally:
         _core.filter_channel_unlink(loop)
+
+
+def test_load_extension_with_huge_naxis_is_refused_at_once(tmp_path):
+    """Found by the 10⁵-input run: astropy reads every HDU, so an appended extension
+    declaring NAXIS = 10⁹ hung Filter.load; a filter file is exactly one HDU."""
+    path = filter_file(tmp_path)
+    ext = "".join(c.ljust(80) for c in ("XTENSION= 'IMAGE   '", "BITPIX  =                  -32",
+                                        "NAXIS   =           1000000000", "END"))
+    path.write_bytes(path.read_bytes() + ext.ljust(2880).encode())
+    with pytest.raises(aopredict.FilterError, match="one HDU"):
+        load_within(path)
+    (tmp_path / "b").mkdir()
+    valid = filter_file(tmp_path / "b")
+    with open(valid, "ab") as f:
+        f.write(b"\0" * 10)
+    with pytest.raises(aopredict.FilterError, match="one HDU"):
+        aopredict.Filter.load(valid)

@@ -397,8 +397,8 @@ class Filter:
 # --- filter averaging (§3.3) ---
 
 def _check_primary_header(path):
-    """Refuse, before astropy parses it, a header whose NAXIS or data size cannot be a
-    filter in this file (astropy would loop over 10⁹ axes or allocate the array)."""
+    """Refuse, before astropy parses it, a file that is not exactly one HDU with a sane
+    NAXIS (astropy would loop over 10⁹ axes, of any HDU, or allocate a huge array)."""
     with open(path, "rb") as f:
         head = f.read(2880 * 16)
         size = os.fstat(f.fileno()).st_size
@@ -415,8 +415,10 @@ def _check_primary_header(path):
         if not isinstance(axis, int) or axis < 0:
             raise FilterError(f"NAXIS{k} = {axis!r}")
         n *= axis
-    if n > size:
-        raise FilterError(f"the header declares {n} data bytes, the file has {size}")
+    expected = (end // 2880 + 1) * 2880 + -(-n // 2880) * 2880  # header + data, in 2880-byte blocks
+    if size != expected:
+        raise FilterError(f"the file has {size} bytes; one HDU with this header has {expected} "
+                          "(a filter file is one HDU: truncated, or more follows)")
 
 
 def _check_compatible(filters):
