@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "aopredict/filter_channel.hpp"
+#include "aopredict/rtc.hpp"
 #include "aopredict/shm_stream.hpp"
 #include "common.hpp"
 
@@ -320,6 +321,9 @@ requires that many values per frame.)")
   mod.def("shm_inspect", &inspect_segment, py::arg("name"),
           "Header of segment `name` (aopredict.<loop>.<stream>) as a dict: kind ('stream', 'filter' or "
           "'unknown'), valid, error (why not valid), mode, uid and every header field. Read-only.");
+  py::tuple status_fields(std::size_t(aopredict::kStatusFields));
+  for (int i = 0; i < aopredict::kStatusFields; ++i) status_fields[std::size_t(i)] = aopredict::kStatusFieldNames[i];
+  mod.attr("STATUS_FIELDS") = status_fields;  // the daemon's status stream values, in order
   mod.def("monotonic_ns", &aopredict::monotonic_ns, "CLOCK_MONOTONIC in ns, the clock of the frame timestamps.");
   mod.def("process_alive", &aopredict::process_alive, py::arg("pid"), "True if process `pid` exists.");
 

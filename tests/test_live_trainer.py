@@ -263,7 +263,8 @@ def test_run_live_reads_the_ring_and_publishes_through_the_filter_channel(tmp_pa
     import os
     import threading
 
-    from aopredict.rtc.trainer import STATUS_FIELDS, run_live
+    from aopredict.rtc.status import STATUS_FIELDS
+    from aopredict.rtc.trainer import run_live
 
     core = _core_with_shm()
     loop = f"test_live_{os.getpid()}"

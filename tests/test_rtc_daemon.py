@@ -18,9 +18,9 @@ from astropy.io import fits
 from aopredict import _core
 from aopredict.rtc.config import LoopConfig, daemon_command, load_config
 from aopredict.rtc.shm_tool import remove_loop
+from aopredict.rtc.status import STATUS_FIELDS, read_status
 
 N, ORDER, CLIP = 8, 2, 50.0
-STATUS_FRAMES, STATUS_GEN, STATUS_BAD, STATUS_REJECTS, STATUS_CLIPPED = 0, 3, 2, 4, 11
 
 
 @pytest.fixture
@@ -77,9 +77,8 @@ def open_when_ready(loop, stream):
 
 
 def status(loop):
-    """The daemon's latest status values (zeros before the first)."""
-    values = _core.ShmReader(loop, "status").read_latest()[1]
-    return np.zeros(18) if values is None else values
+    """The daemon's latest status values by name (zeros before the first)."""
+    return read_status(loop) or dict.fromkeys(STATUS_FIELDS, 0.0)
 
 
 def filter_for(generation):
@@ -140,16 +139,16 @@ def test_trainer_killed_100_times_daemon_keeps_its_last_good_filter(loop, tmp_pa
             os.kill(pid, signal.SIGKILL)
             os.waitpid(pid, 0)
             assert daemon.poll() is None
-        frames_before = status(loop)[STATUS_FRAMES]
+        frames_before = status(loop)["frames"]
         check_commands(loop)
         # The next trainer publishes normally and the daemon adopts it.
         pub = _core.FilterPublisher(loop, N, N, ORDER, attach=True)
         gen = pub.publish(filter_for(pub.generation + 1))
-        wait_for(lambda: status(loop)[STATUS_GEN] == gen)
-        wait_for(lambda: status(loop)[STATUS_FRAMES] > frames_before + 100)
+        wait_for(lambda: status(loop)["generation"] == gen)
+        wait_for(lambda: status(loop)["frames"] > frames_before + 100)
         meta = check_commands(loop)
         assert meta[-1, 4] == gen
-        assert status(loop)[STATUS_REJECTS] == 0
+        assert status(loop)["rejects"] == 0
     finally:
         plant.stop.set()
         plant.join()
@@ -165,7 +164,7 @@ def test_daemon_killed_restarted_daemon_reattaches(loop, tmp_path):
         open_when_ready(loop, "status")
         pub = _core.FilterPublisher(loop, N, N, ORDER, attach=True)
         gen = pub.publish(filter_for(pub.generation + 1))
-        wait_for(lambda: status(loop)[STATUS_GEN] == gen)
+        wait_for(lambda: status(loop)["generation"] == gen)
         dm = _core.ShmReader(loop, "dm")
         before = dm.frame_counter
         daemon.send_signal(signal.SIGKILL)
@@ -174,12 +173,12 @@ def test_daemon_killed_restarted_daemon_reattaches(loop, tmp_path):
         daemon = start_daemon(loop, tmp_path)
         # Same segments, counters carry on, the published filter is taken up again.
         wait_for(lambda: dm.frame_counter > before + 200)
-        wait_for(lambda: status(loop)[STATUS_GEN] == gen)
+        wait_for(lambda: status(loop)["generation"] == gen)
         assert _core.ShmReader(loop, "dm").writer_pid == daemon.pid
         check_commands(loop)
         # The trainer carries on with the same publisher.
         gen2 = pub.publish(filter_for(pub.generation + 1))
-        wait_for(lambda: status(loop)[STATUS_GEN] == gen2)
+        wait_for(lambda: status(loop)["generation"] == gen2)
         assert plant.is_alive()
     finally:
         plant.stop.set()
@@ -203,18 +202,18 @@ def test_bad_frames_and_filters_are_refused_and_counted(loop, tmp_path):
     daemon = start_daemon(loop, tmp_path)
     try:
         open_when_ready(loop, "status")
-        wait_for(lambda: status(loop)[STATUS_BAD] >= 9)
+        wait_for(lambda: status(loop)["bad_frames"] >= 9)
         pub = _core.FilterPublisher(loop, N, N, ORDER, attach=True)
         gen = pub.publish(filter_for(1))
-        wait_for(lambda: status(loop)[STATUS_GEN] == gen)
+        wait_for(lambda: status(loop)["generation"] == gen)
         nan_filter = filter_for(2)
         nan_filter[3, 5] = np.nan
         pub.publish(nan_filter)
-        wait_for(lambda: status(loop)[STATUS_REJECTS] >= 1)
+        wait_for(lambda: status(loop)["rejects"] >= 1)
         time.sleep(0.2)
         s = status(loop)
-        assert s[STATUS_GEN] == gen  # the old filter stays
-        assert s[STATUS_CLIPPED] > 0
+        assert s["generation"] == gen  # the old filter stays
+        assert s["clipped"] > 0
         tel = _core.ShmReader(loop, "telemetry")
         frames, meta = tel.read_range(1, tel.frame_counter)
         cmd = frames[:, N:]
@@ -242,7 +241,7 @@ def test_sigterm_exits_cleanly_with_a_summary(loop, tmp_path):
     daemon = start_daemon(loop, tmp_path)
     try:
         open_when_ready(loop, "status")
-        wait_for(lambda: status(loop)[STATUS_FRAMES] > 50)
+        wait_for(lambda: status(loop)["frames"] > 50)
     finally:
         plant.stop.set()
         plant.join()

@@ -53,6 +53,10 @@ enum StatusField : int {
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   kStatusFields
 };
+// Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
+inline constexpr const char* kStatusFieldNames[kStatusFields] = {
+    "frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps", "p50_us", "p99_us", "p999_us",
+    "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order"};
 
 class Rtc {
  public:

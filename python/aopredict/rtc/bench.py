@@ -30,10 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-#: docs/rtc.md: the status stream's float64 values, in this order.
-STATUS_FIELDS = ("frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps",
-                 "p50_us", "p99_us", "p999_us", "max_us", "rate_hz", "clipped", "pid",
-                 "uptime_s", "wait_futex", "accepted", "lag", "order")
+from .status import read_status
+
 STREAMS = ("wfs", "dm", "telemetry", "status", "filter", "truth")
 MISSED = 0xFFFFFFFF
 #: Targets of issue 4 (1 kHz, 400 × 12, spin wait), for reports; never asserted by tests.
@@ -99,19 +97,6 @@ def percentiles(lat_us: np.ndarray) -> dict:
 def _stats(values) -> dict:
     v = np.asarray(values, dtype=float)
     return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
-
-
-def read_status(loop: str) -> dict | None:
-    """The daemon's latest status record as a dict (docs/rtc.md), None if none yet."""
-    from .. import _core
-    try:
-        r = _core.ShmReader(loop, "status")
-        _, values = r.read_latest()
-    except (ValueError, RuntimeError, OSError):
-        return None
-    if values is None:
-        return None
-    return dict(zip(STATUS_FIELDS, (float(x) for x in np.asarray(values)[:len(STATUS_FIELDS)])))
 
 
 def rss_kb(pid: int) -> int | None:

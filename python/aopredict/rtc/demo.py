@@ -22,12 +22,12 @@ from .._core import ShmReader
 from ..sim.pupil import Pupil
 from .config import LoopConfig, daemon_command
 from .shm_tool import remove_loop
+from .status import STATUS_FIELDS, read_status
 
 #: Seconds after the start that are left out of the integrator level (loop settling).
 SETTLE_S = 2.0
 #: The predictive level is measured over this many final seconds.
 FINAL_S = 20.0
-STATUS = {"frames": 0, "missed": 1, "generation": 3, "p50_us": 6, "p99_us": 7}
 
 
 def _python(*args: str) -> list[str]:
@@ -77,12 +77,13 @@ class _Watch:
         self.n_wfs = n_wfs
         self.truth = _open(loop, "truth", 60.0)
         self.telemetry = _open(loop, "telemetry", 30.0)
-        self.status = _open(loop, "status", 30.0)
+        _open(loop, "status", 30.0)  # the daemon is up
         self.t_ns: list[np.ndarray] = []
         self.rms_nm: list[np.ndarray] = []
         self.first_filter_ns: int | None = None
         self._truth_next = self._tele_next = 1
-        self.last_status = np.zeros(18)
+        self.loop = loop
+        self.last_status = dict.fromkeys(STATUS_FIELDS, 0.0)
 
     def poll(self) -> None:
         frames, meta = self.truth.read_range(self._truth_next, self.truth.frame_counter)
@@ -95,9 +96,7 @@ class _Watch:
             self._tele_next = int(meta[-1, 0]) + 1
             if self.first_filter_ns is None and np.any(meta[:, 4] > 0):
                 self.first_filter_ns = int(meta[np.argmax(meta[:, 4] > 0), 1])
-        _, status = self.status.read_latest()
-        if status is not None:
-            self.last_status = status
+        self.last_status = read_status(self.loop) or self.last_status
 
     def series(self) -> tuple[np.ndarray, np.ndarray]:
         if not self.t_ns:
@@ -157,7 +156,7 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
                                         stdout=logs["rtc"], stderr=subprocess.STDOUT)
         watch = _Watch(loop, n_wfs)  # the daemon's segments exist from here on
         # The trainer joins once the loop has settled (its first second is a transient).
-        while watch.last_status[STATUS["frames"]] < 1000 * SETTLE_S:
+        while watch.last_status["frames"] < 1000 * SETTLE_S:
             time.sleep(0.1)
             watch.poll()
         # One BLAS thread, low priority: training is background work.
@@ -182,9 +181,9 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
             if not quiet:
                 recent = rms[-200:]
                 print(f"\r t={elapsed:5.1f} s  residual {np.sqrt(np.mean(recent ** 2)):7.1f} nm  "
-                      f"filter gen {int(s[STATUS['generation']]):3d}  latency p50 "
-                      f"{s[STATUS['p50_us']]:5.1f} us p99 {s[STATUS['p99_us']]:6.1f} us  "
-                      f"frames {int(s[STATUS['frames']]):6d}", end="", flush=True)
+                      f"filter gen {int(s['generation']):3d}  latency p50 "
+                      f"{s['p50_us']:5.1f} us p99 {s['p99_us']:6.1f} us  "
+                      f"frames {int(s['frames']):6d}", end="", flush=True)
             if elapsed >= duration_s:
                 break
     except KeyboardInterrupt:
@@ -212,11 +211,11 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
         "integrator_residual_nm": integrator,
         "predictive_residual_nm": predictive,
         "gain": integrator / predictive if first_s is not None else None,
-        "frames": int(s[STATUS["frames"]]),
-        "missed_frames": int(s[STATUS["missed"]]),
-        "filter_generation": int(s[STATUS["generation"]]),
-        "latency_p50_us": float(s[STATUS["p50_us"]]),
-        "latency_p99_us": float(s[STATUS["p99_us"]]),
+        "frames": int(s["frames"]),
+        "missed_frames": int(s["missed_frames"]),
+        "filter_generation": int(s["generation"]),
+        "latency_p50_us": float(s["p50_us"]),
+        "latency_p99_us": float(s["p99_us"]),
         "n_wfs": n_wfs,
         "duration_s": end_s,
         "exit_codes": codes,

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import threading
 import time
@@ -37,6 +36,7 @@ import numpy as np
 
 from ..sim.atmosphere import PAPER_PROFILE, FrozenFlowAtmosphere, rms_nm, scale_to_rms_nm
 from ..sim.pupil import Pupil
+from .signals import stop_on_signals
 
 #: Slots of the plant's streams (docs/rtc.md).
 WFS_SLOTS = 64
@@ -519,12 +519,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """``aopredict plant``: build the plant, run it until done or SIGINT/SIGTERM."""
-    stop = threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
-    try:
+    with stop_on_signals() as stop:
         plant = Plant(loop=args.loop, n_across=args.n_across, rate_hz=args.rate_hz,
                       lag=args.lag, noise_nm=args.noise_nm, input_rms_nm=args.input_rms_nm,
                       r0_m=args.r0_m, seed=args.seed, duration_s=args.duration_s)
@@ -533,9 +528,6 @@ def main(args: argparse.Namespace) -> int:
                   f"{plant.rate_hz:g} Hz, lag {plant.lag:g}, atmosphere in "
                   f"{plant.atmosphere_s:.1f} s", flush=True)
         result = run(plant, stop=stop, quiet=args.quiet, unlink=args.unlink)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     if not args.quiet:
         print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                        for k, v in result.items()), flush=True)

@@ -40,8 +40,6 @@ import argparse
 import collections
 import math
 import os
-import signal
-import threading
 import time
 from dataclasses import dataclass, replace
 from typing import Callable
@@ -53,6 +51,8 @@ from ..gram import NormalEquations, normal_equations, row_range
 from ..solve import solve
 from ..training import _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
+from .signals import stop_on_signals
+from .status import read_status
 
 #: Default largest noise gain ΣF² of any output row (§2.4): white measurement noise of variance
 #: σ² comes out of the filter with variance ``noise_gain·σ²``. The integrator (identity) has 1.
@@ -67,12 +67,6 @@ WINDOW_S = 60.0
 MIN_TRAIN_BLOCKS = 3
 #: Default number of recent block filters averaged (§3.3).
 AVERAGE = 3
-#: Status stream fields (docs/rtc.md), in order.
-STATUS_FIELDS = (
-    "frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps", "p50_us",
-    "p99_us", "p999_us", "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex",
-    "accepted", "lag", "order",
-)
 #: Telemetry meta columns (``ShmReader.read_range``).
 META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX = range(5)
 
@@ -480,10 +474,10 @@ def _stopper(stop) -> Callable[[], bool]:
 
 def _status(core, loop: str) -> dict:
     """The daemon's latest status values by name."""
-    _, values = core.ShmReader(loop, "status").read_latest()
-    if values is None:
-        raise RuntimeError(f"loop {loop!r}: the daemon has not written a status frame yet")
-    return dict(zip(STATUS_FIELDS, (float(v) for v in values)))
+    status = read_status(loop, core)
+    if status is None:
+        raise RuntimeError(f"loop {loop!r}: no status frame from the daemon (is it running?)")
+    return status
 
 
 def _filter_in_use(core, loop, m_out, m_in, order, lag, log) -> Filter:
@@ -689,23 +683,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run :func:`run_live` from parsed :func:`add_arguments` options; SIGINT/SIGTERM stop it."""
-    stop = threading.Event()
-    handlers = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            handlers[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
-        counts = run_live(args.loop, lag=args.lag, interval_s=args.interval_s,
-                          average=args.average, window_s=args.window_s,
-                          noise_gain_max=args.noise_gain_max, save_dir=args.save_dir,
-                          duration_s=args.duration_s, stop=stop,
-                          log=lambda line: print(line, flush=True))
+        with stop_on_signals() as stop:
+            counts = run_live(args.loop, lag=args.lag, interval_s=args.interval_s,
+                              average=args.average, window_s=args.window_s,
+                              noise_gain_max=args.noise_gain_max, save_dir=args.save_dir,
+                              duration_s=args.duration_s, stop=stop,
+                              log=lambda line: print(line, flush=True))
     except (RuntimeError, ValueError) as exc:
         print(f"aopredict train --live: {exc}", flush=True)
         return 1
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
     print(f"stopped: {counts['blocks']} blocks, {counts['published']} published, "
           f"{counts['refused']} refused, {counts['lost_frames']} frames lost, "
           f"generation {counts['generation']}", flush=True)
