@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .shm_tool import remove_loop
 from .status import read_status
 
-STREAMS = ("wfs", "dm", "telemetry", "status", "filter", "truth")
 MISSED = 0xFFFFFFFF
 #: Targets of issue 4 (1 kHz, 400 × 12, spin wait), for reports; never asserted by tests.
 TARGETS = {"p50_us": 30.0, "p999_us": 250.0, "max_rate_hz": 3000.0}
@@ -108,30 +108,6 @@ def rss_kb(pid: int) -> int | None:
     except OSError:
         return None
     return None
-
-
-def remove_segments(loop: str) -> list[str]:
-    """Remove every ``/dev/shm/aopredict.<loop>.*``; the names removed."""
-    from .. import _core
-    removed = []
-    for s in STREAMS:
-        try:
-            if _core.shm_unlink(loop, s):
-                removed.append(f"aopredict.{loop}.{s}")
-        except Exception:
-            pass
-    prefix = f"aopredict.{loop}."
-    try:
-        for n in os.listdir("/dev/shm"):
-            if n.startswith(prefix):
-                try:
-                    os.unlink(os.path.join("/dev/shm", n))
-                    removed.append(n)
-                except OSError:
-                    pass
-    except OSError:
-        pass
-    return removed
 
 
 def unique_loop(prefix: str = "bench") -> str:
@@ -296,7 +272,7 @@ def _session(n_wfs: int, order: int, wait: str, cpus: tuple, work) -> tuple[dict
     finally:
         if daemon is not None:
             daemon.close()
-        remove_segments(loop)
+        remove_loop(loop)
 
 
 def bench_rtc(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
@@ -486,7 +462,7 @@ def soak(duration_s: float = 600.0, n_wfs: int = 400, order: int = 12, rate_hz: 
             emu.wait()
         if daemon is not None:
             daemon.close()
-        remove_segments(loop)
+        remove_loop(loop)
         shutil.rmtree(out_dir, ignore_errors=True)
     missed = int(line["missed"]) + int(final.get("missed_frames", 0))
     kb = [k for _, k in rss if k is not None]
