@@ -1,9 +1,7 @@
 // Two-slot filter channel: round trip, CRC / NaN / dims refused, and a
 // publisher thread racing a polling consumer (no torn filter ever accepted).
 #include <gtest/gtest.h>
-#include <signal.h>
 #include <sys/stat.h>
-#include <sys/wait.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -17,6 +15,9 @@
 #include <vector>
 
 #include "aopredict/filter_channel.hpp"
+#include "test_util.hpp"
+
+using testutil::error_of;
 
 using namespace aopredict;
 
@@ -42,15 +43,6 @@ std::vector<float> ramp(float scale) {
   std::vector<float> v(kN);
   for (int i = 0; i < kN; ++i) v[i] = scale * float(i + 1);
   return v;
-}
-
-std::string error_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (const std::exception& e) {
-    return e.what();
-  }
-  return "";
 }
 
 }  // namespace
@@ -232,29 +224,18 @@ TEST(FilterChannel, TortureNoTornFilterIsEverAccepted) {
 TEST(FilterChannel, OnePublisherAtATime) {
   Channel ch("one");
   { auto created = FilterPublisher::create(ch.loop, kOut, kIn, kOrder); }  // as the daemon does: detached again
-  int pipefd[2];
-  ASSERT_EQ(pipe(pipefd), 0);
-  const pid_t child = fork();
-  if (child == 0) {  // a live trainer
+  testutil::HoldingChild trainer([&](const std::function<void()>& ready) {  // a live trainer
     auto p = FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
-    char c = 1;
-    (void)!write(pipefd[1], &c, 1);
-    pause();
-    _exit(0);
-  }
-  char c = 0;
-  ASSERT_EQ(read(pipefd[0], &c, 1), 1);
+    ready();
+  });
   try {
     FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
     ADD_FAILURE() << "a second publisher attached while the first is alive";
   } catch (const ShmError& e) {
     EXPECT_NE(std::string(e.what()).find("another publisher"), std::string::npos) << e.what();
   }
-  kill(child, SIGKILL);  // killed: its pid stays behind, dead
-  waitpid(child, nullptr, 0);
+  trainer.kill();  // killed: its pid stays behind, dead
   auto p = FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
   const auto v = ramp(1.f);
   EXPECT_EQ(p.publish(v.data(), v.size()), 1u);
-  close(pipefd[0]);
-  close(pipefd[1]);
 }

@@ -25,10 +25,12 @@
 #include "aopredict/filter_channel.hpp"
 #include "aopredict/npy.hpp"
 #include "aopredict/rtc.hpp"
+#include "test_util.hpp"
 #include "aopredict/shm_stream.hpp"
 
 using namespace aopredict;
 using namespace std::chrono_literals;
+using testutil::error_of;
 
 #if defined(__SANITIZE_ADDRESS__)
 #define AOPREDICT_TEST_ASAN 1
@@ -96,15 +98,6 @@ bool step_until_generation(ShmWriter& wfs, Rtc& rtc, const std::vector<float>& s
     std::this_thread::sleep_for(50us);
   }
   return false;
-}
-
-std::string error_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (const std::exception& e) {
-    return e.what();
-  }
-  return "";
 }
 
 }  // namespace

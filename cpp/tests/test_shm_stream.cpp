@@ -1,7 +1,6 @@
 // Shared-memory frame stream: round trip, header validation, seqlock under a
 // concurrent writer, permissions, futex wait.
 #include <gtest/gtest.h>
-#include <signal.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -9,12 +8,14 @@
 #include <atomic>
 #include <cstddef>
 #include <cstring>
+#include <functional>
 #include <chrono>
 #include <string>
 #include <thread>
 #include <vector>
 
 #include "aopredict/shm_stream.hpp"
+#include "test_util.hpp"
 
 using namespace aopredict;
 using namespace std::chrono_literals;
@@ -411,29 +412,18 @@ TEST(ShmStream, AttachAfterWriterDied) {
 
 TEST(ShmStream, AttachRefusedWhileWriterAlive) {
   Segment seg("live");
-  int pipefd[2];
-  ASSERT_EQ(pipe(pipefd), 0);
-  const pid_t child = fork();
-  if (child == 0) {
+  testutil::HoldingChild writer([&](const std::function<void()>& ready) {
     auto w = ShmWriter::create(seg.loop, seg.stream, 2, 4);
-    char c = 1;
-    (void)!write(pipefd[1], &c, 1);
-    pause();
-    _exit(0);
-  }
-  char c = 0;
-  ASSERT_EQ(read(pipefd[0], &c, 1), 1);
+    ready();
+  });
   try {
     ShmWriter::attach(seg.loop, seg.stream, 2, 4);
     ADD_FAILURE() << "attached while the writer is alive";
   } catch (const ShmError& e) {
     EXPECT_NE(std::string(e.what()).find("still running"), std::string::npos) << e.what();
   }
-  kill(child, SIGKILL);
-  waitpid(child, nullptr, 0);
+  writer.kill();
   EXPECT_NO_THROW(ShmWriter::attach(seg.loop, seg.stream, 2, 4));
-  close(pipefd[0]);
-  close(pipefd[1]);
 }
 
 TEST(ShmStream, AttachCreatesWhenMissing) {
