@@ -97,16 +97,9 @@ std::uint64_t filter_total_size(std::uint32_t capacity) noexcept {
 }
 
 std::string validate_filter_header(const FilterHeader& h, std::uint64_t segment_size) {
-  if (segment_size < sizeof(FilterHeader))
-    return "segment too small for a header (" + std::to_string(segment_size) + " < " +
-           std::to_string(sizeof(FilterHeader)) + " bytes)";
-  if (h.magic != kFilterMagic) return "bad magic (not an aopredict filter channel, or still being created)";
-  if (h.version != kFilterVersion)
-    return "unsupported format version " + std::to_string(h.version) + " (expected " +
-           std::to_string(kFilterVersion) + ")";
-  if (h.header_size != sizeof(FilterHeader))
-    return "bad header size " + std::to_string(h.header_size) + " (expected " +
-           std::to_string(sizeof(FilterHeader)) + ")";
+  std::string why =
+      shm_util::check_header_prefix(h, segment_size, kFilterMagic, kFilterVersion, "filter channel");
+  if (!why.empty()) return why;
   if (h.elem_type != std::uint32_t(ElemType::float32))
     return "unsupported element type " + std::to_string(h.elem_type) + " (only float32 = 1)";
   if (h.m_out == 0 || h.m_in < h.m_out || h.order == 0)

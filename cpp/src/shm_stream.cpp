@@ -105,16 +105,8 @@ std::uint64_t shm_total_size(std::uint32_t n, std::uint32_t slots, ElemType type
 }
 
 std::string validate_header(const ShmHeader& h, std::uint64_t segment_size) {
-  if (segment_size < sizeof(ShmHeader))
-    return "segment too small for a header (" + std::to_string(segment_size) + " < " +
-           std::to_string(sizeof(ShmHeader)) + " bytes)";
-  if (h.magic != kShmMagic) return "bad magic (not an aopredict stream, or still being created)";
-  if (h.version != kShmVersion)
-    return "unsupported format version " + std::to_string(h.version) + " (expected " + std::to_string(kShmVersion) +
-           ")";
-  if (h.header_size != sizeof(ShmHeader))
-    return "bad header size " + std::to_string(h.header_size) + " (expected " + std::to_string(sizeof(ShmHeader)) +
-           ")";
+  std::string why = shm_util::check_header_prefix(h, segment_size, kShmMagic, kShmVersion, "stream");
+  if (!why.empty()) return why;
   if (elem_size(h.elem_type) == 0)
     return "unsupported element type " + std::to_string(h.elem_type) + " (float32 = 1, float64 = 2)";
   const auto type = ElemType(h.elem_type);
