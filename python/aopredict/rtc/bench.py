@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import installed_program
 from .shm_tool import remove_loop
 from .status import read_status
 
@@ -46,17 +47,6 @@ class BenchError(RuntimeError):
 
 
 # --- helpers ---
-
-def binary(name: str) -> str:
-    """Path of an installed program: next to ``sys.executable``, else on PATH."""
-    here = Path(sys.executable).parent / name
-    if here.is_file() and os.access(here, os.X_OK):
-        return str(here)
-    found = shutil.which(name)
-    if found is None:
-        raise BenchError(f"{name} not found next to {sys.executable} nor on PATH")
-    return found
-
 
 def _pdeathsig() -> None:  # child side of Popen: die with the parent (Linux)
     try:
@@ -123,7 +113,7 @@ class Daemon:
                  cpu: int | None = None, extra: list[str] | None = None):
         self.loop = loop
         self.log = tempfile.TemporaryFile(mode="w+")
-        cmd = [binary("aopredict-rtc"), "--loop", loop, "--n-wfs", str(n_wfs), "--order",
+        cmd = [installed_program("aopredict-rtc"), "--loop", loop, "--n-wfs", str(n_wfs), "--order",
                str(order), "--clip", "1e6", "--wait", wait]
         if cpu is not None:
             cmd += ["--cpu", str(cpu)]
@@ -178,7 +168,7 @@ def emulate(loop: str, n: int, frames: int, rate_hz: float, cpu: int | None = No
     """Run the emulator once; (its JSON line, latencies in ns as uint32, MISSED when missed)."""
     with tempfile.TemporaryDirectory(prefix="aopredict-bench-") as tmp:
         out = os.path.join(tmp, "lat.bin")
-        cmd = [binary("aopredict-wfs-emulator"), "--loop", loop, "--n", str(n), "--frames",
+        cmd = [installed_program("aopredict-wfs-emulator"), "--loop", loop, "--n", str(n), "--frames",
                str(frames), "--rate-hz", f"{rate_hz:g}", "--out", out]
         if cpu is not None:
             cmd += ["--cpu", str(cpu)]
@@ -421,7 +411,7 @@ def soak(duration_s: float = 600.0, n_wfs: int = 400, order: int = 12, rate_hz: 
     rss, published, t0 = [], 0, time.monotonic()
     try:
         daemon = Daemon(loop, n_wfs, order, wait=wait, cpu=cpus[1])
-        cmd = [binary("aopredict-wfs-emulator"), "--loop", loop, "--n", str(n_wfs), "--frames",
+        cmd = [installed_program("aopredict-wfs-emulator"), "--loop", loop, "--n", str(n_wfs), "--frames",
                str(frames), "--rate-hz", f"{rate_hz:g}", "--out", out]
         if cpus[0] is not None:
             cmd += ["--cpu", str(cpus[0])]

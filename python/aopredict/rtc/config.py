@@ -136,13 +136,21 @@ def _filter_matrix(config: LoopConfig) -> np.ndarray:
     return np.ascontiguousarray(filt.matrix, dtype=np.float32)
 
 
+def installed_program(name: str) -> str:
+    """Path of a program installed with the package: next to ``sys.executable``, else on PATH."""
+    here = Path(sys.executable).parent / name
+    if here.is_file() and os.access(here, os.X_OK):
+        return str(here)
+    found = shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f"{name} is not installed next to {sys.executable} nor on PATH "
+                                "(pip install the package)")
+    return found
+
+
 def rtc_binary() -> str:
     """Path of the installed ``aopredict-rtc``."""
-    here = Path(sys.executable).parent / "aopredict-rtc"
-    found = str(here) if here.exists() else shutil.which("aopredict-rtc")
-    if not found:
-        raise FileNotFoundError("aopredict-rtc is not installed (pip install the package)")
-    return found
+    return installed_program("aopredict-rtc")
 
 
 def daemon_command(config: LoopConfig, workdir, duration_s: float | None = None) -> list[str]:
