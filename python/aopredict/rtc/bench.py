@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import installed_program
+from .config import LoopConfig, daemon_command, installed_program
 from .shm_tool import remove_loop
 from .status import read_status
 
@@ -110,14 +110,12 @@ class Daemon:
     """``aopredict-rtc`` in a subprocess (stderr to a temporary file); stop() sends SIGTERM."""
 
     def __init__(self, loop: str, n_wfs: int, order: int, wait: str = "spin",
-                 cpu: int | None = None, extra: list[str] | None = None):
+                 cpu: int | None = None):
         self.loop = loop
         self.log = tempfile.TemporaryFile(mode="w+")
-        cmd = [installed_program("aopredict-rtc"), "--loop", loop, "--n-wfs", str(n_wfs), "--order",
-               str(order), "--clip", "1e6", "--wait", wait]
-        if cpu is not None:
-            cmd += ["--cpu", str(cpu)]
-        cmd += extra or []
+        config = LoopConfig(name=loop, n_wfs=n_wfs, order=order, command_clip=1e6, wait=wait,
+                            cpu=-1 if cpu is None else cpu)
+        cmd = daemon_command(config, tempfile.gettempdir())  # no matrices: nothing is written
         self.cmd = cmd
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self.log,
                                      preexec_fn=_pdeathsig)
