@@ -16,7 +16,7 @@ SLOT_HDR = 64
 STRIDE = SLOT_HDR + (N * 4 + 63) // 64 * 64
 
 
-@pytest.fixture
+
 def loop(request):
     name = f"pyf{os.getpid()}_{request.node.name[5:20]}".replace("[", "_").replace("]", "")
     _core.filter_channel_unlink(name)

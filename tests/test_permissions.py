@@ -43,7 +43,7 @@ def user():
         subprocess.run(["userdel", USER], capture_output=True)
 
 
-@pytest.fixture
+
 def loop():
     name = f"perm{os.getpid()}"
     for s in ("wfs", "filter"):

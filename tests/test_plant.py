@@ -259,8 +259,8 @@ needs_shm_api = pytest.mark.skipif(not hasattr(_core, "shm_inspect"),
                                    reason="bindings without attach/read_range yet")
 
 
-@pytest.fixture
-def loop_name():
+
+def loop():
     name = f"plant{os.getpid()}"
     yield name
     for stream in ("wfs", "truth", "dm"):
@@ -295,10 +295,10 @@ def fake_daemon(loop, n, lag, stop, restart_at=None):
 
 
 @needs_shm_api
-def test_against_real_segments(loop_name):
-    plant = Plant(loop=loop_name, duration_s=1.5, seed=2)
+def test_against_real_segments(loop):
+    plant = Plant(loop=loop, duration_s=1.5, seed=2)
     stop = threading.Event()
-    daemon = threading.Thread(target=fake_daemon, args=(loop_name, N, 2, stop, 700))
+    daemon = threading.Thread(target=fake_daemon, args=(loop, N, 2, stop, 700))
     daemon.start()
     try:
         result = plant_mod.run(plant, quiet=True)
@@ -309,22 +309,22 @@ def test_against_real_segments(loop_name):
     assert result["dm_opens"] >= 2  # found the dm, then its replacement
     assert result["late_commands"] < 0.2 * 1500
     assert result["residual_rms_nm"] < 0.2 * 2000
-    truth = _core.ShmReader(loop_name, "truth", N)
+    truth = _core.ShmReader(loop, "truth", N)
     values, meta = truth.read_latest_meta()
     assert meta["tag"] == 1499 and truth.frame_counter == 1500
     np.testing.assert_array_equal(values, plant._recent[1499 % len(plant._recent)])
-    assert os.path.exists(f"/dev/shm/aopredict.{loop_name}.wfs")  # left for the orchestrator
+    assert os.path.exists(f"/dev/shm/aopredict.{loop}.wfs")  # left for the orchestrator
 
 
 @needs_shm_api
-def test_main_runs_and_unlinks(loop_name, capsys):
+def test_main_runs_and_unlinks(loop, capsys):
     import argparse
 
     parser = argparse.ArgumentParser()
     plant_mod.add_arguments(parser)
-    args = parser.parse_args(["--loop", loop_name, "--duration-s", "1.2", "--unlink"])
+    args = parser.parse_args(["--loop", loop, "--duration-s", "1.2", "--unlink"])
     assert plant_mod.main(args) == 0
     out = capsys.readouterr().out
     assert "dm absent" in out and "late_commands=" in out
-    assert not os.path.exists(f"/dev/shm/aopredict.{loop_name}.wfs")
-    assert not os.path.exists(f"/dev/shm/aopredict.{loop_name}.truth")
+    assert not os.path.exists(f"/dev/shm/aopredict.{loop}.wfs")
+    assert not os.path.exists(f"/dev/shm/aopredict.{loop}.truth")

@@ -17,18 +17,10 @@ from astropy.io import fits
 
 from aopredict import _core
 from aopredict.rtc.config import LoopConfig, daemon_command, load_config
-from aopredict.rtc.shm_tool import remove_loop
 from aopredict.rtc.status import STATUS_FIELDS, read_status
 
 N, ORDER, CLIP = 8, 2, 50.0
 
-
-@pytest.fixture
-def loop(tmp_path):
-    name = f"pyd{os.getpid()}_{random.randrange(10**6)}"
-    remove_loop(name)
-    yield name
-    remove_loop(name)
 
 
 class Plant(threading.Thread):

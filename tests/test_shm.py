@@ -10,7 +10,7 @@ import pytest
 from aopredict import _core
 
 
-@pytest.fixture
+
 def loop():
     name = f"py{os.getpid()}"
     streams = ["wfs"]

@@ -1,24 +1,17 @@
 """`aopredict shm ls | show | rm`: segments listed with shape and writer, invalid ones with the reason."""
 import argparse
 import os
-import pathlib
 import struct
 
 import numpy as np
 import pytest
 
-import aopredict
 from aopredict import _core
 
-# Until the package is reinstalled, aopredict.rtc lives only in the source tree.
-_SRC = pathlib.Path(__file__).resolve().parents[1] / "python" / "aopredict"
-if not any((pathlib.Path(p) / "rtc").is_dir() for p in aopredict.__path__):
-    aopredict.__path__.append(str(_SRC))
-
-from aopredict.rtc import shm_tool  # noqa: E402
+from aopredict.rtc import shm_tool
 
 
-@pytest.fixture
+
 def loop(request):
     name = f"tool{os.getpid()}_{request.node.name[5:25]}".replace("[", "_").replace("]", "")
     shm_tool.remove_loop(name)
