@@ -1,6 +1,7 @@
-"""A short end-to-end example: train on tip-tilt telemetry, predict through the C++ core.
+"""A one-process example: train on tip-tilt telemetry, predict through the C++ core.
 
-This stands in for the real-time demo (plant, daemon and live trainer) until that exists.
+``python -m aopredict.demo``. The real-time demo (plant, daemon and live trainer as
+separate processes) is ``aopredict demo`` (aopredict.rtc.demo).
 """
 from __future__ import annotations
 
@@ -60,3 +61,7 @@ def main() -> None:
           f"predictive (C++ Predictor) {r['predictive_mas']:.3f} mas")
     print(f"  gain over the last-measurement controller: "
           f"{r['last_measurement_mas'] / r['predictive_mas']:.1f}x")
+
+
+if __name__ == "__main__":
+    main()
