@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from aopredict import _core
+from aopredict import Filter, _core
 from aopredict.rtc.config import LoopConfig, daemon_command, load_config
 from aopredict.rtc.status import STATUS_FIELDS, read_status
 
@@ -239,6 +239,32 @@ def test_sigterm_exits_cleanly_with_a_summary(loop, tmp_path):
         plant.join()
         err = stop_daemon(daemon)
     assert "stopped after" in err
+
+
+def test_daemon_starts_on_a_filter_file(loop, tmp_path):
+    path = tmp_path / "start.fits"
+    Filter(filter_for(41), ORDER, 2.0).save(path)
+    plant = Plant(loop)
+    plant.start()
+    daemon = start_daemon(loop, tmp_path, filter=path)
+    try:
+        open_when_ready(loop, "status")
+        wait_for(lambda: status(loop)["frames"] > ORDER + 20)
+        tel = _core.ShmReader(loop, "telemetry")
+        frames, meta = tel.read_range(1, tel.frame_counter)
+        # Generation 0 is the file's filter, not the identity: constant ones -> c * order * N.
+        np.testing.assert_allclose(frames[ORDER + 1:, N:],
+                                   float(_coefficient(41)) * ORDER * N, rtol=1e-5)
+        assert np.all(meta[:, 4] == 0)
+    finally:
+        plant.stop.set()
+        plant.join()
+        stop_daemon(daemon)
+    other = tmp_path / "other.fits"
+    Filter(np.zeros((N, (ORDER + 1) * N)), ORDER + 1, 2.0).save(other)
+    with pytest.raises(ValueError, match="order"):
+        daemon_command(LoopConfig(name=loop, n_wfs=N, order=ORDER, command_clip=CLIP,
+                                  filter=other), tmp_path)
 
 
 def test_config_file_round_trip_and_refusals(tmp_path):
