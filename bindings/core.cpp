@@ -221,7 +221,7 @@ interaction_matrix : array (m, n_act) or None for the identity (n_act = m).)")
            "residual s(t) (m,), previous_command u(t-1) (n_act,): return the POL frame (m,) float32.")
       .def("run", &pol_run, py::arg("residuals"), py::arg("previous_commands"),
            "Rows: s(t) (T, m) and u(t-1) (T, n_act); return POL frames (T, m).")
-      .def("reset", &PolReconstructor::reset, "Zero the command history.")
+      .def("reset", py::overload_cast<>(&PolReconstructor::reset), "Zero the command history.")
       .def_property_readonly("m", &PolReconstructor::m)
       .def_property_readonly("n_act", &PolReconstructor::n_act)
       .def_property_readonly("delay", &PolReconstructor::delay, "Loop delay in frames.");

@@ -5,6 +5,7 @@
 #include <unistd.h>
 
 #include <cerrno>
+#include <cmath>
 #include <chrono>
 #include <cstring>
 #include <string>
@@ -47,6 +48,7 @@ py::dict meta_dict(const FrameMeta& m) {
   d["source_ns"] = m.source_ns;
   d["tag"] = m.tag;
   d["aux"] = m.aux;
+  d["flags"] = m.flags;
   return d;
 }
 
@@ -59,17 +61,18 @@ class PyShmWriter {
           return attach ? aopredict::ShmWriter::attach(loop, stream, n, slots, t)
                         : aopredict::ShmWriter::create(loop, stream, n, slots, t);
         })) {}
-  void write(const py::array& frame, std::uint64_t tag, std::uint64_t aux, std::uint64_t source_ns) {
+  void write(const py::array& frame, std::uint64_t tag, std::uint64_t aux, std::uint64_t source_ns,
+             std::uint64_t flags) {
     if (w_.type() == ElemType::float64) {
       const auto a = py::array_t<double, py::array::c_style | py::array::forcecast>::ensure(frame);
       if (!a || a.ndim() != 1 || a.shape(0) != py::ssize_t(w_.n()))
         fail("frame: expected shape (" + std::to_string(w_.n()) + ",), got " + shape_of(frame));
-      w_.write(a.data(), std::size_t(a.shape(0)), tag, aux, source_ns);
+      w_.write(a.data(), std::size_t(a.shape(0)), tag, aux, source_ns, flags);
     } else {
       const auto a = Array::ensure(frame);
       if (!a) fail("frame: not convertible to float32");
       check_vector(a, w_.n(), "frame");
-      w_.write(a.data(), std::size_t(a.shape(0)), tag, aux, source_ns);
+      w_.write(a.data(), std::size_t(a.shape(0)), tag, aux, source_ns, flags);
     }
   }
   aopredict::ShmWriter& core() { return w_; }
@@ -82,6 +85,7 @@ class PyShmReader {
  public:
   PyShmReader(const std::string& loop, const std::string& stream, std::uint32_t expected_n)
       : r_(shm_call([&] { return aopredict::ShmReader::open(loop, stream, expected_n); })) {}
+  bool intact() { return r_.intact(); }
 
   // (frame number, copy of the frame); (0, None) before the first frame.
   py::tuple read_latest() {
@@ -105,11 +109,12 @@ class PyShmReader {
     if (first == 0) first = 1;
     const std::uint64_t want = last >= first ? last - first + 1 : 0;
     py::array frames = empty(py::ssize_t(want));
-    py::array_t<std::uint64_t> meta({py::ssize_t(want), py::ssize_t(5)});
+    py::array_t<std::uint64_t> meta({py::ssize_t(want), py::ssize_t(6)});
     auto* md = meta.mutable_data();
     char* fd = static_cast<char*>(frames.mutable_data());
     const std::size_t row = std::size_t(r_.n()) * aopredict::elem_size(std::uint32_t(r_.type()));
     std::uint64_t got = 0;
+    ShmStatus status = ShmStatus::ok;
     {
       py::gil_scoped_release nogil;
       for (std::uint64_t k = first; k <= last && got < want; ++k) {
@@ -118,12 +123,17 @@ class PyShmReader {
                           ? r_.read_frame(k, reinterpret_cast<double*>(fd + got * row), r_.n(), &m)
                           : r_.read_frame(k, reinterpret_cast<float*>(fd + got * row), r_.n(), &m);
         if (s == ShmStatus::overwritten && got == 0) continue;  // lapped while reading: try the next one
+        if (s == ShmStatus::corrupt) {
+          status = s;
+          break;
+        }
         if (s != ShmStatus::ok) break;
-        std::uint64_t* r = md + got * 5;
-        r[0] = m.frame, r[1] = m.time_ns, r[2] = m.source_ns, r[3] = m.tag, r[4] = m.aux;
+        std::uint64_t* r = md + got * 6;
+        r[0] = m.frame, r[1] = m.time_ns, r[2] = m.source_ns, r[3] = m.tag, r[4] = m.aux, r[5] = m.flags;
         ++got;
       }
     }
+    if (status == ShmStatus::corrupt) throw std::runtime_error("read_range: /" + r_.name() + ": header changed");
     const py::slice head(0, py::ssize_t(got), 1);
     return py::make_tuple(frames[head], meta[head]);
   }
@@ -139,6 +149,7 @@ class PyShmReader {
       py::gil_scoped_release nogil;
       s = r_.wait_next(after, std::chrono::nanoseconds(std::int64_t(timeout_s * 1e9)), &c, m);
     }
+    if (s == ShmStatus::corrupt) throw std::runtime_error("wait_next: /" + r_.name() + ": header changed");
     if (s != ShmStatus::ok) return py::none();
     return py::int_(c);
   }
@@ -174,9 +185,13 @@ class PyFilterPublisher {
                         : aopredict::FilterPublisher::create(loop, m_out, m_in, order);
         })),
         m_out_(m_out), cols_(m_in * order) {}
-  std::uint64_t publish(const Array& matrix) {
+  std::uint64_t publish(const Array& matrix, double lag, double pol_delay) {
     check_matrix(matrix, m_out_, cols_, "matrix");
-    return p_.publish(matrix.data(), std::size_t(matrix.size()));
+    try {
+      return p_.publish(matrix.data(), std::size_t(matrix.size()), lag, pol_delay);
+    } catch (const std::invalid_argument& e) {
+      fail(e.what());
+    }
   }
   aopredict::FilterPublisher& core() { return p_; }
 
@@ -187,8 +202,14 @@ class PyFilterPublisher {
 
 class PyFilterConsumer {
  public:
-  PyFilterConsumer(const std::string& loop, int m_out, int m_in, int order)
-      : c_(shm_call([&] { return aopredict::FilterConsumer::open(loop, m_out, m_in, order); })),
+  PyFilterConsumer(const std::string& loop, int m_out, int m_in, int order, double lag, double pol_delay,
+                   double noise_gain_max, double dc_gain_max, bool adopt_existing)
+      : c_(shm_call([&] {
+          aopredict::FilterChecks checks;
+          checks.lag = lag, checks.pol_delay = pol_delay;
+          checks.noise_gain_max = noise_gain_max, checks.dc_gain_max = dc_gain_max;
+          return aopredict::FilterConsumer::open(loop, m_out, m_in, order, checks, adopt_existing);
+        })),
         staging_(std::vector<float>(std::size_t(m_out) * m_in * order, 0.f).data(), m_out, m_in, order) {}
   // (generation, matrix (m_out, order*m_in)) for a new verified filter, else None.
   py::object poll() {
@@ -282,7 +303,8 @@ The segment stays until shm_unlink(loop, stream).)")
            py::arg("loop"), py::arg("stream"), py::arg("n"), py::arg("slots"), py::arg("dtype") = "float32",
            py::arg("attach") = false)
       .def("write", &PyShmWriter::write, py::arg("frame"), py::arg("tag") = 0, py::arg("aux") = 0,
-           py::arg("source_ns") = 0, "Publish frame (n,) as the next frame, stamped with the monotonic clock.")
+           py::arg("source_ns") = 0, py::arg("flags") = 0,
+           "Publish frame (n,) as the next frame, stamped with the monotonic clock; flags: FRAME_FLAGS bits.")
       .def_property_readonly("n", [](PyShmWriter& w) { return w.core().n(); })
       .def_property_readonly("slots", [](PyShmWriter& w) { return w.core().slots(); })
       .def_property_readonly("dtype", [](PyShmWriter& w) { return aopredict::elem_name(std::uint32_t(w.core().type())); })
@@ -291,18 +313,22 @@ The segment stays until shm_unlink(loop, stream).)")
 
   py::class_<PyShmReader>(mod, "ShmReader", R"(Reader of the shm frame stream aopredict.<loop>.<stream>.
 
-Every header field is validated at open; a bad magic, version, header size,
-element type, shape or size raises ValueError with the reason. n > 0 also
-requires that many values per frame.)")
+Maps read-only. Every header field is validated once at open and kept
+privately; a bad magic, version, header size, element type, shape or size, a
+segment not owned by this uid or with a mode wider than configured, raises
+ValueError with the reason. n > 0 also requires that many values per frame.
+A header changed after open makes reads raise RuntimeError (see `intact`).)")
       .def(py::init<const std::string&, const std::string&, std::uint32_t>(), py::arg("loop"), py::arg("stream"),
            py::arg("n") = 0)
       .def("read_latest", &PyShmReader::read_latest,
            "(frame number, ndarray (n,)) of the newest frame, (0, None) before the first.")
       .def("read_latest_meta", &PyShmReader::read_latest_meta,
-           "(ndarray (n,), meta dict: frame, time_ns, source_ns, tag, aux) of the newest frame, or None.")
+           "(ndarray (n,), meta dict: frame, time_ns, source_ns, tag, aux, flags) of the newest frame, or None.")
       .def("read_range", &PyShmReader::read_range, py::arg("first"), py::arg("last"),
-           "(frames (k, n), meta (k, 5) uint64: frame, time_ns, source_ns, tag, aux) for frames first..last "
-           "still in the ring, from the oldest available.")
+           "(frames (k, n), meta (k, 6) uint64: frame, time_ns, source_ns, tag, aux, flags) for frames "
+           "first..last still in the ring, from the oldest available.")
+      .def_property_readonly("intact", &PyShmReader::intact,
+                             "False once the header changed after open (the stream must be re-opened).")
       .def("wait_next", &PyShmReader::wait_next, py::arg("after"), py::arg("timeout_s"), py::arg("mode") = "spin",
            "Wait until the frame counter exceeds `after` ('spin' or 'futex'); the new counter, or None on timeout.")
       .def_property_readonly("n", [](PyShmReader& r) { return r.core().n(); })
@@ -324,29 +350,48 @@ requires that many values per frame.)")
   py::tuple status_fields(std::size_t(aopredict::kStatusFields));
   for (int i = 0; i < aopredict::kStatusFields; ++i) status_fields[std::size_t(i)] = aopredict::kStatusFieldNames[i];
   mod.attr("STATUS_FIELDS") = status_fields;  // the daemon's status stream values, in order
+  py::dict flags;
+  flags["replaced"] = std::uint64_t(aopredict::frame_replaced);
+  flags["gap"] = std::uint64_t(aopredict::frame_gap);
+  flags["swap"] = std::uint64_t(aopredict::frame_swap);
+  flags["clipped"] = std::uint64_t(aopredict::frame_clipped);
+  flags["reset"] = std::uint64_t(aopredict::frame_reset);
+  flags["stale"] = std::uint64_t(aopredict::frame_stale);
+  mod.attr("FRAME_FLAGS") = flags;  // the validity word's bits (docs/rtc.md)
+  mod.attr("FRAME_INVALID") = std::uint64_t(aopredict::kFrameInvalid);
+  mod.def("set_shm_group", &aopredict::set_shm_group, py::arg("gid"),
+          "Segments created from now on get mode 0660 and group gid (-1: 0600), and open accepts no wider.");
+  mod.def("shm_mode", &aopredict::shm_mode, "Mode of created segments, and the widest accepted at open.");
   mod.def("monotonic_ns", &aopredict::monotonic_ns, "CLOCK_MONOTONIC in ns, the clock of the frame timestamps.");
   mod.def("process_alive", &aopredict::process_alive, py::arg("pid"), "True if process `pid` exists.");
 
   py::class_<PyFilterPublisher>(mod, "FilterPublisher", R"(Trainer side of the two-slot filter channel aopredict.<loop>.filter.
 
 Creates the segment (0600; ValueError if it exists), or re-attaches with
-attach=True. publish(matrix) writes the slot that is not published, with its
-CRC-32, then publishes (slot, generation) atomically; returns the generation.)")
+attach=True (ValueError while another publisher holds it). publish(matrix,
+lag, pol_delay) writes the slot that is not published, with its CRC-32 and
+what it was trained for, then publishes (slot, generation) atomically;
+returns the generation.)")
       .def(py::init<const std::string&, int, int, int, bool>(), py::arg("loop"), py::arg("m_out"), py::arg("m_in"),
            py::arg("order"), py::arg("attach") = false)
-      .def("publish", &PyFilterPublisher::publish, py::arg("matrix"),
-           "Publish matrix (m_out, order*m_in); returns its generation.")
+      .def("publish", &PyFilterPublisher::publish, py::arg("matrix"), py::arg("lag"), py::arg("pol_delay"),
+           "Publish matrix (m_out, order*m_in), trained for `lag` frames ahead on POL of `pol_delay`; returns "
+           "its generation.")
       .def_property_readonly("generation", [](PyFilterPublisher& p) { return p.core().generation(); })
       .def_property_readonly("name", [](PyFilterPublisher& p) { return p.core().name(); });
 
   py::class_<PyFilterConsumer>(mod, "FilterConsumer", R"(Daemon side of the filter channel aopredict.<loop>.filter.
 
-Opens and validates the segment (ValueError on a bad header or other dims).
-poll() returns (generation, matrix) for a new filter that passed every check
-(consistent copy, generation, count, CRC, finite values), else None; a failed
-check is counted in rejects and that generation is skipped.)")
-      .def(py::init<const std::string&, int, int, int>(), py::arg("loop"), py::arg("m_out"), py::arg("m_in"),
-           py::arg("order"))
+Opens read-only and validates the segment (ValueError on a bad header, other
+dims or loop). poll() returns (generation, matrix) for a new filter that
+passed every check (consistent copy, generation, count, CRC, finite values,
+lag and pol_delay when given, noise and DC gain limits), else None; a failed
+check is counted in rejects and that generation is skipped. adopt=False
+skips the generation published at open.)")
+      .def(py::init<const std::string&, int, int, int, double, double, double, double, bool>(), py::arg("loop"),
+           py::arg("m_out"), py::arg("m_in"), py::arg("order"), py::arg("lag") = std::nan(""),
+           py::arg("pol_delay") = std::nan(""), py::arg("noise_gain_max") = INFINITY,
+           py::arg("dc_gain_max") = INFINITY, py::arg("adopt") = true)
       .def("poll", &PyFilterConsumer::poll)
       .def_property_readonly("rejects", [](PyFilterConsumer& c) { return c.core().rejects(); })
       .def_property_readonly("accepted", [](PyFilterConsumer& c) { return c.core().accepted(); })

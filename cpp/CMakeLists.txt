@@ -4,6 +4,7 @@ add_library(aopredict_core STATIC
   src/predictor.cpp
   src/pol.cpp
   src/timing.cpp
+  src/shm_segment.cpp
   src/shm_stream.cpp
   src/filter_channel.cpp
   src/npy.cpp

@@ -2,6 +2,7 @@
 
 import os
 import stat
+import struct
 import zlib
 
 import numpy as np
@@ -11,7 +12,7 @@ from aopredict import _core
 
 M_OUT, M_IN, ORDER = 3, 5, 2
 N = M_OUT * M_IN * ORDER
-HEADER = 128
+HEADER = 192  # sizeof(FilterHeader): fixed fields, the loop name, the published word
 SLOT_HDR = 64
 STRIDE = SLOT_HDR + (N * 4 + 63) // 64 * 64
 
@@ -38,23 +39,31 @@ def test_round_trip(loop):
     assert stat.S_IMODE(os.stat(path(loop)).st_mode) == 0o600
     assert con.poll() is None and con.last_status == "no_update"
     for k in range(1, 6):
-        assert pub.publish(filt(k)) == k
+        assert pub.publish(filt(k), lag=2.0, pol_delay=2.0) == k
         gen, m = con.poll()
         assert gen == k and m.dtype == np.float32 and m.shape == (M_OUT, M_IN * ORDER)
         np.testing.assert_array_equal(m, filt(k))
         assert con.poll() is None
-    pub.publish(filt(7))
-    pub.publish(filt(8))
+    pub.publish(filt(7), lag=2.0, pol_delay=2.0)
+    pub.publish(filt(8), lag=2.0, pol_delay=2.0)
     gen, m = con.poll()
     assert gen == 7
     np.testing.assert_array_equal(m, filt(8))
     assert (con.rejects, con.accepted, con.generation) == (0, 6, 7)
-    # The trainer re-attaches; generations continue.
+    # One publisher at a time, even in one process; once it is gone the
+    # trainer re-attaches and generations continue.
+    with pytest.raises(ValueError, match="another writer holds it"):
+        _core.FilterPublisher(loop, M_OUT, M_IN, ORDER, attach=True)
+    del pub
     again = _core.FilterPublisher(loop, M_OUT, M_IN, ORDER, attach=True)
-    assert again.generation == 7 and again.publish(filt(1)) == 8
+    assert again.generation == 7 and again.publish(filt(1), lag=2.0, pol_delay=2.0) == 8
     assert con.poll()[0] == 8
     with pytest.raises(ValueError, match="shape"):
-        pub.publish(np.zeros((M_OUT, M_IN), np.float32))
+        again.publish(np.zeros((M_OUT, M_IN), np.float32), lag=2.0, pol_delay=2.0)
+    with pytest.raises(ValueError, match="lag"):
+        again.publish(filt(1), lag=0.0, pol_delay=2.0)
+    with pytest.raises(ValueError, match="pol_delay"):
+        again.publish(filt(1), lag=2.0, pol_delay=float("nan"))
 
 
 def test_crc_matches_zlib():
@@ -65,7 +74,7 @@ def test_crc_matches_zlib():
 
 def test_stored_crc_and_slot(loop):
     pub = _core.FilterPublisher(loop, M_OUT, M_IN, ORDER)
-    pub.publish(filt(2))  # generation 1 goes to slot 1 (slot 0 is the initially "active" one)
+    pub.publish(filt(2), lag=2.5, pol_delay=1.75)  # generation 1 goes to slot 1 (slot 0 is the initially "active" one)
     raw = open(path(loop), "rb").read()
     slot = HEADER + STRIDE
     gen = int.from_bytes(raw[slot + 8 : slot + 16], "little")
@@ -73,13 +82,16 @@ def test_stored_crc_and_slot(loop):
     crc = int.from_bytes(raw[slot + 20 : slot + 24], "little")
     payload = raw[slot + SLOT_HDR : slot + SLOT_HDR + N * 4]
     assert (gen, count, crc) == (1, N, zlib.crc32(payload))
+    lag, pol_delay = struct.unpack_from("<dd", raw, slot + 24)
+    assert (lag, pol_delay) == (2.5, 1.75)
+    assert raw[64:128].rstrip(b"\0").decode() == loop  # the header names the loop
     np.testing.assert_array_equal(np.frombuffer(payload, np.float32).reshape(M_OUT, -1), filt(2))
 
 
 def test_corruption_refused(loop):
     pub = _core.FilterPublisher(loop, M_OUT, M_IN, ORDER)
     con = _core.FilterConsumer(loop, M_OUT, M_IN, ORDER)
-    pub.publish(filt(1))
+    pub.publish(filt(1), lag=2.0, pol_delay=2.0)
     with open(path(loop), "r+b") as f:  # flip one payload byte of slot 1
         f.seek(HEADER + STRIDE + SLOT_HDR + 9)
         b = f.read(1)
@@ -90,9 +102,9 @@ def test_corruption_refused(loop):
     assert con.poll() is None and con.rejects == 1  # that generation is skipped, not re-counted
     bad = filt(1)
     bad[1, 2] = np.nan
-    pub.publish(bad)
+    pub.publish(bad, lag=2.0, pol_delay=2.0)
     assert con.poll() is None and con.last_reject == "non-finite value" and con.rejects == 2
-    assert pub.publish(filt(3)) == 3
+    assert pub.publish(filt(3), lag=2.0, pol_delay=2.0) == 3
     gen, m = con.poll()
     assert gen == 3
     np.testing.assert_array_equal(m, filt(3))

@@ -144,7 +144,7 @@ def test_attach_after_crash_mid_publish(tmp_path):
     try:
         pub = _core.FilterPublisher(loop, 2, 3, 2)
         con = _core.FilterConsumer(loop, 2, 3, 2)
-        pub.publish(np.ones((2, 6), np.float32))  # generation 1 -> slot 1
+        pub.publish(np.ones((2, 6), np.float32), lag=2.0, pol_delay=2.0)  # generation 1 -> slot 1
         assert con.poll()[0] == 1
         path = f"/dev/shm/aopredict.{loop}.filter"
         with open(path, "r+b") as f:  # died while writing slot 0: its seq stays odd
@@ -154,7 +154,7 @@ def test_attach_after_crash_mid_publish(tmp_path):
         del pub
         again = _core.FilterPublisher(loop, 2, 3, 2, attach=True)
         for k in (2, 3):
-            gen = again.publish(np.full((2, 6), k, np.float32))
+            gen = again.publish(np.full((2, 6), k, np.float32), lag=2.0, pol_delay=2.0)
             got = next((r for r in (con.poll() for _ in range(100)) if r is not None), None)
             assert got is not None and got[0] == gen, f"generation {gen}: {con.last_status}"
     finally:

@@ -124,7 +124,7 @@ def test_other_uid_cannot_open_segments(user, loop):
     finally:
         os.umask(old)
     w.write(np.arange(5, dtype=np.float32))
-    pub.publish(np.ones((M_OUT, M_IN * ORDER), np.float32))
+    pub.publish(np.ones((M_OUT, M_IN * ORDER), np.float32), lag=2.0, pol_delay=2.0)
     before = {}
     for p in paths(loop):
         st = os.stat(p)

@@ -93,10 +93,16 @@ def check_commands(loop):
     tel = _core.ShmReader(loop, "telemetry")
     frames, meta = tel.read_range(max(1, tel.frame_counter - tel.slots + 2), tel.frame_counter)
     assert len(frames) > 0
+    # A gap of more than `order` frames resets the history: the integrator
+    # answers until `order` frames have come in again (docs/rtc.md).
+    reset = (meta[:, 5] & _core.FRAME_FLAGS["reset"]) != 0
+    since = np.zeros(len(meta), int)
+    for i in range(1, len(meta)):
+        since[i] = 0 if reset[i] else since[i - 1] + 1
     cmd = frames[ORDER + 1:, N:]  # after the first `order` frames of history
     assert np.all(np.isfinite(cmd)) and np.all(np.abs(cmd) <= CLIP)
-    for c, gen in zip(cmd, meta[ORDER + 1:, 4]):
-        np.testing.assert_allclose(c, expected_command(int(gen)), rtol=1e-5)
+    for c, gen, k in zip(cmd, meta[ORDER + 1:, 4], since[ORDER + 1:]):
+        np.testing.assert_allclose(c, 1.0 if k < ORDER - 1 else expected_command(int(gen)), rtol=1e-5)
     return meta
 
 
@@ -117,7 +123,7 @@ def test_trainer_killed_100_times_daemon_keeps_its_last_good_filter(loop, tmp_pa
         def trainer():  # publishes back to back until killed
             pub = _core.FilterPublisher(loop, N, N, ORDER, attach=True)
             while True:
-                pub.publish(filter_for(pub.generation + 1))
+                pub.publish(filter_for(pub.generation + 1), lag=2.0, pol_delay=2.0)
 
         rng = random.Random(1)
         for _ in range(100):
@@ -135,7 +141,7 @@ def test_trainer_killed_100_times_daemon_keeps_its_last_good_filter(loop, tmp_pa
         check_commands(loop)
         # The next trainer publishes normally and the daemon adopts it.
         pub = _core.FilterPublisher(loop, N, N, ORDER, attach=True)
-        gen = pub.publish(filter_for(pub.generation + 1))
+        gen = pub.publish(filter_for(pub.generation + 1), lag=2.0, pol_delay=2.0)
         wait_for(lambda: status(loop)["generation"] == gen)
         wait_for(lambda: status(loop)["frames"] > frames_before + 100)
         meta = check_commands(loop)
@@ -155,21 +161,23 @@ def test_daemon_killed_restarted_daemon_reattaches(loop, tmp_path):
     try:
         open_when_ready(loop, "status")
         pub = _core.FilterPublisher(loop, N, N, ORDER, attach=True)
-        gen = pub.publish(filter_for(pub.generation + 1))
+        gen = pub.publish(filter_for(pub.generation + 1), lag=2.0, pol_delay=2.0)
         wait_for(lambda: status(loop)["generation"] == gen)
         dm = _core.ShmReader(loop, "dm")
         before = dm.frame_counter
         daemon.send_signal(signal.SIGKILL)
         daemon.wait()
         time.sleep(0.1)
-        daemon = start_daemon(loop, tmp_path)
-        # Same segments, counters carry on, the published filter is taken up again.
+        daemon = start_daemon(loop, tmp_path, adopt_filter=True)
+        # Same segments, counters carry on, the published filter is taken up
+        # again (adopt_filter: a restart after a crash; by default a filter
+        # published before the daemon started is ignored).
         wait_for(lambda: dm.frame_counter > before + 200)
         wait_for(lambda: status(loop)["generation"] == gen)
         assert _core.ShmReader(loop, "dm").writer_pid == daemon.pid
         check_commands(loop)
         # The trainer carries on with the same publisher.
-        gen2 = pub.publish(filter_for(pub.generation + 1))
+        gen2 = pub.publish(filter_for(pub.generation + 1), lag=2.0, pol_delay=2.0)
         wait_for(lambda: status(loop)["generation"] == gen2)
         assert plant.is_alive()
     finally:
@@ -196,11 +204,11 @@ def test_bad_frames_and_filters_are_refused_and_counted(loop, tmp_path):
         open_when_ready(loop, "status")
         wait_for(lambda: status(loop)["bad_frames"] >= 9)
         pub = _core.FilterPublisher(loop, N, N, ORDER, attach=True)
-        gen = pub.publish(filter_for(1))
+        gen = pub.publish(filter_for(1), lag=2.0, pol_delay=2.0)
         wait_for(lambda: status(loop)["generation"] == gen)
         nan_filter = filter_for(2)
         nan_filter[3, 5] = np.nan
-        pub.publish(nan_filter)
+        pub.publish(nan_filter, lag=2.0, pol_delay=2.0)
         wait_for(lambda: status(loop)["rejects"] >= 1)
         time.sleep(0.2)
         s = status(loop)

@@ -38,8 +38,8 @@ def test_ls_lists_streams_and_filter(loop, capsys):
     for _ in range(3):
         w.write(np.ones(6, np.float32))
     pub = _core.FilterPublisher(loop, 3, 5, 2)
-    pub.publish(np.zeros((3, 10), np.float32))
-    pub.publish(np.zeros((3, 10), np.float32))
+    pub.publish(np.zeros((3, 10), np.float32), lag=2.0, pol_delay=2.0)
+    pub.publish(np.zeros((3, 10), np.float32), lag=2.0, pol_delay=2.0)
     rc, out, _ = run(capsys, "ls")
     assert rc == 0
     header = out.splitlines()[0].split()
@@ -96,7 +96,7 @@ def test_show_stream_prints_values(loop, capsys):
 def test_show_filter_prints_generation(loop, capsys):
     pub = _core.FilterPublisher(loop, 2, 3, 2)
     for k in range(1, 4):
-        pub.publish(np.full((2, 6), k, np.float32))
+        pub.publish(np.full((2, 6), k, np.float32), lag=2.0, pol_delay=2.0)
     rc, out, _ = run(capsys, "show", f"aopredict.{loop}.filter")
     assert rc == 0
     assert "filter: generation 3, m_out 2, m_in 3, order 2" in out

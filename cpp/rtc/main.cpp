@@ -12,6 +12,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <initializer_list>
 #include <map>
 #include <memory>
 #include <stdexcept>
@@ -32,6 +33,9 @@ const char* kUsage =
     "                     [--pol-delay D] [--wait futex|spin] [--cpu N] [--priority P]\n"
     "                     [--filter F.npy] [--im IM.npy] [--cm CM.npy] [--wfs-stream NAME]\n"
     "                     [--telemetry-slots N] [--filter-poll-us N] [--duration-s S]\n"
+    "                     [--group GID] [--frame-clock stream|tag] [--stall-timeout-ms N]\n"
+    "                     [--stall-action hold|zero] [--trainer-max-age-s S] [--noise-gain-max X]\n"
+    "                     [--dc-gain-max X] [--adopt-filter 0|1]\n"
     "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
     "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
@@ -49,6 +53,24 @@ double number(const std::map<std::string, std::string>& a, const std::string& k,
   const double v = std::strtod(it->second.c_str(), &end);
   if (errno || end == it->second.c_str() || *end) usage_error("--" + k + ": not a number: '" + it->second + "'");
   return v;
+}
+
+// An integer option in [lo, hi]; anything else is a usage error (no silent wrap).
+long integer(const std::map<std::string, std::string>& a, const std::string& k, long dflt, long lo, long hi) {
+  if (!a.count(k)) return dflt;
+  const double v = number(a, k, double(dflt));
+  if (!(v >= double(lo) && v <= double(hi)) || v != double(long(v)))
+    usage_error("--" + k + ": must be an integer in [" + std::to_string(lo) + ", " + std::to_string(hi) + "], got '" +
+                a.at(k) + "'");
+  return long(v);
+}
+
+std::string choice(const std::map<std::string, std::string>& a, const std::string& k, const std::string& dflt,
+                   std::initializer_list<const char*> allowed) {
+  const std::string v = a.count(k) ? a.at(k) : dflt;
+  for (const char* c : allowed)
+    if (v == c) return v;
+  usage_error("--" + k + ": bad value '" + v + "'");
 }
 
 std::vector<float> matrix(const std::map<std::string, std::string>& a, const std::string& k, long rows, long cols) {
@@ -114,7 +136,9 @@ int main(int argc, char** argv) {
   }
   static const char* known[] = {"loop", "n-wfs", "n-act", "order", "lag", "pol-delay", "clip", "wait", "cpu",
                                 "priority", "filter", "im", "cm", "wfs-stream", "telemetry-slots",
-                                "filter-poll-us", "duration-s"};
+                                "filter-poll-us", "duration-s", "group", "frame-clock", "stall-timeout-ms",
+                                "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
+                                "adopt-filter"};
   for (const auto& kv : a) {
     bool ok = false;
     for (const char* k : known) ok = ok || kv.first == k;
@@ -124,20 +148,33 @@ int main(int argc, char** argv) {
 
   aopredict::RtcConfig cfg;
   cfg.loop = a["loop"];
-  cfg.n_wfs = int(number(a, "n-wfs", 0));
-  cfg.n_act = int(number(a, "n-act", 0));
-  cfg.order = int(number(a, "order", 12));
+  const long max_n = long(aopredict::kShmMaxN);
+  cfg.n_wfs = int(integer(a, "n-wfs", 0, 1, max_n));
+  cfg.n_act = int(integer(a, "n-act", 0, 0, max_n));
+  cfg.order = int(integer(a, "order", 12, 1, 1 << 20));
   cfg.lag = number(a, "lag", 2.0);
   cfg.pol_delay = number(a, "pol-delay", cfg.lag);
   cfg.clip = float(number(a, "clip", 0));
-  cfg.telemetry_slots = std::uint32_t(number(a, "telemetry-slots", 8192));
-  cfg.filter_poll_us = int(number(a, "filter-poll-us", 1000));
+  cfg.telemetry_slots = std::uint32_t(integer(a, "telemetry-slots", 8192, 2, long(aopredict::kShmMaxSlots)));
+  cfg.filter_poll_us = int(integer(a, "filter-poll-us", 1000, 0, 1000000));
   if (a.count("wfs-stream")) cfg.wfs_stream = a["wfs-stream"];
-  const std::string wait = a.count("wait") ? a["wait"] : "futex";
-  if (wait != "futex" && wait != "spin") usage_error("--wait must be futex or spin");
+  const std::string wait = choice(a, "wait", "futex", {"futex", "spin"});
   cfg.wait = wait == "spin" ? aopredict::WaitMode::spin : aopredict::WaitMode::futex;
+  cfg.frame_clock = choice(a, "frame-clock", "stream", {"stream", "tag"}) == "tag" ? aopredict::RtcConfig::Clock::tag
+                                                                                  : aopredict::RtcConfig::Clock::stream;
+  cfg.stall_timeout_ms = int(integer(a, "stall-timeout-ms", 200, 1, 3600000));
+  cfg.stall_action = choice(a, "stall-action", "hold", {"hold", "zero"}) == "zero"
+                         ? aopredict::RtcConfig::StallAction::zero
+                         : aopredict::RtcConfig::StallAction::hold;
+  cfg.trainer_max_age_s = number(a, "trainer-max-age-s", 0);
+  cfg.noise_gain_max = number(a, "noise-gain-max", 50);
+  cfg.dc_gain_max = number(a, "dc-gain-max", 4);
+  cfg.adopt_filter = integer(a, "adopt-filter", 0, 0, 1) == 1;
+  aopredict::set_shm_group(integer(a, "group", -1, -1, 0x7fffffffL));
   const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
   try {
+    if (double(cfg.n_wfs) * cfg.n_wfs * cfg.order > double(aopredict::kFilterMaxElems))
+      usage_error("n_wfs * n_wfs * order exceeds the filter limit of " + std::to_string(aopredict::kFilterMaxElems));
     cfg.filter = matrix(a, "filter", cfg.n_wfs, long(cfg.order) * cfg.n_wfs);
     cfg.im = matrix(a, "im", cfg.n_wfs, n_act);
     cfg.cm = matrix(a, "cm", n_act, cfg.n_wfs);
@@ -160,6 +197,9 @@ int main(int argc, char** argv) {
     } catch (const std::invalid_argument& e) {
       std::fprintf(stderr, "aopredict-rtc[%s]: %s\n", cfg.loop.c_str(), e.what());
       return 2;
+    } catch (const aopredict::ShmBusyError& e) {  // a second daemon on this loop
+      std::fprintf(stderr, "aopredict-rtc[%s]: refused: %s\n", cfg.loop.c_str(), e.what());
+      return 3;
     } catch (const std::exception& e) {
       if (e.what() != last_error) std::fprintf(stderr, "aopredict-rtc[%s]: waiting: %s\n", cfg.loop.c_str(), e.what());
       last_error = e.what();
@@ -183,14 +223,16 @@ int main(int argc, char** argv) {
         std::this_thread::sleep_for(std::chrono::milliseconds(10));
       g_stop.store(true, std::memory_order_release);
     });
-  realtime_setup(int(number(a, "cpu", -1)), int(number(a, "priority", 0)), cfg.loop);
-  warn_spin_fifo(cfg.wait == aopredict::WaitMode::spin, int(number(a, "priority", 0)), cfg.loop);
+  const int priority = int(integer(a, "priority", 0, 0, 99));
+  realtime_setup(int(integer(a, "cpu", -1, -1, CPU_SETSIZE - 1)), priority, cfg.loop);
+  warn_spin_fifo(cfg.wait == aopredict::WaitMode::spin, priority, cfg.loop);
   rtc->run(g_stop);
   if (timer.joinable()) timer.join();
   std::fprintf(stderr,
-               "aopredict-rtc[%s]: stopped after %llu frames (missed %llu, bad %llu, clipped %llu, swaps %llu, "
-               "rejects %llu, generation %llu)\n",
+               "aopredict-rtc[%s]: stopped after %llu frames (missed %llu in %llu gaps, resets %llu, stalls %llu, "
+               "bad %llu, clipped %llu, swaps %llu, rejects %llu, generation %llu)\n",
                cfg.loop.c_str(), (unsigned long long)rtc->frames(), (unsigned long long)rtc->missed(),
+               (unsigned long long)rtc->gaps(), (unsigned long long)rtc->resets(), (unsigned long long)rtc->stalls(),
                (unsigned long long)rtc->bad(), (unsigned long long)rtc->clipped(), (unsigned long long)rtc->swaps(),
                (unsigned long long)rtc->rejects(), (unsigned long long)rtc->generation());
   return 0;

@@ -1,11 +1,12 @@
 // Two-slot filter channel: CRC-32, header validation, publish and verified poll.
 #include "aopredict/filter_channel.hpp"
 
-#include <sys/mman.h>
 #include <unistd.h>
 
 #include <array>
 #include <cmath>
+#include <cstddef>
+#include <cstdio>
 #include <cstring>
 #include <stdexcept>
 #include <utility>
@@ -16,8 +17,9 @@ namespace aopredict {
 
 namespace {
 
-using shm_util::kAlign;
+using shm_util::load_word;
 using shm_util::round_up;
+using shm_util::store_word;
 constexpr int kPollRetries = 16;
 const char* const kStream = "filter";
 
@@ -32,12 +34,13 @@ constexpr std::array<std::uint32_t, 256> make_crc_table() {
 }
 constexpr std::array<std::uint32_t, 256> kCrcTable = make_crc_table();
 
+// capacity <= kFilterMaxElems (2^26): the products below cannot wrap.
 std::uint64_t slot_stride(std::uint32_t capacity) {
   return sizeof(FilterSlot) + round_up(std::uint64_t(capacity) * sizeof(float));
 }
 
-FilterSlot* slot_at(void* base, const FilterHeader* h, std::uint64_t i) {
-  return reinterpret_cast<FilterSlot*>(static_cast<char*>(base) + h->payload_offset + i * h->slot_stride);
+FilterSlot* slot_at(void* base, std::uint64_t payload_offset, std::uint64_t stride, std::uint64_t i) {
+  return reinterpret_cast<FilterSlot*>(static_cast<char*>(base) + payload_offset + i * stride);
 }
 
 float* slot_data(FilterSlot* s) { return reinterpret_cast<float*>(reinterpret_cast<char*>(s) + sizeof(FilterSlot)); }
@@ -46,30 +49,43 @@ std::uint32_t checked_capacity(int m_out, int m_in, int order) {
   if (m_out < 1 || m_in < m_out || order < 1)
     throw ShmError("filter channel: bad dims m_out = " + std::to_string(m_out) + ", m_in = " + std::to_string(m_in) +
                    ", order = " + std::to_string(order) + " (need m_out >= 1, m_in >= m_out, order >= 1)");
-  const std::uint64_t n = std::uint64_t(m_out) * std::uint64_t(m_in) * std::uint64_t(order);
-  if (n > kFilterMaxElems)
-    throw ShmError("filter channel: " + std::to_string(n) + " values exceed the limit of " +
-                   std::to_string(kFilterMaxElems));
+  std::uint64_t n = 0;
+  if (!shm_util::mul_ok(std::uint64_t(m_out), std::uint64_t(m_in), std::uint64_t(order), &n) || n > kFilterMaxElems)
+    throw ShmError("filter channel: m_out*m_in*order = " + std::to_string(m_out) + "*" + std::to_string(m_in) + "*" +
+                   std::to_string(order) + " exceeds the limit of " + std::to_string(kFilterMaxElems) + " values");
   return std::uint32_t(n);
 }
 
-// Maps and validates an existing channel with the expected dims.
-void* open_validated(const std::string& name, int m_out, int m_in, int order, std::uint64_t* size) {
-  void* base = shm_open_mapped(name, sizeof(FilterHeader), size);
-  const auto* h = static_cast<const FilterHeader*>(base);
+std::string loop_of(const FilterHeader& h) { return std::string(h.loop, strnlen(h.loop, sizeof h.loop)); }
+
+// Maps and validates an existing channel with the expected dims and loop,
+// from one private snapshot of the header.
+ShmMapping open_validated(const std::string& loop, const std::string& name, int m_out, int m_in, int order,
+                          ShmMapping::Access access, FilterHeader* snap) {
+  ShmMapping map = ShmMapping::open(name, sizeof(FilterHeader), access);
+  const auto* h = static_cast<const FilterHeader*>(map.base());
   // Acquire on the magic pairs with the creator's release store.
   (void)reinterpret_cast<const std::atomic<std::uint64_t>*>(&h->magic)->load(std::memory_order_acquire);
-  std::string why = validate_filter_header(*h, *size);
-  if (why.empty() && (h->m_out != std::uint32_t(m_out) || h->m_in != std::uint32_t(m_in) ||
-                      h->order != std::uint32_t(order)))
-    why = "bad shape: m_out, m_in, order = " + std::to_string(h->m_out) + ", " + std::to_string(h->m_in) + ", " +
-          std::to_string(h->order) + ", expected " + std::to_string(m_out) + ", " + std::to_string(m_in) + ", " +
-          std::to_string(order);
-  if (!why.empty()) {
-    munmap(base, *size);
-    throw ShmError("/" + name + ": " + why);
-  }
-  return base;
+  std::memcpy(static_cast<void*>(snap), h, offsetof(FilterHeader, published));
+  std::string why = validate_filter_header(*snap, map.size());
+  if (why.empty() && (snap->m_out != std::uint32_t(m_out) || snap->m_in != std::uint32_t(m_in) ||
+                      snap->order != std::uint32_t(order)))
+    why = "bad shape: m_out, m_in, order = " + std::to_string(snap->m_out) + ", " + std::to_string(snap->m_in) +
+          ", " + std::to_string(snap->order) + ", expected " + std::to_string(m_out) + ", " + std::to_string(m_in) +
+          ", " + std::to_string(order);
+  if (why.empty() && loop_of(*snap) != loop)
+    why = "channel of loop '" + loop_of(*snap) + "', not '" + loop + "'";
+  if (!why.empty()) throw ShmError("/" + name + ": " + why);
+  return map;
+}
+
+bool same_layout(const FilterHeader& h, const FilterHeader& snap) noexcept {
+  return load_word(&h.magic) == kFilterMagic && load_word(&h.version) == kFilterVersion &&
+         load_word(&h.header_size) == sizeof(FilterHeader) && load_word(&h.m_out) == snap.m_out &&
+         load_word(&h.m_in) == snap.m_in && load_word(&h.order) == snap.order &&
+         load_word(&h.capacity) == snap.capacity && load_word(&h.slot_stride) == snap.slot_stride &&
+         load_word(&h.payload_offset) == snap.payload_offset && load_word(&h.total_size) == snap.total_size &&
+         load_word(&h.elem_type) == snap.elem_type;
 }
 
 }  // namespace
@@ -81,6 +97,7 @@ const char* to_string(FilterStatus s) noexcept {
     case FilterStatus::busy: return "busy";
     case FilterStatus::rejected: return "rejected";
     case FilterStatus::shape_mismatch: return "shape_mismatch";
+    case FilterStatus::corrupt: return "corrupt";
   }
   return "unknown";
 }
@@ -96,6 +113,32 @@ std::uint64_t filter_total_size(std::uint32_t capacity) noexcept {
   return round_up(sizeof(FilterHeader)) + 2 * slot_stride(capacity);
 }
 
+double filter_noise_gain(const float* f, int m_out, int m_in, int order) noexcept {
+  const std::size_t cols = std::size_t(m_in) * std::size_t(order);
+  double worst = 0;
+  for (int r = 0; r < m_out; ++r) {
+    double g = 0;
+    for (std::size_t c = 0; c < cols; ++c) g += double(f[r * cols + c]) * f[r * cols + c];
+    worst = std::fmax(worst, g);
+  }
+  return worst;
+}
+
+double filter_dc_gain(const float* f, int m_out, int m_in, int order) noexcept {
+  const std::size_t cols = std::size_t(m_in) * std::size_t(order);
+  double worst = 0;
+  for (int r = 0; r < m_out; ++r) {
+    double row = 0;
+    for (int i = 0; i < m_in; ++i) {
+      double sum = 0;
+      for (int j = 0; j < order; ++j) sum += f[r * cols + std::size_t(j) * m_in + i];
+      row += std::fabs(sum);
+    }
+    worst = std::fmax(worst, row);
+  }
+  return worst;
+}
+
 std::string validate_filter_header(const FilterHeader& h, std::uint64_t segment_size) {
   std::string why =
       shm_util::check_header_prefix(h, segment_size, kFilterMagic, kFilterVersion, "filter channel");
@@ -105,8 +148,10 @@ std::string validate_filter_header(const FilterHeader& h, std::uint64_t segment_
   if (h.m_out == 0 || h.m_in < h.m_out || h.order == 0)
     return "bad shape: m_out, m_in, order = " + std::to_string(h.m_out) + ", " + std::to_string(h.m_in) + ", " +
            std::to_string(h.order);
-  const std::uint64_t cap = std::uint64_t(h.m_out) * h.m_in * h.order;
-  if (cap > kFilterMaxElems || h.capacity != cap)
+  std::uint64_t cap = 0;
+  if (!shm_util::mul_ok(h.m_out, h.m_in, h.order, &cap) || cap > kFilterMaxElems)
+    return "bad shape: m_out*m_in*order exceeds " + std::to_string(kFilterMaxElems) + " values";
+  if (h.capacity != cap)
     return "bad capacity " + std::to_string(h.capacity) + " (expected m_out*m_in*order = " + std::to_string(cap) +
            ")";
   if (h.slot_stride != slot_stride(h.capacity))
@@ -127,16 +172,18 @@ bool filter_channel_unlink(const std::string& loop) { return shm_unlink(loop, kS
 
 // ---------------------------------------------------------------- publisher
 
-FilterPublisher::FilterPublisher(std::string name, void* base, std::size_t size)
-    : map_(std::move(name), base, size), hdr_(static_cast<FilterHeader*>(base)) {}
+FilterPublisher::FilterPublisher(ShmMapping map, std::uint32_t capacity, std::uint64_t published)
+    : map_(std::move(map)), hdr_(static_cast<FilterHeader*>(map_.base())), capacity_(capacity),
+      slot_stride_(slot_stride(capacity)), payload_offset_(round_up(sizeof(FilterHeader))), published_(published),
+      generation_(published >> 1) {}
 
 FilterPublisher FilterPublisher::create(const std::string& loop, int m_out, int m_in, int order) {
   const std::string name = shm_name(loop, kStream);
   const std::uint32_t cap = checked_capacity(m_out, m_in, order);
   const std::uint64_t size = filter_total_size(cap);
-  void* base = shm_create_mapped(name, size);
+  ShmMapping map = ShmMapping::create(name, size);
   // Zero-filled: published word 0 (nothing yet, active slot 0), seqs 0.
-  auto* h = static_cast<FilterHeader*>(base);
+  auto* h = static_cast<FilterHeader*>(map.base());
   h->version = kFilterVersion;
   h->header_size = sizeof(FilterHeader);
   h->elem_type = std::uint32_t(ElemType::float32);
@@ -148,107 +195,155 @@ FilterPublisher FilterPublisher::create(const std::string& loop, int m_out, int 
   h->slot_stride = slot_stride(cap);
   h->payload_offset = round_up(sizeof(FilterHeader));
   h->total_size = size;
+  std::memcpy(h->loop, loop.data(), loop.size());  // shm_name checked it: 1-64 chars, zero-padded
   reinterpret_cast<std::atomic<std::uint64_t>*>(&h->magic)->store(kFilterMagic, std::memory_order_release);
-  return FilterPublisher(name, base, std::size_t(size));
+  return FilterPublisher(std::move(map), cap, 0);
 }
 
 FilterPublisher FilterPublisher::open(const std::string& loop, int m_out, int m_in, int order) {
   const std::string name = shm_name(loop, kStream);
-  checked_capacity(m_out, m_in, order);
-  std::uint64_t size = 0;
-  void* base = open_validated(name, m_out, m_in, order, &size);
-  auto* h = static_cast<FilterHeader*>(base);
-  // A killed publisher leaves its pid behind: only a live one blocks us.
-  if (h->writer_pid != 0 && h->writer_pid != std::int32_t(getpid()) && process_alive(h->writer_pid)) {
-    const std::int32_t pid = h->writer_pid;
-    munmap(base, size);
-    throw ShmError("/" + name + ": another publisher (pid " + std::to_string(pid) + ") is attached");
-  }
+  const std::uint32_t cap = checked_capacity(m_out, m_in, order);
+  FilterHeader snap;
+  ShmMapping map = open_validated(loop, name, m_out, m_in, order, ShmMapping::Access::writer, &snap);
+  auto* h = static_cast<FilterHeader*>(map.base());
+  if (!same_layout(*h, snap)) throw ShmError("/" + name + ": header changed while being opened");
+  map.lock_writer(offsetof(FilterHeader, writer_pid));
   h->writer_pid = std::int32_t(getpid());
-  return FilterPublisher(name, base, std::size_t(size));
+  return FilterPublisher(std::move(map), cap, h->published.load(std::memory_order_acquire));
 }
 
 FilterPublisher::~FilterPublisher() {
   if (map_.base() && hdr_->writer_pid == std::int32_t(getpid())) hdr_->writer_pid = 0;
 }
 
-std::uint64_t FilterPublisher::publish(const float* rowmajor, std::size_t n) {
+std::uint64_t FilterPublisher::publish(const float* rowmajor, std::size_t n, double lag, double pol_delay) {
   if (!rowmajor) throw std::invalid_argument("filter channel: null matrix pointer");
-  if (n != hdr_->capacity)
+  if (n != capacity_)
     throw std::invalid_argument("filter channel: " + std::to_string(n) + " values, expected " +
-                                std::to_string(hdr_->capacity) + " (m_out*m_in*order)");
-  const std::uint64_t w = hdr_->published.load(std::memory_order_relaxed);  // only we store it
+                                std::to_string(capacity_) + " (m_out*m_in*order)");
+  if (!(std::isfinite(lag) && lag > 0)) throw std::invalid_argument("filter channel: lag must be finite and > 0");
+  if (!(std::isfinite(pol_delay) && pol_delay >= 1))
+    throw std::invalid_argument("filter channel: pol_delay must be finite and >= 1 frame");
+  const std::uint64_t w = published_;
   const std::uint64_t gen = (w >> 1) + 1;
   const std::uint64_t target = 1 - (w & 1u);  // never the published slot
-  FilterSlot* s = slot_at(map_.base(), hdr_, target);
+  FilterSlot* s = slot_at(map_.base(), payload_offset_, slot_stride_, target);
   // Even base: a publisher killed mid-write left this slot's seq odd.
   const std::uint64_t seq = s->seq.load(std::memory_order_relaxed) & ~std::uint64_t(1);
   s->seq.store(seq + 1, std::memory_order_relaxed);  // odd: being written
   std::atomic_thread_fence(std::memory_order_release);  // orders the odd seq before the data
-  s->generation = gen;
-  s->count = std::uint32_t(n);
-  std::memcpy(slot_data(s), rowmajor, n * sizeof(float));
-  s->crc = crc32_ieee(rowmajor, n * sizeof(float));
+  store_word(&s->generation, gen);
+  store_word(&s->count, std::uint32_t(n));
+  std::uint64_t bits = 0;
+  std::memcpy(&bits, &lag, 8);
+  store_word(reinterpret_cast<std::uint64_t*>(&s->lag), bits);
+  std::memcpy(&bits, &pol_delay, 8);
+  store_word(reinterpret_cast<std::uint64_t*>(&s->pol_delay), bits);
+  shm_util::seq_copy_in(slot_data(s), rowmajor, n * sizeof(float));
+  store_word(&s->crc, crc32_ieee(rowmajor, n * sizeof(float)));
   s->seq.store(seq + 2, std::memory_order_release);  // even: complete
-  hdr_->published.store((gen << 1) | target, std::memory_order_release);
+  published_ = (gen << 1) | target;
+  generation_ = gen;
+  hdr_->published.store(published_, std::memory_order_release);
   return gen;
 }
 
 // ---------------------------------------------------------------- consumer
 
-FilterConsumer::FilterConsumer(std::string name, void* base, std::size_t size)
-    : map_(std::move(name), base, size), hdr_(static_cast<FilterHeader*>(base)),
-      buf_(hdr_->capacity) {}
+FilterConsumer::FilterConsumer(ShmMapping map, int m_out, int m_in, int order, const FilterChecks& checks)
+    : map_(std::move(map)), hdr_(static_cast<const FilterHeader*>(map_.base())), m_out_(m_out), m_in_(m_in),
+      order_(order), capacity_(std::uint32_t(std::size_t(m_out) * m_in * order)),
+      slot_stride_(slot_stride(capacity_)), payload_offset_(round_up(sizeof(FilterHeader))),
+      total_size_(filter_total_size(capacity_)), checks_(checks), buf_(capacity_) {}
 
-FilterConsumer FilterConsumer::open(const std::string& loop, int m_out, int m_in, int order) {
+FilterConsumer FilterConsumer::open(const std::string& loop, int m_out, int m_in, int order,
+                                    const FilterChecks& checks, bool adopt_existing) {
   const std::string name = shm_name(loop, kStream);
   checked_capacity(m_out, m_in, order);
-  std::uint64_t size = 0;
-  void* base = open_validated(name, m_out, m_in, order, &size);
-  return FilterConsumer(name, base, std::size_t(size));
+  FilterHeader snap;
+  ShmMapping map = open_validated(loop, name, m_out, m_in, order, ShmMapping::Access::read_only, &snap);
+  FilterConsumer c(std::move(map), m_out, m_in, order, checks);
+  if (!c.intact()) throw ShmError("/" + name + ": header changed while being opened");
+  if (!adopt_existing) c.seen_ = c.published_generation();
+  return c;
+}
+
+bool FilterConsumer::intact() noexcept {
+  if (corrupt_) return false;
+  const auto& h = *hdr_;
+  const bool same = !map_.faulted() && load_word(&h.magic) == kFilterMagic &&
+                    load_word(&h.version) == kFilterVersion && load_word(&h.header_size) == sizeof(FilterHeader) &&
+                    load_word(&h.m_out) == std::uint32_t(m_out_) && load_word(&h.m_in) == std::uint32_t(m_in_) &&
+                    load_word(&h.order) == std::uint32_t(order_) && load_word(&h.capacity) == capacity_ &&
+                    load_word(&h.slot_stride) == slot_stride_ && load_word(&h.payload_offset) == payload_offset_ &&
+                    load_word(&h.total_size) == total_size_;
+  corrupt_ = !same;
+  return same;
+}
+
+const char* FilterConsumer::verify(std::uint64_t gen, std::uint64_t slot_gen, std::uint32_t count, std::uint32_t crc,
+                                   double lag, double pol_delay) noexcept {
+  if (slot_gen != gen) return "slot generation does not match the published one";
+  if (count != capacity_) return "element count does not match the shape";
+  if (crc32_ieee(buf_.data(), std::size_t(capacity_) * sizeof(float)) != crc) return "CRC mismatch";
+  for (std::uint32_t i = 0; i < capacity_; ++i)
+    if (!std::isfinite(buf_[i])) return "non-finite value";
+  if (!std::isnan(checks_.lag) && !(lag == checks_.lag)) {
+    std::snprintf(why_, sizeof why_, "trained for lag %g, the daemon's lag is %g", lag, checks_.lag);
+    return why_;
+  }
+  if (!std::isnan(checks_.pol_delay) && !(pol_delay == checks_.pol_delay)) {
+    std::snprintf(why_, sizeof why_, "trained for pol_delay %g, the daemon's pol_delay is %g", pol_delay,
+                  checks_.pol_delay);
+    return why_;
+  }
+  const double ng = filter_noise_gain(buf_.data(), m_out_, m_in_, order_);
+  if (!(ng <= checks_.noise_gain_max)) {
+    std::snprintf(why_, sizeof why_, "noise gain %.4g exceeds the limit %.4g", ng, checks_.noise_gain_max);
+    return why_;
+  }
+  const double dc = filter_dc_gain(buf_.data(), m_out_, m_in_, order_);
+  if (!(dc <= checks_.dc_gain_max)) {
+    std::snprintf(why_, sizeof why_, "DC gain %.4g exceeds the limit %.4g", dc, checks_.dc_gain_max);
+    return why_;
+  }
+  return nullptr;
 }
 
 FilterStatus FilterConsumer::poll(FilterMatrix& staging, std::uint64_t* generation) noexcept {
-  if (staging.m_out() != m_out() || staging.m_in() != m_in() || staging.order() != order())
+  if (staging.m_out() != m_out_ || staging.m_in() != m_in_ || staging.order() != order_)
     return FilterStatus::shape_mismatch;
-  const std::uint32_t cap = hdr_->capacity;
+  if (!intact()) return FilterStatus::corrupt;
   for (int attempt = 0; attempt < kPollRetries; ++attempt) {
     const std::uint64_t w = hdr_->published.load(std::memory_order_acquire);
     const std::uint64_t gen = w >> 1;
     if (gen == 0 || gen <= seen_) return FilterStatus::no_update;
-    FilterSlot* s = slot_at(map_.base(), hdr_, w & 1u);
+    FilterSlot* s = slot_at(map_.base(), payload_offset_, slot_stride_, w & 1u);
     const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
     if (s1 & 1u) {  // cannot happen under the rule unless we were lapped
       shm_util::cpu_relax();
       continue;
     }
-    const std::uint64_t slot_gen = s->generation;
-    const std::uint32_t count = s->count;
-    const std::uint32_t crc = s->crc;
-    std::memcpy(buf_.data(), slot_data(s), std::size_t(cap) * sizeof(float));
+    const std::uint64_t slot_gen = load_word(&s->generation);
+    const std::uint32_t count = load_word(&s->count);
+    const std::uint32_t crc = load_word(&s->crc);
+    double lag = 0, pol_delay = 0;
+    const std::uint64_t lag_bits = load_word(reinterpret_cast<const std::uint64_t*>(&s->lag));
+    const std::uint64_t delay_bits = load_word(reinterpret_cast<const std::uint64_t*>(&s->pol_delay));
+    std::memcpy(&lag, &lag_bits, 8);
+    std::memcpy(&pol_delay, &delay_bits, 8);
+    shm_util::seq_copy_out(buf_.data(), slot_data(s), std::size_t(capacity_) * sizeof(float));
     std::atomic_thread_fence(std::memory_order_acquire);  // orders the copy before the re-checks
     if (s->seq.load(std::memory_order_relaxed) != s1 || hdr_->published.load(std::memory_order_relaxed) != w) {
       shm_util::cpu_relax();
       continue;  // the publisher moved on and may have rewritten this slot
     }
+    if (!intact()) return FilterStatus::corrupt;
     // A consistent copy of generation `gen`: verify it, never retry it.
     seen_ = gen;
-    const char* why = nullptr;
-    if (slot_gen != gen)
-      why = "slot generation does not match the published one";
-    else if (count != cap)
-      why = "element count does not match the shape";
-    else if (crc32_ieee(buf_.data(), std::size_t(cap) * sizeof(float)) != crc)
-      why = "CRC mismatch";
-    else
-      for (std::uint32_t i = 0; i < cap; ++i)
-        if (!std::isfinite(buf_[i])) {
-          why = "non-finite value";
-          break;
-        }
-    if (why) {
+    if (const char* why = verify(gen, slot_gen, count, crc, lag, pol_delay)) {
       ++rejects_;
-      last_reject_ = why;
+      if (why != why_) std::snprintf(why_, sizeof why_, "%s", why);
       return FilterStatus::rejected;
     }
     staging.assign(buf_.data());

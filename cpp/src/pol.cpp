@@ -59,6 +59,27 @@ Status PolReconstructor::push(const float* residual, std::size_t n, const float*
   return (bad_cmd || bad_res) ? Status::bad_frame : Status::ok;
 }
 
+Status PolReconstructor::hold(const float* command_in, std::size_t n_cmd) noexcept {
+  if (!command_in || n_cmd != std::size_t(n_act_)) return Status::size_mismatch;
+  using CVec = Eigen::Map<const Eigen::VectorXf>;
+  const bool bad = !all_finite(command_in, n_cmd);
+  const float* last = command(1);
+  head_ = (head_ - 1 + depth_) % depth_;
+  if (!bad) Eigen::Map<Eigen::VectorXf>(command(1), n_act_) = CVec(command_in, n_act_);
+  else if (last != command(1)) Eigen::Map<Eigen::VectorXf>(command(1), n_act_) = CVec(last, n_act_);
+  return bad ? Status::bad_frame : Status::ok;
+}
+
+Status PolReconstructor::reset(const float* held, std::size_t n_cmd) noexcept {
+  if (!held || n_cmd != std::size_t(n_act_)) return Status::size_mismatch;
+  if (!all_finite(held, n_cmd)) return Status::bad_frame;
+  for (int k = 0; k < depth_; ++k) ring_.segment(Eigen::Index(k) * n_act_, n_act_) =
+      Eigen::Map<const Eigen::VectorXf>(held, n_act_);
+  applied_ = Eigen::Map<const Eigen::VectorXf>(held, n_act_);
+  head_ = 0;
+  return Status::ok;
+}
+
 void PolReconstructor::reset() noexcept {
   ring_.setZero();
   applied_.setZero();

@@ -82,6 +82,19 @@ Status Predictor::push(const float* frame, std::size_t n, float* out, std::size_
   return s;
 }
 
+Status Predictor::fill(const float* frame, std::size_t n) noexcept {
+  const int m = f_.m_in(), order = f_.order();
+  if (!frame || n != std::size_t(m)) return Status::size_mismatch;
+  if (!all_finite(frame, n)) return Status::bad_frame;
+  head_ = (head_ - 1 + order) % order;
+  auto slot = ring_.segment(Eigen::Index(head_) * m, m);
+  slot = Eigen::Map<const Eigen::VectorXf>(frame, m);
+  ring_.segment(Eigen::Index(head_ + order) * m, m) = slot;
+  ++frames_;
+  prepared_ = false;
+  return Status::ok;
+}
+
 Status Predictor::swap_filter(FilterMatrix& other) noexcept {
   if (!f_.same_shape(other)) return Status::size_mismatch;
   f_.swap(other);

@@ -10,8 +10,14 @@
 #include <cstdio>
 #include <cstring>
 #include <stdexcept>
+#include <string>
 
 #include "aopredict/finite.hpp"
+#include "shm_util.hpp"
+
+#if defined(__x86_64__) || defined(__i386__)
+#include <xmmintrin.h>
+#endif
 
 namespace aopredict {
 
@@ -27,10 +33,16 @@ void require(bool ok, const std::string& what) {
 bool finite_all(const std::vector<float>& v) { return all_finite(v.data(), v.size()); }
 
 RtcConfig checked(RtcConfig c) {
-  require(c.n_wfs >= 1, "n_wfs must be >= 1");
+  require(c.n_wfs >= 1 && std::uint32_t(c.n_wfs) <= kShmMaxN, "n_wfs must be 1.." + std::to_string(kShmMaxN));
   if (c.n_act == 0) c.n_act = c.n_wfs;
-  require(c.n_act >= 1, "n_act must be >= 1");
+  require(c.n_act >= 1 && std::uint32_t(c.n_act) <= kShmMaxN, "n_act must be 1.." + std::to_string(kShmMaxN));
+  require(std::uint64_t(c.n_wfs) + std::uint64_t(c.n_act) <= kShmMaxN,
+          "n_wfs + n_act (the telemetry frame) must be <= " + std::to_string(kShmMaxN));
   require(c.order >= 1, "order must be >= 1");
+  std::uint64_t filter_size = 0;
+  require(shm_util::mul_ok(std::uint64_t(c.n_wfs), std::uint64_t(c.n_wfs), std::uint64_t(c.order), &filter_size) &&
+              filter_size <= kFilterMaxElems,
+          "n_wfs * n_wfs * order exceeds the filter limit of " + std::to_string(kFilterMaxElems) + " values");
   require(std::isfinite(c.lag) && c.lag > 0, "lag must be > 0");
   require(std::isfinite(c.pol_delay) && c.pol_delay >= 1, "pol_delay must be >= 1 frame");
   require(std::isfinite(c.clip) && c.clip > 0, "command clip must be finite and > 0");
@@ -44,6 +56,9 @@ RtcConfig checked(RtcConfig c) {
   require(finite_all(c.im) && finite_all(c.cm) && finite_all(c.filter), "matrices must be finite");
   require(c.telemetry_slots >= 2, "telemetry needs >= 2 slots");
   require(c.filter_poll_us >= 0 && c.status_period_ms >= 1, "bad helper periods");
+  require(c.stall_timeout_ms >= 1, "stall_timeout_ms must be >= 1");
+  require(std::isfinite(c.trainer_max_age_s) && c.trainer_max_age_s >= 0, "trainer_max_age_s must be >= 0");
+  require(c.noise_gain_max > 0 && c.dc_gain_max > 0, "noise_gain_max and dc_gain_max must be > 0");
   if (c.filter.empty()) {  // identity: the unity-gain integrator on POL
     c.filter.assign(n * n * std::size_t(c.order), 0.f);
     for (std::size_t i = 0; i < n; ++i) c.filter[i * n * std::size_t(c.order) + i] = 1.f;
@@ -51,20 +66,25 @@ RtcConfig checked(RtcConfig c) {
   return c;
 }
 
-FilterConsumer open_filter_channel(const std::string& loop, int m, int order) {
+// The loop's filter channel, created empty if missing (the trainer re-attaches
+// to it). Throws ShmError if it exists and is unusable.
+std::unique_ptr<FilterConsumer> open_filter_channel(const std::string& loop, int m, int order,
+                                                    const FilterChecks& checks, bool adopt) {
   for (int attempt = 0;; ++attempt) {
     try {
-      return FilterConsumer::open(loop, m, m, order);
+      return std::make_unique<FilterConsumer>(FilterConsumer::open(loop, m, m, order, checks, adopt));
     } catch (const ShmError&) {
       if (access(("/dev/shm/" + shm_name(loop, "filter")).c_str(), F_OK) == 0 || attempt > 0) throw;
     }
     try {
-      FilterPublisher::create(loop, m, m, order);  // the trainer re-attaches to it
+      FilterPublisher::create(loop, m, m, order);  // released at once: the trainer re-attaches to it
     } catch (const ShmError&) {
       // created concurrently by a trainer: open it on the next attempt
     }
   }
 }
+
+std::uint64_t ms_to_ns(int ms) { return std::uint64_t(ms) * 1000000ull; }
 
 }  // namespace
 
@@ -84,64 +104,188 @@ Rtc::Rtc(RtcConfig cfg, std::unique_ptr<FrameSource> wfs, std::unique_ptr<FrameS
          std::unique_ptr<FrameSink> telemetry)
     : Rtc(Streams{checked(std::move(cfg)), std::move(wfs), std::move(dm), std::move(telemetry)}) {}
 
+struct Rtc::HelperState {
+  struct Event {
+    const char* what;
+    const std::atomic<std::uint64_t>* counter;
+    std::uint64_t logged = 0;
+    std::chrono::steady_clock::time_point next{};
+  };
+  std::vector<std::uint32_t> scratch;
+  std::vector<Event> events;
+  std::chrono::steady_clock::time_point next_status{}, next_check{}, next_verified_log{};
+  std::uint64_t verified = 0, consumer_rejects = 0;
+  std::string channel_error, reject_reason;
+  bool logged_stall = false;
+};
+
+void flush_denormals() noexcept {
+#if defined(__x86_64__) || defined(__i386__)
+  _mm_setcsr(_mm_getcsr() | 0x8040u);  // FTZ (bit 15) and DAZ (bit 6)
+#endif
+}
+
+FilterChecks Rtc::filter_checks() const noexcept {
+  FilterChecks c;
+  c.lag = cfg_.lag;
+  c.pol_delay = cfg_.pol_delay;
+  c.noise_gain_max = cfg_.noise_gain_max;
+  c.dc_gain_max = cfg_.dc_gain_max;
+  return c;
+}
+
 Rtc::Rtc(Streams st)
     : cfg_(std::move(st.cfg)),
       wfs_(std::move(st.wfs)),
       dm_(std::move(st.dm)),
       telemetry_(std::move(st.telemetry)),
       status_(ShmWriter::attach(cfg_.loop, "status", kStatusFields, kStatusSlots, ElemType::float64)),
-      consumer_(open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order)),
       pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act),
       predictor_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
       s_(std::size_t(cfg_.n_wfs), 0.f),
       s_good_(std::size_t(cfg_.n_wfs), 0.f),
       record_(std::size_t(cfg_.n_wfs + cfg_.n_act), 0.f),
+      w_last_(std::size_t(cfg_.n_wfs), 0.f),
+      w_fill_(std::size_t(cfg_.n_wfs), 0.f),
       prediction_(Eigen::VectorXf::Zero(cfg_.n_wfs)),
       command_(Eigen::VectorXf::Zero(cfg_.n_act)),
       previous_(Eigen::VectorXf::Zero(cfg_.n_act)),
       staging_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
       sample_t_(kSamples),
-      sample_ns_(kSamples) {
+      sample_ns_(kSamples),
+      helper_state_(std::make_unique<HelperState>()) {
   require(wfs_ && wfs_->n() == std::uint32_t(cfg_.n_wfs), "the WFS source must give n_wfs values per frame");
   require(dm_ && dm_->n() == std::uint32_t(cfg_.n_act), "the DM sink must take n_act values per frame");
   require(telemetry_ && telemetry_->n() == std::uint32_t(cfg_.n_wfs + cfg_.n_act),
           "the telemetry sink must take n_wfs + n_act values per frame");
   if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_wfs);
+  if (cfg_.trainer_max_age_s > 0) {
+    const auto n = std::size_t(cfg_.n_wfs), order = std::size_t(cfg_.order);
+    identity_.assign(n * n * order, 0.f);
+    for (std::size_t i = 0; i < n; ++i) identity_[i * n * order + i] = 1.f;
+  }
+  // A channel that exists but is unusable (not ours, another shape or loop)
+  // is refused, logged and re-checked every second; the loop runs without it.
+  try {
+    consumer_ = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), cfg_.adopt_filter);
+  } catch (const ShmError& e) {
+    helper_state_->channel_error = e.what();
+    bump(channel_errors_);
+    std::fprintf(stderr, "aopredict-rtc[%s]: filter channel refused: %s\n", cfg_.loop.c_str(), e.what());
+  }
+  HelperState& h = *helper_state_;
+  h.events = {{"missed WFS frames", &missed_}, {"frame gaps", &gaps_}, {"history resets", &resets_},
+              {"WFS stalls (safe state)", &stalls_}, {"WFS stream errors", &wfs_errors_},
+              {"DM stream errors", &dm_errors_}, {"telemetry stream errors", &telemetry_errors_},
+              {"filter channel errors", &channel_errors_}, {"filter channel re-opened", &channel_reopens_},
+              {"reverted to the identity filter (trainer silent)", &reverts_}};
   last_wfs_ = wfs_->frame_counter();  // start with the next frame, not the backlog
   start_ns_ = monotonic_ns();
 }
 
 Rtc::~Rtc() { stop_helper(); }
 
+void Rtc::reset_history() noexcept {
+  pol_.reset(previous_.data(), std::size_t(cfg_.n_act));  // the DM holds previous_
+  predictor_.reset();
+  have_frame_ = false;
+  bump(resets_);
+}
+
+// Before the POL of frame `index`: advance the command history over the
+// frames that never came (the DM held previous_), or reset it. Returns how
+// many missed frames the POL history must be filled with.
+void Rtc::account(std::uint64_t index, std::uint64_t* flags) noexcept {
+  if (stalled_.load(std::memory_order_relaxed)) {  // resume after the safe state
+    stalled_.store(false, std::memory_order_relaxed);
+    reset_history();
+    *flags |= frame_reset;
+    return;
+  }
+  if (!have_frame_) return;
+  if (index <= last_index_) {  // re-delivered, or the sensor's counter went back (restart)
+    reset_history();
+    *flags |= frame_stale | frame_reset;
+    return;
+  }
+  const std::uint64_t k = index - last_index_ - 1;
+  if (k == 0) return;
+  bump(missed_, k);
+  bump(gaps_);
+  *flags |= frame_gap;
+  if (k > std::uint64_t(cfg_.order)) {  // the whole history window is inside the gap
+    reset_history();
+    *flags |= frame_reset;
+    return;
+  }
+  for (std::uint64_t j = 0; j < k; ++j) pol_.hold(previous_.data(), std::size_t(cfg_.n_act));
+}
+
+void Rtc::on_timeout() noexcept {
+  if (last_frame_ns_ == 0 || stalled_.load(std::memory_order_relaxed)) return;
+  const std::uint64_t now = monotonic_ns();
+  if (now - last_frame_ns_ < ms_to_ns(cfg_.stall_timeout_ms)) return;
+  stalled_.store(true, std::memory_order_relaxed);
+  bump(stalls_);
+  if (cfg_.stall_action == RtcConfig::StallAction::zero) {
+    previous_.setZero();
+    const auto a = std::size_t(cfg_.n_act);
+    if (dm_->write(previous_.data(), a, last_wfs_, generation_.load(std::memory_order_relaxed), now,
+                   frame_reset) != ShmStatus::ok)
+      bump(dm_errors_);
+  }
+}
+
 bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   const auto n = std::size_t(cfg_.n_wfs), a = std::size_t(cfg_.n_act);
   std::uint64_t counter = 0;
-  if (wfs_->wait_next(last_wfs_, timeout, &counter, cfg_.wait) != ShmStatus::ok) return false;
+  const ShmStatus ws = wfs_->wait_next(last_wfs_, timeout, &counter, cfg_.wait);
+  if (ws != ShmStatus::ok) {
+    if (ws != ShmStatus::timeout) {  // an unusable stream answers at once: do not spin on it
+      bump(wfs_errors_);
+      const auto nap = std::min<std::chrono::nanoseconds>(timeout, std::chrono::milliseconds(10));
+      const timespec ts{time_t(nap.count() / 1000000000LL), long(nap.count() % 1000000000LL)};
+      nanosleep(&ts, nullptr);
+    }
+    on_timeout();
+    return false;
+  }
   const std::uint64_t t_in = monotonic_ns();
   FrameMeta meta;
-  if (wfs_->read_latest(s_.data(), n, &meta) != ShmStatus::ok) {  // writer lapping us: skip
-    missed_.store(missed_.load(std::memory_order_relaxed) + 1, std::memory_order_relaxed);
+  if (wfs_->read_latest(s_.data(), n, &meta) != ShmStatus::ok) {  // lapped or unusable: counted, skipped
+    bump(wfs_errors_);
     last_wfs_ = counter;
     return true;
   }
-  if (meta.frame > last_wfs_ + 1 && frames_.load(std::memory_order_relaxed) > 0)
-    missed_.store(missed_.load(std::memory_order_relaxed) + (meta.frame - last_wfs_ - 1), std::memory_order_relaxed);
   last_wfs_ = meta.frame;
+  std::uint64_t flags = pending_flags_;
+  pending_flags_ = 0;
+  const std::uint64_t index = cfg_.frame_clock == RtcConfig::Clock::tag ? meta.tag : meta.frame;
+  account(index, &flags);
+  const std::uint64_t fill = (flags & frame_gap) && !(flags & frame_reset) ? index - last_index_ - 1 : 0;
 
   // 1. A bad WFS frame is replaced by the last good one (zeros before any).
   const float* s = s_.data();
   if (all_finite(s_.data(), n)) {
     std::memcpy(s_good_.data(), s_.data(), n * sizeof(float));
   } else {
-    bad_.store(bad_.load(std::memory_order_relaxed) + 1, std::memory_order_relaxed);
+    bump(bad_);
+    flags |= frame_replaced;
     s = s_good_.data();
   }
   // 2. POL w(t) = s(t) + IM . u_applied(t), into the telemetry record.
   float* w = record_.data();
   pol_.push(s, n, previous_.data(), a, w, n);
-  // 3. Prediction: F_0 . w(t) plus the prepared partial sum.
+  // 3. Missed frames' POL: linear interpolation between the frames either side.
+  for (std::uint64_t j = 1; j <= fill; ++j) {
+    const float t = float(j) / float(fill + 1);
+    for (std::size_t i = 0; i < n; ++i) w_fill_[i] = w_last_[i] + t * (w[i] - w_last_[i]);
+    predictor_.fill(w_fill_.data(), n);
+  }
+  std::memcpy(w_last_.data(), w, n * sizeof(float));
+  // 4. Prediction: F_0 . w(t) plus the prepared partial sum.
   predictor_.predict(w, n, prediction_.data(), n);
-  // 4. Command, clipped; a non-finite value holds the previous command.
+  // 5. Command, clipped; a non-finite value holds the previous command.
   if (cm_.size() == 0) command_ = prediction_;
   else command_.noalias() = cm_ * prediction_;
   bool clipped = false;
@@ -152,42 +296,55 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
     if (v < -cfg_.clip) v = -cfg_.clip, clipped = true;
     command_[Eigen::Index(i)] = v;
   }
-  if (clipped) clipped_.store(clipped_.load(std::memory_order_relaxed) + 1, std::memory_order_relaxed);
-  // 5. DM stream.
+  if (clipped) {
+    bump(clipped_);
+    flags |= frame_clipped;
+  }
+  // 6. DM stream.
   const std::uint64_t gen = generation_.load(std::memory_order_relaxed);
-  dm_->write(command_.data(), a, meta.frame, gen, t_in);
+  if (dm_->write(command_.data(), a, meta.frame, gen, t_in, flags) != ShmStatus::ok) bump(dm_errors_);
   const std::uint64_t t_out = monotonic_ns();
-  // 6. Telemetry [POL | command].
+  // 7. Telemetry [POL | command].
   std::memcpy(record_.data() + n, command_.data(), a * sizeof(float));
-  telemetry_->write(record_.data(), n + a, meta.frame, gen, t_in);
+  if (telemetry_->write(record_.data(), n + a, meta.frame, gen, t_in, flags) != ShmStatus::ok)
+    bump(telemetry_errors_);
   const std::uint64_t f = frames_.load(std::memory_order_relaxed);
   sample_t_[f % kSamples].store(t_out, std::memory_order_relaxed);
   sample_ns_[f % kSamples].store(std::uint32_t(std::min<std::uint64_t>(t_out - t_in, 0xffffffffu)),
                                  std::memory_order_relaxed);
   frames_.store(f + 1, std::memory_order_release);
+  have_frame_ = true;
+  last_index_ = index;
+  last_frame_ns_ = t_in;
   // Frame boundary: swap in a verified filter.
   if (ready_.load(std::memory_order_acquire)) {
     predictor_.swap_filter(staging_);
     generation_.store(staging_generation_, std::memory_order_relaxed);
-    swaps_.store(swaps_.load(std::memory_order_relaxed) + 1, std::memory_order_relaxed);
+    bump(swaps_);
+    pending_flags_ |= frame_swap;
     ready_.store(false, std::memory_order_release);
   }
-  // 7. Partial sum for the next frame.
+  // 8. Partial sum for the next frame.
   predictor_.prepare();
   previous_.swap(command_);
   return true;
 }
 
 void Rtc::run(const std::atomic<bool>& stop) {
+  flush_denormals();
   start_helper();
-  int idle = 0;
+  const auto wait = std::min<std::chrono::nanoseconds>(std::chrono::milliseconds(100),
+                                                       std::chrono::milliseconds(cfg_.stall_timeout_ms) / 2 +
+                                                           std::chrono::microseconds(500));
+  auto idle_since = std::chrono::steady_clock::now();
   while (!stop.load(std::memory_order_acquire)) {
-    if (step(std::chrono::milliseconds(100))) {
-      idle = 0;
-    } else if (++idle >= 10) {  // a second without frames: the plant may have recreated its stream
+    if (step(wait)) {
+      idle_since = std::chrono::steady_clock::now();
+    } else if (std::chrono::steady_clock::now() - idle_since >= std::chrono::seconds(1)) {
+      // A second without frames: the plant may have recreated its stream.
       wfs_->reconnect();
       if (wfs_->frame_counter() < last_wfs_) last_wfs_ = wfs_->frame_counter();
-      idle = 0;
+      idle_since = std::chrono::steady_clock::now();
     }
   }
   stop_helper();
@@ -216,49 +373,113 @@ void Rtc::stop_helper() {
   if (!helper_.joinable()) return;
   helper_stop_.store(true, std::memory_order_release);
   helper_.join();
-  std::vector<std::uint32_t> scratch;
-  publish_status(scratch);
+  log_events(*helper_state_);
+  publish_status(helper_state_->scratch);
 }
 
+void Rtc::helper_tick() { helper_work(*helper_state_); }
+
 void Rtc::helper_loop() {
-  std::vector<std::uint32_t> scratch;
-  scratch.reserve(kSamples);
-  const auto period = std::chrono::milliseconds(cfg_.status_period_ms);
-  auto next_status = std::chrono::steady_clock::now();
-  auto next_log = next_status, next_reject_log = next_status;
-  std::uint64_t logged_rejects = 0, verified = 0;
+  helper_state_->scratch.reserve(kSamples);
   while (!helper_stop_.load(std::memory_order_acquire)) {
-    if (!ready_.load(std::memory_order_acquire)) {
-      std::uint64_t gen = 0;
-      const FilterStatus st = consumer_.poll(staging_, &gen);
-      if (st == FilterStatus::ok) {
-        staging_generation_ = gen;
-        ++verified;
-        ready_.store(true, std::memory_order_release);
-      }
-    }
-    const auto now = std::chrono::steady_clock::now();
-    if (now >= next_status) {
-      publish_status(scratch);
-      next_status = now + period;
-    }
-    // A rejected filter is never silent (at most ten lines a second); accepted
-    // ones are summed up once a second.
-    if (consumer_.rejects() > logged_rejects && now >= next_reject_log) {
-      std::fprintf(stderr, "aopredict-rtc[%s]: rejected filter: %s (%llu rejects in all)\n", cfg_.loop.c_str(),
-                   consumer_.last_reject(), (unsigned long long)consumer_.rejects());
-      logged_rejects = consumer_.rejects();
-      next_reject_log = now + std::chrono::milliseconds(100);
-    }
-    if (now >= next_log) {
-      if (verified > 0)
-        std::fprintf(stderr, "aopredict-rtc[%s]: filter generation %llu verified (%llu in the last second)\n",
-                     cfg_.loop.c_str(), (unsigned long long)staging_generation_, (unsigned long long)verified);
-      verified = 0;
-      next_log = now + std::chrono::seconds(1);
-    }
+    helper_work(*helper_state_);
     if (cfg_.filter_poll_us > 0) std::this_thread::sleep_for(std::chrono::microseconds(cfg_.filter_poll_us));
     else std::this_thread::yield();
+  }
+}
+
+// Re-opens the channel when it is missing, was removed and re-created, or its
+// header changed; logs a refusal once per distinct reason.
+void Rtc::check_channel(HelperState& h) {
+  const bool usable = consumer_ && consumer_->intact() && !consumer_->mapping().replaced();
+  if (usable) return;
+  const bool replaced = !consumer_ || consumer_->mapping().replaced();
+  if (consumer_ && !consumer_->intact() && h.channel_error.empty()) bump(channel_errors_);
+  try {
+    // A new segment holds only filters published after we started: adopt them.
+    auto c = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), replaced);
+    h.consumer_rejects = 0;
+    consumer_ = std::move(c);
+    bump(channel_reopens_);
+    std::fprintf(stderr, "aopredict-rtc[%s]: filter channel (re-)opened\n", cfg_.loop.c_str());
+    h.channel_error.clear();
+  } catch (const std::exception& e) {
+    consumer_.reset();
+    if (e.what() != h.channel_error) {
+      bump(channel_errors_);
+      std::fprintf(stderr, "aopredict-rtc[%s]: filter channel refused: %s\n", cfg_.loop.c_str(), e.what());
+      h.channel_error = e.what();
+    }
+  }
+}
+
+void Rtc::helper_work(HelperState& h) {
+  const auto now = std::chrono::steady_clock::now();
+  if (now >= h.next_check) {
+    check_channel(h);
+    h.next_check = now + std::chrono::seconds(1);
+  }
+  if (!ready_.load(std::memory_order_acquire) && consumer_) {
+    std::uint64_t gen = 0;
+    const FilterStatus st = consumer_->poll(staging_, &gen);
+    if (st == FilterStatus::ok) {
+      staging_generation_ = gen;
+      ++h.verified;
+      bump(accepted_);
+      accepted_ns_.store(monotonic_ns(), std::memory_order_relaxed);
+      ready_.store(true, std::memory_order_release);
+    } else if (st == FilterStatus::rejected) {
+      bump(rejects_);
+      std::fprintf(stderr, "aopredict-rtc[%s]: rejected filter: %s (%llu rejects in all)\n", cfg_.loop.c_str(),
+                   consumer_->last_reject(), (unsigned long long)rejects());
+    } else if (st == FilterStatus::corrupt) {
+      h.next_check = now;  // re-open at once
+    }
+  }
+  // The trainer fell silent: back to the integrator.
+  if (cfg_.trainer_max_age_s > 0 && !ready_.load(std::memory_order_acquire) &&
+      generation_.load(std::memory_order_relaxed) != 0) {
+    const std::uint64_t t = accepted_ns_.load(std::memory_order_relaxed);
+    if (t != 0 && double(monotonic_ns() - t) * 1e-9 > cfg_.trainer_max_age_s) {
+      staging_.assign(identity_.data());
+      staging_generation_ = 0;
+      accepted_ns_.store(0, std::memory_order_relaxed);
+      bump(reverts_);
+      ready_.store(true, std::memory_order_release);
+    }
+  }
+  if (now >= h.next_status) {
+    log_events(h);
+    publish_status(h.scratch);
+    h.next_status = now + std::chrono::milliseconds(cfg_.status_period_ms);
+  }
+  if (now >= h.next_verified_log) {
+    if (h.verified > 0)
+      std::fprintf(stderr, "aopredict-rtc[%s]: filter generation %llu verified (%llu in the last second)\n",
+                   cfg_.loop.c_str(), (unsigned long long)staging_generation_, (unsigned long long)h.verified);
+    h.verified = 0;
+    h.next_verified_log = now + std::chrono::seconds(1);
+  }
+}
+
+// Every event is logged when it first happens, then summed up at most once a second.
+void Rtc::log_events(HelperState& h) {
+  const auto now = std::chrono::steady_clock::now();
+  for (auto& e : h.events) {
+    const std::uint64_t v = e.counter->load(std::memory_order_relaxed);
+    if (v == e.logged || now < e.next) continue;
+    std::fprintf(stderr, "aopredict-rtc[%s]: %s: %llu (+%llu)\n", cfg_.loop.c_str(), e.what, (unsigned long long)v,
+                 (unsigned long long)(v - e.logged));
+    e.logged = v;
+    e.next = now + std::chrono::seconds(1);
+  }
+  const bool stalled = stalled_.load(std::memory_order_relaxed);
+  if (stalled != h.logged_stall) {
+    std::fprintf(stderr, stalled ? "aopredict-rtc[%s]: WFS silent for %d ms: safe state (%s the command)\n"
+                                 : "aopredict-rtc[%s]: WFS resumed after a stall of > %d ms (%s): history reset\n",
+                 cfg_.loop.c_str(), cfg_.stall_timeout_ms,
+                 cfg_.stall_action == RtcConfig::StallAction::zero ? "zero" : "hold");
+    h.logged_stall = stalled;
   }
 }
 
@@ -282,7 +503,7 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_missed] = double(missed());
   v[st_bad] = double(bad());
   v[st_generation] = double(generation());
-  v[st_rejects] = double(consumer_.rejects());
+  v[st_rejects] = double(rejects());
   v[st_swaps] = double(swaps());
   v[st_max_us] = pct(1.0);
   v[st_p999_us] = pct(0.999);
@@ -293,9 +514,20 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_pid] = double(getpid());
   v[st_uptime_s] = double(now - start_ns_) * 1e-9;
   v[st_wait_futex] = cfg_.wait == WaitMode::futex ? 1.0 : 0.0;
-  v[st_accepted] = double(consumer_.accepted());
+  v[st_accepted] = double(accepted());
   v[st_lag] = cfg_.lag;
   v[st_order] = double(cfg_.order);
+  v[st_pol_delay] = cfg_.pol_delay;
+  v[st_gaps] = double(gaps());
+  v[st_resets] = double(resets());
+  v[st_stalls] = double(stalls());
+  v[st_stalled] = stalled() ? 1.0 : 0.0;
+  v[st_reverts] = double(reverts());
+  v[st_wfs_errors] = double(wfs_errors());
+  v[st_dm_errors] = double(dm_errors());
+  v[st_telemetry_errors] = double(telemetry_errors());
+  v[st_channel_errors] = double(channel_errors());
+  v[st_channel_reopens] = double(channel_reopens());
   status_.write(v, kStatusFields);
 }
 

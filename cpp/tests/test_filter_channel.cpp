@@ -7,6 +7,7 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <optional>
 #include <cstdio>
 #include <functional>
 #include <array>
@@ -54,7 +55,8 @@ TEST(FilterChannel, Crc32MatchesTheIeeeCheckValue) {
 
 TEST(FilterChannel, RoundTrip) {
   Channel ch("rt");
-  auto pub = FilterPublisher::create(ch.loop, kOut, kIn, kOrder);
+  std::optional<FilterPublisher> pub;
+  pub.emplace(FilterPublisher::create(ch.loop, kOut, kIn, kOrder));
   auto con = FilterConsumer::open(ch.loop, kOut, kIn, kOrder);
   struct stat st {};
   ASSERT_EQ(stat(ch.path().c_str(), &st), 0);
@@ -65,7 +67,7 @@ TEST(FilterChannel, RoundTrip) {
   EXPECT_EQ(con.poll(staging, &gen), FilterStatus::no_update);
   for (int k = 1; k <= 5; ++k) {
     const auto v = ramp(float(k));
-    EXPECT_EQ(pub.publish(v.data(), v.size()), std::uint64_t(k));
+    EXPECT_EQ(pub->publish(v.data(), v.size(), 2.0, 2.0), std::uint64_t(k));
     ASSERT_EQ(con.poll(staging, &gen), FilterStatus::ok);
     EXPECT_EQ(gen, std::uint64_t(k));
     EXPECT_TRUE(staging == FilterMatrix(v.data(), kOut, kIn, kOrder));
@@ -73,22 +75,28 @@ TEST(FilterChannel, RoundTrip) {
   }
   // Two publications between polls: the newest one is taken.
   const auto a = ramp(10.f), b = ramp(20.f);
-  pub.publish(a.data(), a.size());
-  pub.publish(b.data(), b.size());
+  pub->publish(a.data(), a.size(), 2.0, 2.0);
+  pub->publish(b.data(), b.size(), 2.0, 2.0);
   ASSERT_EQ(con.poll(staging, &gen), FilterStatus::ok);
   EXPECT_EQ(gen, 7u);
   EXPECT_TRUE(staging == FilterMatrix(b.data(), kOut, kIn, kOrder));
   EXPECT_EQ(con.rejects(), 0u);
   EXPECT_EQ(con.accepted(), 6u);
 
-  // The trainer re-attaches and generations continue.
+  // The trainer re-attaches and generations continue: once the first is gone.
+  EXPECT_NE(error_of([&] { FilterPublisher::open(ch.loop, kOut, kIn, kOrder); }).find("another writer holds it"),
+            std::string::npos);
+  pub.reset();
   auto pub2 = FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
   EXPECT_EQ(pub2.generation(), 7u);
-  EXPECT_EQ(pub2.publish(a.data(), a.size()), 8u);
+  EXPECT_EQ(pub2.publish(a.data(), a.size(), 2.0, 2.0), 8u);
   ASSERT_EQ(con.poll(staging, &gen), FilterStatus::ok);
   EXPECT_EQ(gen, 8u);
 
-  EXPECT_THROW(pub.publish(a.data(), a.size() - 1), std::invalid_argument);
+  EXPECT_THROW(pub->publish(a.data(), a.size() - 1, 2.0, 2.0), std::invalid_argument);
+  EXPECT_THROW(pub->publish(a.data(), a.size(), 0.0, 2.0), std::invalid_argument);
+  EXPECT_THROW(pub->publish(a.data(), a.size(), 2.0, 0.5), std::invalid_argument);
+  EXPECT_THROW(pub->publish(a.data(), a.size(), std::nan(""), 2.0), std::invalid_argument);
   std::vector<float> other(2 * 6 * 3, 0.f);
   FilterMatrix wrong(other.data(), 2, 6, 3);
   EXPECT_EQ(con.poll(wrong, &gen), FilterStatus::shape_mismatch);
@@ -101,12 +109,12 @@ TEST(FilterChannel, CorruptedPayloadIsRejectedByCrc) {
   FilterMatrix staging = zeros();
   const FilterMatrix before = staging;
   const auto v = ramp(1.f);
-  pub.publish(v.data(), v.size());  // generation 1 in slot 1
+  pub.publish(v.data(), v.size(), 2.0, 2.0);  // generation 1 in slot 1
 
   // Flip one payload byte of slot 1 through a separate mapping (the file).
   FILE* f = std::fopen(ch.path().c_str(), "r+b");
   ASSERT_NE(f, nullptr);
-  const long slot1_payload = long(128 + (sizeof(FilterSlot) + ((kN * 4 + 63) / 64) * 64) + sizeof(FilterSlot));
+  const long slot1_payload = long(sizeof(FilterHeader) + (sizeof(FilterSlot) + ((kN * 4 + 63) / 64) * 64) + sizeof(FilterSlot));
   ASSERT_EQ(std::fseek(f, slot1_payload + 17, SEEK_SET), 0);
   const int c = std::fgetc(f);
   ASSERT_EQ(std::fseek(f, slot1_payload + 17, SEEK_SET), 0);
@@ -122,7 +130,7 @@ TEST(FilterChannel, CorruptedPayloadIsRejectedByCrc) {
   EXPECT_EQ(con.rejects(), 1u);
 
   // The next good filter goes through.
-  EXPECT_EQ(pub.publish(v.data(), v.size()), 2u);
+  EXPECT_EQ(pub.publish(v.data(), v.size(), 2.0, 2.0), 2u);
   EXPECT_EQ(con.poll(staging, &gen), FilterStatus::ok);
   EXPECT_EQ(gen, 2u);
 }
@@ -137,7 +145,7 @@ TEST(FilterChannel, NonFiniteIsRejected) {
   for (float bad : {std::nanf(""), INFINITY, -INFINITY}) {
     auto v = ramp(1.f);
     v[kN / 2] = bad;
-    pub.publish(v.data(), v.size());
+    pub.publish(v.data(), v.size(), 2.0, 2.0);
     EXPECT_EQ(con.poll(staging, &gen), FilterStatus::rejected);
     EXPECT_STREQ(con.last_reject(), "non-finite value");
     EXPECT_TRUE(staging == before);
@@ -187,7 +195,7 @@ TEST(FilterChannel, TortureNoTornFilterIsEverAccepted) {
     std::vector<float> v(n);
     for (std::uint64_t g = 1; g <= kGens; ++g) {
       std::fill(v.begin(), v.end(), float(g));
-      if (pub.publish(v.data(), v.size()) != g) std::abort();
+      if (pub.publish(v.data(), v.size(), 2.0, 2.0) != g) std::abort();
     }
     done.store(true, std::memory_order_release);
   });
@@ -232,10 +240,10 @@ TEST(FilterChannel, OnePublisherAtATime) {
     FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
     ADD_FAILURE() << "a second publisher attached while the first is alive";
   } catch (const ShmError& e) {
-    EXPECT_NE(std::string(e.what()).find("another publisher"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("another writer holds it (pid"), std::string::npos) << e.what();
   }
   trainer.kill();  // killed: its pid stays behind, dead
   auto p = FilterPublisher::open(ch.loop, kOut, kIn, kOrder);
   const auto v = ramp(1.f);
-  EXPECT_EQ(p.publish(v.data(), v.size()), 1u);
+  EXPECT_EQ(p.publish(v.data(), v.size(), 2.0, 2.0), 1u);
 }

@@ -201,7 +201,7 @@ TEST(NoAlloc, FilterChannelPollAndSwapAllocateNothing) {
   const Counts c = count_in([&] {
     for (int g = 1; g <= 200; ++g) {
       std::fill(v.begin(), v.end(), g % 7 == 0 ? std::numeric_limits<float>::quiet_NaN() : float(g) * 1e-3f);
-      pub.publish(v.data(), v.size());
+      pub.publish(v.data(), v.size(), 2.0, 2.0);
       std::uint64_t gen = 0;
       const auto s = con.poll(staging, &gen);
       if (s == aopredict::FilterStatus::ok) {

@@ -25,12 +25,16 @@
 #include "aopredict/filter_channel.hpp"
 #include "aopredict/npy.hpp"
 #include "aopredict/rtc.hpp"
+#include "rtc_test_util.hpp"
 #include "test_util.hpp"
 #include "aopredict/shm_stream.hpp"
 
 using namespace aopredict;
 using namespace std::chrono_literals;
 using testutil::error_of;
+using rtctest::Loop;
+using rtctest::base_config;
+using rtctest::identity_filter;
 
 #if defined(__SANITIZE_ADDRESS__)
 #define AOPREDICT_TEST_ASAN 1
@@ -41,34 +45,6 @@ using testutil::error_of;
 #endif
 
 namespace {
-
-// The five segments of one loop, removed before and after the test.
-struct Loop {
-  std::string name;
-  explicit Loop(const char* tag) : name("grtc" + std::to_string(getpid()) + "_" + tag) { clean(); }
-  ~Loop() { clean(); }
-  Loop(const Loop&) = delete;
-  Loop& operator=(const Loop&) = delete;
-  void clean() const {
-    for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(name, s);
-  }
-};
-
-RtcConfig base_config(const std::string& loop, int n, int order) {
-  RtcConfig c;
-  c.loop = loop;
-  c.n_wfs = n;
-  c.order = order;
-  c.clip = 1e30f;
-  c.telemetry_slots = 256;
-  return c;
-}
-
-std::vector<float> identity_filter(int n, int order, float gain = 1.f) {
-  std::vector<float> f(std::size_t(n) * n * order, 0.f);
-  for (int i = 0; i < n; ++i) f[std::size_t(i) * n * order + i] = gain;
-  return f;
-}
 
 // Write one WFS frame and handle it.
 void feed(ShmWriter& wfs, Rtc& rtc, const std::vector<float>& s, std::uint64_t tag = 0) {
@@ -239,7 +215,7 @@ TEST(Rtc, ClipBoundsEveryCommand) {
 
   std::vector<float> f(std::size_t(n) * n * order);
   for (std::size_t k = 0; k < f.size(); ++k) f[k] = (k % 3 == 0) ? -1e6f : 1e6f;
-  ASSERT_EQ(pub.publish(f.data(), f.size()), 1u);
+  ASSERT_EQ(pub.publish(f.data(), f.size(), 2.0, 2.0), 1u);
   rtc.start_helper();
   ASSERT_TRUE(step_until_generation(wfs, rtc, s, 1));
   int at_clip = 0;
@@ -308,7 +284,7 @@ TEST(Rtc, BadFramesAndBadFiltersAreRefused) {
   auto pub = FilterPublisher::open(loop.name, n, n, order);
   auto f = identity_filter(n, order, 2.f);
   f[5] = nan;
-  ASSERT_EQ(pub.publish(f.data(), f.size()), 1u);
+  ASSERT_EQ(pub.publish(f.data(), f.size(), 2.0, 2.0), 1u);
   ASSERT_TRUE(helper_until(rtc, [&] { return rtc.rejects() >= 1; }));
   EXPECT_EQ(rtc.rejects(), 1u);
   for (int t = 0; t < 3; ++t) feed(wfs, rtc, g2);
@@ -319,13 +295,10 @@ TEST(Rtc, BadFramesAndBadFiltersAreRefused) {
   // A finite filter whose payload no longer matches its CRC (generation 2):
   // corrupt the published slot through a second mapping before the helper looks.
   f = identity_filter(n, order, 2.f);
-  ASSERT_EQ(pub.publish(f.data(), f.size()), 2u);
+  ASSERT_EQ(pub.publish(f.data(), f.size(), 2.0, 2.0), 2u);
   {
-    const std::string name = shm_name(loop.name, "filter");
-    std::uint64_t size = 0;
-    void* base = shm_open_mapped(name, sizeof(FilterHeader), &size);
-    ShmMapping map(name, base, std::size_t(size));
-    auto* h = static_cast<FilterHeader*>(map.base());
+    testutil::RawMap map(shm_name(loop.name, "filter"));
+    auto* h = map.at<FilterHeader>(0);
     const std::uint64_t word = h->published.load();
     ASSERT_EQ(word >> 1, 2u);
     auto* slot = reinterpret_cast<FilterSlot*>(static_cast<char*>(map.base()) + h->payload_offset +
@@ -342,7 +315,7 @@ TEST(Rtc, BadFramesAndBadFiltersAreRefused) {
   EXPECT_EQ(dm_now(), g2);
 
   // The next good filter is taken: the refusals were not just an idle helper.
-  ASSERT_EQ(pub.publish(f.data(), f.size()), 3u);
+  ASSERT_EQ(pub.publish(f.data(), f.size(), 2.0, 2.0), 3u);
   rtc.start_helper();
   EXPECT_TRUE(step_until_generation(wfs, rtc, g2, 3));
   rtc.stop_helper();
@@ -398,7 +371,7 @@ TEST(Rtc, FilterTortureNoMixedFilterIsEverUsed) {
     std::vector<float> f(std::size_t(n) * n * order);
     for (std::uint64_t g = 1; !stop.load(std::memory_order_acquire); ++g) {
       std::fill(f.begin(), f.end(), value(g));
-      if (pub.publish(f.data(), f.size()) != g) publish_errors.fetch_add(1);
+      if (pub.publish(f.data(), f.size(), 2.0, 2.0) != g) publish_errors.fetch_add(1);
       published.store(g, std::memory_order_relaxed);
     }
   });
@@ -479,14 +452,14 @@ TEST(Rtc, StatusStreamHoldsTheCountersAfterStopHelper) {
   rtc.start_helper();
   for (int t = 0; t < 200; ++t) feed(wfs, rtc, s);
   auto f = identity_filter(n, order, 0.5f);
-  ASSERT_EQ(pub.publish(f.data(), f.size()), 1u);
+  ASSERT_EQ(pub.publish(f.data(), f.size(), 3.5, 2.0), 1u);
   ASSERT_TRUE(step_until_generation(wfs, rtc, s, 1));
   rtc.stop_helper();
   f[0] = std::numeric_limits<float>::quiet_NaN();
-  ASSERT_EQ(pub.publish(f.data(), f.size()), 2u);
+  ASSERT_EQ(pub.publish(f.data(), f.size(), 3.5, 2.0), 2u);
   ASSERT_TRUE(helper_until(rtc, [&] { return rtc.rejects() >= 1; }));
   f[0] = 0.25f;
-  ASSERT_EQ(pub.publish(f.data(), f.size()), 3u);
+  ASSERT_EQ(pub.publish(f.data(), f.size(), 3.5, 2.0), 3u);
   rtc.start_helper();
   ASSERT_TRUE(step_until_generation(wfs, rtc, s, 3));
   // Three frames, one step: two missed.
@@ -642,7 +615,10 @@ struct VectorSink final : FrameSink {
   std::vector<std::uint64_t> tags;
   explicit VectorSink(std::uint32_t n) : n_(n) { written.reserve(64), tags.reserve(64); }
   std::uint32_t n() const noexcept override { return n_; }
-  ShmStatus write(const float* d, std::size_t n, std::uint64_t tag, std::uint64_t, std::uint64_t) noexcept override {
+  std::vector<std::uint64_t> flags;
+  ShmStatus write(const float* d, std::size_t n, std::uint64_t tag, std::uint64_t, std::uint64_t,
+                  std::uint64_t f) noexcept override {
+    flags.push_back(f);
     written.emplace_back(d, d + n);  // a test sink may allocate; the Rtc itself does not
     tags.push_back(tag);
     return ShmStatus::ok;

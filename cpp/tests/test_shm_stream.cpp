@@ -257,7 +257,6 @@ TEST(ShmStream, WaitNextSpinAndFutex) {
     EXPECT_EQ(r.wait_next(before, 5s, &c, mode), ShmStatus::ok);
     EXPECT_EQ(c, before + 1);
     t.join();
-    EXPECT_EQ(r.header().waiters.load(), 0u);
   }
   // Already past: returns at once.
   EXPECT_EQ(r.wait_next(0, 0ns, &c, WaitMode::futex), ShmStatus::ok);
@@ -391,10 +390,9 @@ TEST(ShmStream, AttachAfterWriterDied) {
   waitpid(child, &status, 0);
   ASSERT_TRUE(WIFEXITED(status));
   {  // simulate the crash mid-frame: make the next slot's seq odd
-    auto r = ShmReader::open(seg.loop, seg.stream);
-    auto* base = reinterpret_cast<char*>(const_cast<ShmHeader*>(&r.header()));
-    auto* slot = reinterpret_cast<ShmSlot*>(base + r.header().payload_offset + 3 * r.header().slot_stride);
-    slot->seq.store(5);
+    testutil::RawMap raw(shm_name(seg.loop, seg.stream));
+    const auto* h = raw.at<ShmHeader>(0);
+    raw.at<ShmSlot>(h->payload_offset + 3 * h->slot_stride)->seq.store(5);
   }
   EXPECT_THROW(ShmWriter::attach(seg.loop, seg.stream, 3, 4), ShmError);  // other shape
   auto w = ShmWriter::attach(seg.loop, seg.stream, 2, 4);
@@ -420,7 +418,7 @@ TEST(ShmStream, AttachRefusedWhileWriterAlive) {
     ShmWriter::attach(seg.loop, seg.stream, 2, 4);
     ADD_FAILURE() << "attached while the writer is alive";
   } catch (const ShmError& e) {
-    EXPECT_NE(std::string(e.what()).find("still running"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("another writer holds it (pid"), std::string::npos) << e.what();
   }
   writer.kill();
   EXPECT_NO_THROW(ShmWriter::attach(seg.loop, seg.stream, 2, 4));

@@ -1,6 +1,9 @@
 #pragma once
 // Test helpers shared by the shared-memory and daemon suites.
+#include <fcntl.h>
 #include <signal.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -60,6 +63,35 @@ class HoldingChild {
  private:
   int fd_[2] = {-1, -1};
   pid_t pid_ = 0;
+};
+
+// A read-write mapping of /dev/shm/<name> that bypasses every check: what a
+// hostile or buggy other process sees. Throws if the segment is missing.
+class RawMap {
+ public:
+  explicit RawMap(const std::string& name) {
+    const int fd = shm_open(("/" + name).c_str(), O_RDWR, 0);
+    if (fd < 0) throw std::runtime_error("RawMap: cannot open " + name);
+    struct stat st {};
+    fstat(fd, &st);
+    size_ = std::size_t(st.st_size);
+    base_ = static_cast<char*>(mmap(nullptr, size_, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0));
+    close(fd);
+    if (base_ == MAP_FAILED) throw std::runtime_error("RawMap: cannot map " + name);
+  }
+  RawMap(const RawMap&) = delete;
+  RawMap& operator=(const RawMap&) = delete;
+  ~RawMap() { munmap(base_, size_); }
+  char* base() const { return base_; }
+  std::size_t size() const { return size_; }
+  template <class T>
+  T* at(std::size_t offset) const {
+    return reinterpret_cast<T*>(base_ + offset);
+  }
+
+ private:
+  char* base_ = nullptr;
+  std::size_t size_ = 0;
 };
 
 }  // namespace testutil

@@ -33,15 +33,17 @@ class FrameSink {
  public:
   virtual ~FrameSink() = default;
   virtual std::uint32_t n() const noexcept = 0;
+  // flags: FrameFlag bits (the frame's validity word).
   virtual ShmStatus write(const float* data, std::size_t n, std::uint64_t tag, std::uint64_t aux,
-                          std::uint64_t source_ns) noexcept = 0;
+                          std::uint64_t source_ns, std::uint64_t flags) noexcept = 0;
 };
 
 // aopredict.<loop>.<stream> read with ShmReader; reconnect() re-opens it (the
 // plant may have recreated it).
 class ShmFrameSource final : public FrameSource {
  public:
-  // Throws ShmError if the stream is missing, invalid or not n values per frame.
+  // Throws ShmError if the stream is missing, invalid, not ours, not float32
+  // or not n values per frame.
   ShmFrameSource(std::string loop, std::string stream, std::uint32_t n);
   std::uint32_t n() const noexcept override { return reader_->n(); }
   std::uint64_t frame_counter() const noexcept override { return reader_->frame_counter(); }
@@ -65,9 +67,9 @@ class ShmFrameSink final : public FrameSink {
   ShmFrameSink(const std::string& loop, const std::string& stream, std::uint32_t n, std::uint32_t slots)
       : writer_(ShmWriter::attach(loop, stream, n, slots)) {}
   std::uint32_t n() const noexcept override { return writer_.n(); }
-  ShmStatus write(const float* data, std::size_t n, std::uint64_t tag, std::uint64_t aux,
-                  std::uint64_t source_ns) noexcept override {
-    return writer_.write(data, n, tag, aux, source_ns);
+  ShmStatus write(const float* data, std::size_t n, std::uint64_t tag, std::uint64_t aux, std::uint64_t source_ns,
+                  std::uint64_t flags) noexcept override {
+    return writer_.write(data, n, tag, aux, source_ns, flags);
   }
 
  private:

@@ -25,8 +25,14 @@ class PolReconstructor {
   Status push(const float* residual, std::size_t n, const float* previous_command, std::size_t n_cmd,
               float* pol, std::size_t n_pol) noexcept;
 
+  // A frame passed without a WFS measurement while the DM held `command`
+  // (n_cmd == n_act): the command history advances one step with it.
+  Status hold(const float* command, std::size_t n_cmd) noexcept;
+
   // Zero the command history.
   void reset() noexcept;
+  // Every past command := `held` (n_cmd == n_act), what the DM holds now.
+  Status reset(const float* held, std::size_t n_cmd) noexcept;
 
   int m() const noexcept { return m_; }
   int n_act() const noexcept { return n_act_; }

@@ -35,6 +35,10 @@ class Predictor {
   void prepare() noexcept;
   // predict() then prepare().
   Status push(const float* frame, std::size_t n, float* out, std::size_t n_out) noexcept;
+  // Enter a frame into the history without predicting (a missed frame's
+  // estimate, e.g. interpolated); the next predict() recomputes the partial
+  // sum. bad_frame (nothing entered) if it holds NaN/Inf; size_mismatch.
+  Status fill(const float* frame, std::size_t n) noexcept;
 
   // Exchange the filter with one of identical shape in O(1), no allocation;
   // `other` receives the old filter. Call it between predict() and prepare()

@@ -2,14 +2,21 @@
 // The real-time controller of one loop (the aopredict-rtc daemon's engine).
 //
 // Per WFS frame, on the real-time thread (no allocation, lock or syscall
-// other than the stream's wait and clock reads):
-//   wait for a WFS frame -> POL reconstruction -> predict (F_0 . w(t) plus the
-//   prepared partial sum) -> command = CM . prediction, clipped -> DM stream ->
-//   telemetry [POL, command] -> swap in a verified filter, if one is ready ->
-//   prepare the partial sum for the next frame.
+// other than the stream's wait, futex wakes and clock reads):
+//   wait for a WFS frame -> account for missed frames (the command history
+//   advances with what the DM held; the POL history is filled by linear
+//   interpolation for gaps of up to `order` frames, reset beyond) -> POL
+//   reconstruction -> predict (F_0 . w(t) plus the prepared partial sum) ->
+//   command = CM . prediction, clipped -> DM stream -> telemetry [POL,
+//   command] with the frame's validity flags -> swap in a verified filter, if
+//   one is ready -> prepare the partial sum for the next frame.
+// WFS silent for stall_timeout_ms: the safe state (hold the last command, or
+// zero it); on resume the history and POL state are reset.
 // A helper thread verifies filters from the filter channel into a staging
-// buffer (CRC, shape, finite values) and publishes the status stream.
-// Streams and their metadata: docs/rtc.md.
+// buffer (CRC, shape, finite values, meaning, noise and DC gain), re-opens a
+// channel that was removed and re-created, reverts to the identity filter if
+// the trainer falls silent (optional), logs every event once and publishes
+// the status stream. Streams, flags and safe states: docs/rtc.md.
 #include <atomic>
 #include <chrono>
 #include <cstdint>
@@ -45,18 +52,36 @@ struct RtcConfig {
   std::uint32_t telemetry_slots = 8192;
   int filter_poll_us = 1000;  // helper thread's polling period; 0: yield between polls
   int status_period_ms = 100;
+  // Frame clock: the WFS stream's frame numbers (frames the daemon missed),
+  // or the WFS writer's tag (the sensor's own frame counter: also frames the
+  // sensor lost).
+  enum class Clock { stream, tag } frame_clock = Clock::stream;
+  int stall_timeout_ms = 200;  // WFS silent this long: safe state
+  enum class StallAction { hold, zero } stall_action = StallAction::hold;
+  double trainer_max_age_s = 0;  // > 0: no new filter for this long reverts to the identity
+  double noise_gain_max = 50;    // filter checks (FilterChecks)
+  double dc_gain_max = 4;
+  bool adopt_filter = false;  // use a filter published on the channel before the daemon started
 };
 
 // Indices of the float64 values of the status stream.
 enum StatusField : int {
   st_frames, st_missed, st_bad, st_generation, st_rejects, st_swaps, st_p50_us, st_p99_us, st_p999_us,
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
+  st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
+  st_telemetry_errors, st_channel_errors, st_channel_reopens,
   kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
 inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps", "p50_us", "p99_us", "p999_us",
-    "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order"};
+    "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
+    "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
+    "telemetry_errors", "channel_errors", "channel_reopens"};
+
+// Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
+// filter state never drops into the slow denormal path.
+void flush_denormals() noexcept;
 
 class Rtc {
  public:
@@ -87,9 +112,23 @@ class Rtc {
   std::uint64_t swaps() const noexcept { return swaps_.load(std::memory_order_relaxed); }
   std::uint64_t clipped() const noexcept { return clipped_.load(std::memory_order_relaxed); }
   std::uint64_t generation() const noexcept { return generation_.load(std::memory_order_relaxed); }
-  // Filters refused by the helper (bad CRC, shape or values); read it after stop_helper().
-  std::uint64_t rejects() const noexcept { return consumer_.rejects(); }
+  std::uint64_t gaps() const noexcept { return gaps_.load(std::memory_order_relaxed); }
+  std::uint64_t resets() const noexcept { return resets_.load(std::memory_order_relaxed); }
+  std::uint64_t stalls() const noexcept { return stalls_.load(std::memory_order_relaxed); }
+  bool stalled() const noexcept { return stalled_.load(std::memory_order_relaxed); }
+  std::uint64_t wfs_errors() const noexcept { return wfs_errors_.load(std::memory_order_relaxed); }
+  std::uint64_t dm_errors() const noexcept { return dm_errors_.load(std::memory_order_relaxed); }
+  std::uint64_t telemetry_errors() const noexcept { return telemetry_errors_.load(std::memory_order_relaxed); }
+  // Filters refused by the helper (bad CRC, shape, values, meaning or gain).
+  std::uint64_t rejects() const noexcept { return rejects_.load(std::memory_order_relaxed); }
+  std::uint64_t accepted() const noexcept { return accepted_.load(std::memory_order_relaxed); }
+  std::uint64_t reverts() const noexcept { return reverts_.load(std::memory_order_relaxed); }
+  std::uint64_t channel_errors() const noexcept { return channel_errors_.load(std::memory_order_relaxed); }
+  std::uint64_t channel_reopens() const noexcept { return channel_reopens_.load(std::memory_order_relaxed); }
   const RtcConfig& config() const noexcept { return cfg_; }
+  // Run the helper's work once on the calling thread (tests: poll the
+  // channel, check its segment, publish status). Not while the helper runs.
+  void helper_tick();
 
  private:
   struct Streams {
@@ -97,25 +136,41 @@ class Rtc {
     std::unique_ptr<FrameSource> wfs;
     std::unique_ptr<FrameSink> dm, telemetry;
   };
+  struct HelperState;
   static Streams shm_streams(RtcConfig cfg);
   explicit Rtc(Streams s);
   void helper_loop();
+  void helper_work(HelperState& h);
+  void check_channel(HelperState& h);
+  void log_events(HelperState& h);
   void publish_status(std::vector<std::uint32_t>& scratch);
+  FilterChecks filter_checks() const noexcept;
+  void on_timeout() noexcept;
+  void account(std::uint64_t index, std::uint64_t* flags) noexcept;
+  void reset_history() noexcept;
+  static void bump(std::atomic<std::uint64_t>& c, std::uint64_t by = 1) noexcept {
+    c.store(c.load(std::memory_order_relaxed) + by, std::memory_order_relaxed);
+  }
 
   RtcConfig cfg_;
   std::unique_ptr<FrameSource> wfs_;
   std::unique_ptr<FrameSink> dm_, telemetry_;
   ShmWriter status_;
-  FilterConsumer consumer_;
+  std::unique_ptr<FilterConsumer> consumer_;  // helper thread's; null while the channel is unusable
   PolReconstructor pol_;
   Predictor predictor_;
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> cm_;
 
   // Per-frame buffers, allocated once.
   std::vector<float> s_, s_good_, record_;  // WFS frame, last good one, [POL | command]
+  std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL
   Eigen::VectorXf prediction_, command_, previous_;
-  bool have_good_ = false;
-  std::uint64_t last_wfs_ = 0;  // newest WFS frame number handled
+  std::uint64_t last_wfs_ = 0;     // newest WFS stream frame number handled (what wait_next follows)
+  std::uint64_t last_index_ = 0;   // its number on the frame clock
+  bool have_frame_ = false;        // a frame handled since start or reset
+  std::uint64_t last_frame_ns_ = 0;
+  std::uint64_t pending_flags_ = 0;  // flags for the next frame (filter swapped)
+  std::vector<float> identity_;      // the integrator, for a revert (empty if reverts are off)
 
   // Filter hand-over: the helper fills staging_ while ready_ is false, then
   // sets it (release); the real-time thread swaps and clears it (release).
@@ -129,9 +184,14 @@ class Rtc {
   std::vector<std::atomic<std::uint64_t>> sample_t_;   // command time, ns
   std::vector<std::atomic<std::uint32_t>> sample_ns_;  // WFS arrival -> command written, ns
 
-  // Counters: written by the real-time thread only (relaxed), read by the helper.
+  // Counters: written by one thread (relaxed), read by the other.
   std::atomic<std::uint64_t> frames_{0}, missed_{0}, bad_{0}, swaps_{0}, clipped_{0}, generation_{0};
+  std::atomic<std::uint64_t> gaps_{0}, resets_{0}, stalls_{0}, wfs_errors_{0}, dm_errors_{0}, telemetry_errors_{0};
+  std::atomic<bool> stalled_{false};
+  std::atomic<std::uint64_t> rejects_{0}, accepted_{0}, reverts_{0}, channel_errors_{0}, channel_reopens_{0};
+  std::atomic<std::uint64_t> accepted_ns_{0};  // when the filter in use was verified (0: not from the channel)
   std::uint64_t start_ns_ = 0;
+  std::unique_ptr<HelperState> helper_state_;
 
   std::atomic<bool> helper_stop_{false};
   std::thread helper_;

@@ -1,0 +1,93 @@
+#pragma once
+// One POSIX shared-memory segment /dev/shm/<name>: creation, opening with
+// ownership and permission checks, the single-writer lock, and the guard
+// against another process truncating it. The plumbing of every segment kind
+// (frame streams, filter channel); none of it runs per frame.
+//
+// Permission model (docs/rtc.md):
+//  * created with mode 0600, or 0660 and the configured group (set_shm_group);
+//  * opened only if it is a regular file owned by the effective uid whose mode
+//    grants nothing beyond that (a segment another user pre-created in the
+//    world-writable /dev/shm, or one made 0666, is refused);
+//  * fully allocated at creation (posix_fallocate): a full /dev/shm is an
+//    error at start, not a SIGBUS at the first touch;
+//  * one writer: the writer holds flock(LOCK_EX) on the segment for its
+//    lifetime (released by the kernel when it dies); a second one is refused;
+//  * readers map read-only;
+//  * if another process truncates a mapped segment, the SIGBUS guard maps
+//    zero pages over the mapping and marks it faulted: the owner's next call
+//    sees a bad header and returns an error, and the process keeps running.
+#include <sys/types.h>
+
+#include <cstddef>
+#include <cstdint>
+#include <stdexcept>
+#include <string>
+
+namespace aopredict {
+
+struct ShmError : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
+// Another live writer holds the segment's writer lock (its pid is in the message).
+struct ShmBusyError : ShmError {
+  using ShmError::ShmError;
+};
+
+// Group of the segments this process creates and accepts: -1 (default) for
+// owner-only 0600, else 0660 with group gid. Set once, before any segment.
+void set_shm_group(long gid) noexcept;
+long shm_group() noexcept;
+// The mode created segments get and the widest one accepted at open.
+unsigned shm_mode() noexcept;
+
+// The mapping of one named segment: unmapped (and its lock released) on
+// destruction; move-only.
+class ShmMapping {
+ public:
+  enum class Access { read_only, read_write, writer };  // writer: read-write, keeps the fd for lock_writer()
+
+  // Creates /name (O_EXCL, shm_mode(), fully allocated, zero-filled), takes
+  // the writer lock and maps it read-write. Throws ShmError; removes it again
+  // on failure.
+  static ShmMapping create(const std::string& name, std::uint64_t size);
+  // Opens /name, checks owner, mode and size >= min_size, and maps all of
+  // it. Throws ShmError with the reason.
+  static ShmMapping open(const std::string& name, std::uint64_t min_size, Access access);
+  // Takes the writer lock (Access::writer mappings). Throws ShmBusyError if
+  // another writer holds it: `holder_pid_offset` is where the header keeps
+  // the writer's pid, for the message.
+  void lock_writer(std::size_t holder_pid_offset);
+
+  ShmMapping(ShmMapping&& o) noexcept;
+  ShmMapping& operator=(ShmMapping&&) = delete;
+  ShmMapping(const ShmMapping&) = delete;
+  ~ShmMapping();  // unmaps, unlocks; does not unlink
+
+  void* base() const noexcept { return base_; }
+  std::size_t size() const noexcept { return size_; }
+  const std::string& name() const noexcept { return name_; }
+  bool writable() const noexcept { return writable_; }
+  // True once another process truncated the segment under this mapping (the
+  // mapping now holds zeros). Lock-free, no syscall.
+  bool faulted() const noexcept;
+  // True if /dev/shm/<name> is gone or is another segment (removed and
+  // re-created). One stat(2): not for the per-frame path.
+  bool replaced() const noexcept;
+
+ private:
+  ShmMapping(std::string name, void* base, std::size_t size, int fd, dev_t dev, ino_t ino, bool writable);
+  std::string name_;
+  void* base_ = nullptr;
+  std::size_t size_ = 0;
+  int fd_ = -1;  // kept open by a writer (its lock)
+  dev_t dev_ = 0;
+  ino_t ino_ = 0;
+  bool writable_ = false;
+  int guard_ = -1;  // slot in the SIGBUS guard's table, -1 if unguarded
+};
+
+// True if a process with this pid exists (kill(pid, 0); EPERM counts as alive).
+bool process_alive(std::int32_t pid) noexcept;
+
+}  // namespace aopredict

@@ -1,0 +1,528 @@
+// The Rtc under faults: missed WFS frames (POL and history follow the frame
+// clock), the validity word, WFS stalls and the safe state, filters that do
+// not match the loop, stale and re-created filter channels, a silent trainer,
+// FTZ/DAZ, hostile rewrites of the WFS header while the loop runs, and a
+// second daemon on the same loop.
+#include <gtest/gtest.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <memory>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#if defined(__x86_64__) || defined(__i386__)
+#include <xmmintrin.h>
+#endif
+
+#include "aopredict/filter_channel.hpp"
+#include "aopredict/rtc.hpp"
+#include "rtc_test_util.hpp"
+#include "test_util.hpp"
+
+using namespace aopredict;
+using namespace std::chrono_literals;
+using rtctest::base_config;
+using rtctest::identity_filter;
+using rtctest::Loop;
+using rtctest::MemorySink;
+using rtctest::MemorySource;
+
+namespace {
+
+// A bench around an Rtc on in-memory streams: phase phi(t) (smooth, known),
+// WFS s(t) = phi(t) - g u_applied(t) with IM = g I, u_applied(t) = e(t - 2),
+// e(k) the command answering step k, or e(k-1) if step k was never answered
+// (a lost frame: the DM holds). POL must then equal phi exactly.
+struct Bench {
+  static constexpr int n = 6;
+  static constexpr float g = 0.7f;
+  RtcConfig cfg;
+  MemorySource* wfs;
+  MemorySink *dm, *tel;
+  std::unique_ptr<Rtc> rtc;
+  std::vector<std::vector<float>> e;  // e(k), per step
+  std::uint64_t frame_no = 0;         // frames delivered (stream frame numbers)
+  int t = 0;                          // plant step
+
+  Bench(const std::string& loop, int order, RtcConfig::Clock clock, std::vector<float> filter = {})
+      : cfg(base_config(loop, n, order)) {
+    cfg.pol_delay = 2.0;
+    cfg.frame_clock = clock;
+    cfg.im.assign(n * n, 0.f);
+    for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = g;
+    cfg.filter = std::move(filter);
+    auto src = std::make_unique<MemorySource>(n);
+    auto d = std::make_unique<MemorySink>(n);
+    auto te = std::make_unique<MemorySink>(2 * n);
+    wfs = src.get(), dm = d.get(), tel = te.get();
+    rtc = std::make_unique<Rtc>(cfg, std::move(src), std::move(d), std::move(te));
+  }
+  static std::vector<float> phi(int step) {
+    std::vector<float> p(n);
+    for (int i = 0; i < n; ++i) p[std::size_t(i)] = 100.f * std::sin(0.05f * float(step) + float(i)) + 3.f * float(i);
+    return p;
+  }
+  const std::vector<float>& command(int k) const {
+    static const std::vector<float> zero(n, 0.f);
+    return k < 0 ? zero : e[std::size_t(k)];
+  }
+  // Advance one step; deliver the WFS frame unless dropped. Returns the POL written, if any.
+  void step(bool dropped = false) {
+    const auto p = phi(t);
+    const auto& u = command(t - 2);
+    std::vector<float> s(n);
+    for (int i = 0; i < n; ++i) s[std::size_t(i)] = p[std::size_t(i)] - g * u[std::size_t(i)];
+    const std::size_t before = dm->written.size();
+    if (!dropped) {
+      ++frame_no;
+      const bool tag_clock = cfg.frame_clock == RtcConfig::Clock::tag;
+      // Stream clock: a lost frame is a jump of the stream's frame number; tag
+      // clock: the stream numbers frames consecutively, the tag is the step.
+      wfs->deliver(s, tag_clock ? frame_no : std::uint64_t(t) + 1, std::uint64_t(t) + 1);
+      EXPECT_TRUE(rtc->step(0ns));
+    }
+    e.push_back(dm->written.size() > before ? dm->written.back().values : command(t - 1));
+    ++t;
+  }
+  const rtctest::Written& last_telemetry() const { return tel->written.back(); }
+  void expect_pol_is_phi(int step_index, const char* what) const {
+    const auto p = phi(step_index);
+    const auto& w = last_telemetry().values;
+    for (int i = 0; i < n; ++i) EXPECT_NEAR(w[std::size_t(i)], p[std::size_t(i)], 2e-3f) << what << ", element " << i;
+  }
+};
+
+}  // namespace
+
+class RtcGaps : public ::testing::TestWithParam<RtcConfig::Clock> {};
+
+// Missed frames: the command history advances with what the DM held, so POL
+// stays exactly the open-loop phase on every frame; each gap is flagged.
+TEST_P(RtcGaps, PolStaysExactAcrossMissedFrames) {
+  Loop loop("gaps");
+  Bench b(loop.name, 4, GetParam());
+  for (int k = 0; k < 10; ++k) b.step(), b.expect_pol_is_phi(b.t - 1, "no gap");
+  for (int gap : {1, 2, 3, 4, 5, 9}) {  // up to order: filled; beyond: reset
+    for (int k = 0; k < gap; ++k) b.step(true);
+    b.step();
+    b.expect_pol_is_phi(b.t - 1, "first frame after a gap");
+    const std::uint64_t flags = b.last_telemetry().flags;
+    EXPECT_TRUE(flags & frame_gap) << "gap " << gap;
+    EXPECT_EQ(bool(flags & frame_reset), gap > 4) << "gap " << gap;
+    EXPECT_EQ(b.dm->written.back().flags, flags);
+    for (int k = 0; k < 6; ++k) {
+      b.step();
+      b.expect_pol_is_phi(b.t - 1, "after a gap");
+      EXPECT_EQ(b.last_telemetry().flags & kFrameInvalid, 0u);
+    }
+  }
+  EXPECT_EQ(b.rtc->missed(), 1u + 2 + 3 + 4 + 5 + 9);
+  EXPECT_EQ(b.rtc->gaps(), 6u);
+  EXPECT_EQ(b.rtc->resets(), 2u);
+}
+
+INSTANTIATE_TEST_SUITE_P(Clocks, RtcGaps, ::testing::Values(RtcConfig::Clock::stream, RtcConfig::Clock::tag),
+                         [](const auto& info) { return info.param == RtcConfig::Clock::tag ? "tag" : "stream"; });
+
+// A filter predicting w(t-1): after one missed frame the command is the
+// interpolated POL of the missed frame, (w(t-2) + w(t)) / 2.
+TEST(RtcGapFill, MissedFrameIsTheInterpolatedPol) {
+  Loop loop("fill");
+  constexpr int n = Bench::n, order = 2;
+  std::vector<float> f(std::size_t(n) * n * order, 0.f);  // F = [0, I]
+  for (int i = 0; i < n; ++i) f[std::size_t(i) * n * order + n + i] = 1.f;
+  Bench b(loop.name, order, RtcConfig::Clock::stream, f);
+  for (int k = 0; k < 5; ++k) b.step();
+  const int before = b.t - 1;
+  b.step(true);
+  b.step();
+  const auto p0 = Bench::phi(before), p2 = Bench::phi(b.t - 1);
+  for (int i = 0; i < n; ++i)
+    EXPECT_NEAR(b.dm->written.back().values[std::size_t(i)], 0.5f * (p0[std::size_t(i)] + p2[std::size_t(i)]), 2e-3f);
+  b.step();  // and then w(t-1) again, a real frame
+  for (int i = 0; i < n; ++i) EXPECT_NEAR(b.dm->written.back().values[std::size_t(i)], p2[std::size_t(i)], 2e-3f);
+}
+
+// A frame number that goes back (the sensor restarted): reset, flagged stale.
+TEST(RtcGapFill, ClockGoingBackResets) {
+  Loop loop("back");
+  Bench b(loop.name, 3, RtcConfig::Clock::tag);
+  for (int k = 0; k < 5; ++k) b.step();
+  b.wfs->deliver(std::vector<float>(Bench::n, 1.f), b.frame_no + 1, 1);  // tag 1 again
+  ASSERT_TRUE(b.rtc->step(0ns));
+  EXPECT_EQ(b.last_telemetry().flags & (frame_stale | frame_reset), frame_stale | frame_reset);
+  EXPECT_EQ(b.rtc->resets(), 1u);
+}
+
+// A bad frame with a non-zero IM: flagged replaced (its POL is made up), and
+// the POL is exact again from the next frame on.
+TEST(RtcValidity, ReplacedFrameIsFlagged) {
+  Loop loop("bad");
+  Bench b(loop.name, 3, RtcConfig::Clock::stream);
+  for (int k = 0; k < 6; ++k) b.step();
+  const auto p = Bench::phi(b.t);
+  std::vector<float> s(Bench::n, NAN);
+  b.wfs->deliver(s, std::uint64_t(b.t) + 1, std::uint64_t(b.t) + 1);
+  ASSERT_TRUE(b.rtc->step(0ns));
+  b.e.push_back(b.dm->written.back().values);
+  ++b.t;
+  EXPECT_TRUE(b.last_telemetry().flags & frame_replaced);
+  for (float v : b.dm->written.back().values) EXPECT_TRUE(std::isfinite(v));
+  for (int k = 0; k < 4; ++k) {
+    b.step();
+    b.expect_pol_is_phi(b.t - 1, "after a replaced frame");
+    EXPECT_EQ(b.last_telemetry().flags & kFrameInvalid, 0u);
+  }
+  EXPECT_EQ(b.rtc->bad(), 1u);
+}
+
+class RtcStall : public ::testing::TestWithParam<RtcConfig::StallAction> {};
+
+// WFS silent past stall_timeout_ms: the safe state (hold: nothing written;
+// zero: one zero command); on resume the history and POL are reset to what
+// the DM holds, so the POL is exact again at once.
+TEST_P(RtcStall, SafeStateThenResetOnResume) {
+  Loop loop("stall");
+  const auto action = GetParam();
+  std::unique_ptr<Bench> bp;
+  {
+    // Build with the stall settings (Bench copies cfg before the Rtc is made).
+    bp = std::make_unique<Bench>(loop.name, 3, RtcConfig::Clock::stream);
+    RtcConfig cfg = bp->cfg;
+    cfg.stall_timeout_ms = 20;
+    cfg.stall_action = action;
+    auto src = std::make_unique<MemorySource>(Bench::n);
+    auto d = std::make_unique<MemorySink>(Bench::n);
+    auto te = std::make_unique<MemorySink>(2 * Bench::n);
+    bp->wfs = src.get(), bp->dm = d.get(), bp->tel = te.get();
+    bp->rtc.reset();
+    bp->rtc = std::make_unique<Rtc>(cfg, std::move(src), std::move(d), std::move(te));
+    bp->cfg = cfg;
+  }
+  Bench& b = *bp;
+  for (int k = 0; k < 8; ++k) b.step();
+  const std::size_t dm_before = b.dm->written.size();
+  const auto t0 = std::chrono::steady_clock::now();
+  while (!b.rtc->stalled() && std::chrono::steady_clock::now() - t0 < 2s) {
+    EXPECT_FALSE(b.rtc->step(1ms));
+    std::this_thread::sleep_for(1ms);
+  }
+  ASSERT_TRUE(b.rtc->stalled());
+  EXPECT_GE(std::chrono::steady_clock::now() - t0, 19ms);
+  EXPECT_EQ(b.rtc->stalls(), 1u);
+  for (int k = 0; k < 5; ++k) EXPECT_FALSE(b.rtc->step(1ms));
+  EXPECT_EQ(b.rtc->stalls(), 1u);  // one stall, counted once
+  std::vector<float> held = b.command(b.t - 1);
+  if (action == RtcConfig::StallAction::zero) {
+    ASSERT_EQ(b.dm->written.size(), dm_before + 1);
+    for (float v : b.dm->written.back().values) EXPECT_EQ(v, 0.f);
+    EXPECT_TRUE(b.dm->written.back().flags & frame_reset);
+    held.assign(Bench::n, 0.f);
+  } else {
+    EXPECT_EQ(b.dm->written.size(), dm_before);
+  }
+  // The bench ran on without WFS frames while the DM held its command.
+  for (int k = 0; k < 3; ++k) b.e.push_back(held), ++b.t;
+  b.step();
+  EXPECT_FALSE(b.rtc->stalled());
+  EXPECT_TRUE(b.last_telemetry().flags & frame_reset);
+  b.expect_pol_is_phi(b.t - 1, "first frame after the stall");
+  for (int k = 0; k < 5; ++k) b.step(), b.expect_pol_is_phi(b.t - 1, "after the stall");
+}
+
+INSTANTIATE_TEST_SUITE_P(Actions, RtcStall,
+                         ::testing::Values(RtcConfig::StallAction::hold, RtcConfig::StallAction::zero),
+                         [](const auto& info) { return info.param == RtcConfig::StallAction::zero ? "zero" : "hold"; });
+
+namespace {
+
+// An Rtc on in-memory streams with the shm filter channel of `loop`.
+std::unique_ptr<Rtc> channel_rtc(RtcConfig cfg, MemorySource** src_out = nullptr) {
+  auto src = std::make_unique<MemorySource>(std::uint32_t(cfg.n_wfs));
+  if (src_out) *src_out = src.get();
+  return std::make_unique<Rtc>(cfg, std::move(src), std::make_unique<MemorySink>(cfg.n_wfs),
+                               std::make_unique<MemorySink>(2 * cfg.n_wfs));
+}
+
+// Helper ticks until cond() holds or 3 s pass.
+template <class F>
+bool tick_until(Rtc& rtc, F cond) {
+  const auto deadline = std::chrono::steady_clock::now() + 3s;
+  while (std::chrono::steady_clock::now() < deadline) {
+    rtc.helper_tick();
+    if (cond()) return true;
+    std::this_thread::sleep_for(1ms);
+  }
+  return false;
+}
+
+}  // namespace
+
+// A filter trained for another lag or POL delay, or beyond the gain limits, is refused.
+TEST(RtcFilterChecks, MeaningAndGainsAreChecked) {
+  Loop loop("meaning");
+  constexpr int n = 4, order = 2;
+  RtcConfig cfg = base_config(loop.name, n, order);
+  cfg.lag = 2.0, cfg.pol_delay = 2.5;
+  cfg.noise_gain_max = 10, cfg.dc_gain_max = 2;
+  auto rtc = channel_rtc(cfg);
+  auto pub = FilterPublisher::open(loop.name, n, n, order);
+  const auto ok = identity_filter(n, order);
+  std::uint64_t rejects = 0;
+  const auto refused = [&](const std::vector<float>& f, double lag, double delay) {
+    pub.publish(f.data(), f.size(), lag, delay);
+    ++rejects;
+    return tick_until(*rtc, [&] { return rtc->rejects() == rejects; });
+  };
+  EXPECT_TRUE(refused(ok, 3.0, 2.5));  // another lag
+  EXPECT_TRUE(refused(ok, 2.0, 2.0));  // another POL delay
+  auto loud = identity_filter(n, order);
+  for (int c = 0; c < n * order; ++c) loud[std::size_t(c)] = 1.2f;  // row 0: sum F^2 = 11.5
+  EXPECT_TRUE(refused(loud, 2.0, 2.5));
+  auto dc = identity_filter(n, order, 1.2f);
+  for (int i = 0; i < n; ++i) dc[std::size_t(i) * n * order + n + i] = 1.2f;  // F_0 + F_1 = 2.4 I
+  EXPECT_TRUE(refused(dc, 2.0, 2.5));
+  EXPECT_EQ(rtc->accepted(), 0u);
+  // And one that matches is taken.
+  pub.publish(ok.data(), ok.size(), 2.0, 2.5);
+  EXPECT_TRUE(tick_until(*rtc, [&] { return rtc->accepted() == 1; }));
+  EXPECT_EQ(rtc->rejects(), 4u);
+}
+
+// A channel left over from an earlier run: its filter is not used unless
+// adopt_filter is set; filters published after the start are.
+TEST(RtcFilterChannel, StaleGenerationIgnoredUnlessAdopted) {
+  for (bool adopt : {false, true}) {
+    Loop loop(adopt ? "adopt" : "stale");
+    constexpr int n = 3, order = 2;
+    {
+      auto old = FilterPublisher::create(loop.name, n, n, order);
+      const auto f = identity_filter(n, order, 0.5f);
+      old.publish(f.data(), f.size(), 2.0, 2.0);
+    }
+    RtcConfig cfg = base_config(loop.name, n, order);
+    cfg.adopt_filter = adopt;
+    MemorySource* src = nullptr;
+    auto rtc = channel_rtc(cfg, &src);
+    std::uint64_t frame = 0;
+    const auto step = [&] {  // the real-time side takes a verified filter at a frame
+      ++frame;
+      src->deliver({1.f, 2.f, 3.f}, frame, frame);
+      return rtc->step(0ns);
+    };
+    for (int k = 0; k < 20; ++k) rtc->helper_tick(), step();
+    EXPECT_EQ(rtc->accepted(), adopt ? 1u : 0u);
+    EXPECT_EQ(rtc->generation(), adopt ? 1u : 0u);
+    auto pub = FilterPublisher::open(loop.name, n, n, order);
+    const auto f = identity_filter(n, order, 0.25f);
+    pub.publish(f.data(), f.size(), 2.0, 2.0);
+    EXPECT_TRUE(tick_until(*rtc, [&] { return step() && rtc->generation() == 2; }));
+  }
+}
+
+// `aopredict shm rm` of the channel, then a trainer re-creates it: picked up.
+TEST(RtcFilterChannel, RecreatedChannelIsReopened) {
+  Loop loop("recreate");
+  constexpr int n = 3, order = 2;
+  RtcConfig cfg = base_config(loop.name, n, order);
+  auto rtc = channel_rtc(cfg);
+  rtc->helper_tick();
+  ASSERT_TRUE(filter_channel_unlink(loop.name));
+  auto pub = FilterPublisher::create(loop.name, n, n, order);
+  const auto f = identity_filter(n, order, 0.5f);
+  pub.publish(f.data(), f.size(), 2.0, 2.0);
+  EXPECT_TRUE(tick_until(*rtc, [&] { return rtc->accepted() == 1; }));
+  EXPECT_GE(rtc->channel_reopens(), 1u);
+}
+
+// A channel of another shape is refused (logged, counted) and the loop runs
+// on with its own filter; a usable one replacing it is picked up.
+TEST(RtcFilterChannel, UnusableChannelIsRefusedNotFatal) {
+  Loop loop("shape");
+  constexpr int n = 3, order = 2;
+  { auto other = FilterPublisher::create(loop.name, n, n, order + 1); }
+  RtcConfig cfg = base_config(loop.name, n, order);
+  MemorySource* src = nullptr;
+  auto rtc = channel_rtc(cfg, &src);
+  EXPECT_GE(rtc->channel_errors(), 1u);
+  src->deliver({1.f, 2.f, 3.f}, 1, 1);
+  EXPECT_TRUE(rtc->step(0ns));
+  ASSERT_TRUE(filter_channel_unlink(loop.name));
+  auto pub = FilterPublisher::create(loop.name, n, n, order);
+  const auto f = identity_filter(n, order, 0.5f);
+  pub.publish(f.data(), f.size(), 2.0, 2.0);
+  EXPECT_TRUE(tick_until(*rtc, [&] { return rtc->accepted() == 1; }));
+}
+
+// The trainer falls silent: after trainer_max_age_s the identity is back.
+TEST(RtcFilterChannel, SilentTrainerRevertsToIdentity) {
+  Loop loop("silent");
+  constexpr int n = 3, order = 2;
+  RtcConfig cfg = base_config(loop.name, n, order);
+  cfg.trainer_max_age_s = 0.05;
+  MemorySource* src = nullptr;
+  auto rtc = channel_rtc(cfg, &src);
+  auto pub = FilterPublisher::open(loop.name, n, n, order);
+  const auto f = identity_filter(n, order, 0.5f);
+  pub.publish(f.data(), f.size(), 2.0, 2.0);
+  std::uint64_t frame = 0;
+  const auto step = [&] {
+    ++frame;
+    src->deliver({1.f, 2.f, 3.f}, frame, frame);
+    return rtc->step(0ns);
+  };
+  ASSERT_TRUE(tick_until(*rtc, [&] { return step() && rtc->generation() == 1; }));
+  const auto t0 = std::chrono::steady_clock::now();
+  ASSERT_TRUE(tick_until(*rtc, [&] { return step() && rtc->generation() == 0; }));
+  EXPECT_GE(std::chrono::steady_clock::now() - t0, 40ms);
+  EXPECT_EQ(rtc->reverts(), 1u);
+}
+
+namespace {
+struct MxcsrSource final : FrameSource {
+  std::atomic<unsigned> mxcsr{0};
+  std::uint32_t n() const noexcept override { return 1; }
+  std::uint64_t frame_counter() const noexcept override { return 0; }
+  ShmStatus wait_next(std::uint64_t, std::chrono::nanoseconds, std::uint64_t*, WaitMode) noexcept override {
+#if defined(__x86_64__) || defined(__i386__)
+    mxcsr.store(_mm_getcsr() | 1u);  // bit 0 marks "called"
+#endif
+    std::this_thread::sleep_for(1ms);
+    return ShmStatus::timeout;
+  }
+  ShmStatus read_latest(float*, std::size_t, FrameMeta*) noexcept override { return ShmStatus::no_frame; }
+};
+}  // namespace
+
+// The real-time thread runs with denormals flushed to zero.
+TEST(RtcThread, RunsWithFtzAndDaz) {
+#if !(defined(__x86_64__) || defined(__i386__))
+  GTEST_SKIP() << "MXCSR is x86";
+#else
+  Loop loop("ftz");
+  RtcConfig cfg = base_config(loop.name, 1, 1);
+  auto src = std::make_unique<MxcsrSource>();
+  MxcsrSource* s = src.get();
+  Rtc rtc(cfg, std::move(src), std::make_unique<MemorySink>(1), std::make_unique<MemorySink>(2));
+  std::atomic<bool> stop{false};
+  std::thread rt([&] {
+    EXPECT_EQ(_mm_getcsr() & 0x8040u, 0u) << "a new thread starts without FTZ/DAZ: the check below could fail";
+    rtc.run(stop);
+  });
+  while (s->mxcsr.load() == 0) std::this_thread::sleep_for(1ms);
+  stop.store(true);
+  rt.join();
+  EXPECT_EQ(s->mxcsr.load() & 0x8040u, 0x8040u);
+#endif
+}
+
+// Another process rewrites every layout field of the WFS header while the
+// loop runs: the daemon survives, counts the errors, and every command it
+// wrote is within the clip.
+TEST(RtcHostile, WfsHeaderRewrittenWhileRunning) {
+  Loop loop("hostile");
+  constexpr int n = 8;
+  auto wfs = ShmWriter::create(loop.name, "wfs", n, 16);
+  RtcConfig cfg = base_config(loop.name, n, 2);
+  cfg.clip = 5.f;
+  cfg.wait = WaitMode::futex;
+  Rtc rtc(cfg);
+  auto dm = ShmReader::open(loop.name, "dm", n);
+  std::atomic<bool> stop{false};
+  std::thread rt([&] { rtc.run(stop); });
+  std::vector<float> s(n);
+  std::mt19937 rng(1);
+  std::normal_distribution<float> nd(0.f, 10.f);
+  const auto write_for = [&](std::chrono::milliseconds d) {
+    const auto end = std::chrono::steady_clock::now() + d;
+    while (std::chrono::steady_clock::now() < end) {
+      for (auto& x : s) x = nd(rng);
+      wfs.write(s.data(), n);
+      std::this_thread::sleep_for(1ms);
+    }
+  };
+  write_for(50ms);
+  const std::string name = shm_name(loop.name, "wfs");
+  struct Field {
+    std::size_t offset, bytes;
+  };
+  const Field fields[] = {{offsetof(ShmHeader, magic), 8},        {offsetof(ShmHeader, version), 4},
+                          {offsetof(ShmHeader, header_size), 4},  {offsetof(ShmHeader, elem_type), 4},
+                          {offsetof(ShmHeader, n), 4},            {offsetof(ShmHeader, slots), 4},
+                          {offsetof(ShmHeader, slot_stride), 8},  {offsetof(ShmHeader, payload_offset), 8},
+                          {offsetof(ShmHeader, total_size), 8}};
+  std::uint64_t errors = 0;
+  for (const Field& fld : fields) {
+    for (std::uint64_t value : {std::uint64_t(0), std::uint64_t(65536), ~std::uint64_t(0)}) {
+      testutil::HoldingChild adversary([&](const std::function<void()>& ready) {
+        testutil::RawMap raw(name);
+        std::memcpy(raw.base() + fld.offset, &value, fld.bytes);
+        ready();
+      });
+      write_for(30ms);
+      // The plant notices nothing (it writes with its private layout); put the
+      // header back as the plant would by re-creating its stream.
+      testutil::RawMap raw(name);
+      auto* h = raw.at<ShmHeader>(0);
+      h->magic = kShmMagic, h->version = kShmVersion, h->header_size = sizeof(ShmHeader);
+      h->elem_type = 1, h->n = n, h->slots = 16, h->slot_stride = shm_slot_stride(n);
+      h->payload_offset = 128, h->total_size = shm_total_size(n, 16);
+      EXPECT_GT(rtc.wfs_errors(), errors) << "offset " << fld.offset << " value " << value;
+      errors = rtc.wfs_errors();
+    }
+  }
+  // The daemon re-opens the repaired stream after a second without frames.
+  const std::uint64_t frames_before = rtc.frames();
+  write_for(1500ms);
+  EXPECT_GT(rtc.frames(), frames_before) << "the loop resumed on the repaired stream";
+  stop.store(true);
+  rt.join();
+  std::vector<float> cmd(n);
+  FrameMeta m;
+  for (std::uint64_t k = dm.frame_counter() > 63 ? dm.frame_counter() - 63 : 1; k <= dm.frame_counter(); ++k) {
+    if (dm.read_frame(k, cmd.data(), n, &m) != ShmStatus::ok) continue;
+    for (float v : cmd) EXPECT_LE(std::fabs(v), 5.f);
+  }
+}
+
+// A second daemon on the same loop is refused, naming the first.
+TEST(RtcHostile, SecondDaemonOnTheLoopIsRefused) {
+  Loop loop("two");
+  auto wfs = ShmWriter::create(loop.name, "wfs", 4, 16);
+  RtcConfig cfg = base_config(loop.name, 4, 2);
+  testutil::HoldingChild first([&](const std::function<void()>& ready) {
+    Rtc rtc(cfg);
+    ready();
+  });
+  try {
+    Rtc second(cfg);
+    ADD_FAILURE() << "a second Rtc started on the loop";
+  } catch (const ShmBusyError& e) {
+    EXPECT_NE(std::string(e.what()).find("another writer holds it (pid"), std::string::npos) << e.what();
+  }
+}
+
+// A WFS stream of another element type is refused at open, with the reason.
+TEST(RtcHostile, WfsOfAnotherElementTypeIsRefused) {
+  Loop loop("f64");
+  auto wfs = ShmWriter::create(loop.name, "wfs", 4, 16, ElemType::float64);
+  RtcConfig cfg = base_config(loop.name, 4, 2);
+  const std::string why = testutil::error_of([&] { Rtc rtc(cfg); });
+  EXPECT_NE(why.find("element type float64, expected float32"), std::string::npos) << why;
+}
+
+// Sizes from a configuration are checked, not wrapped.
+TEST(RtcConfigChecks, HugeSizesAreRefused) {
+  Loop loop("huge");
+  for (auto [n, order] : {std::pair<int, int>{1 << 25, 1}, {1 << 16, 1 << 16}, {46341, 1 << 20}}) {
+    RtcConfig cfg = base_config(loop.name, n, order);
+    const std::string why = testutil::error_of([&] { Rtc rtc(cfg, nullptr, nullptr, nullptr); });
+    EXPECT_NE(why.find("rtc config"), std::string::npos) << n << " " << order << ": " << why;
+  }
+}
