@@ -281,6 +281,13 @@ py::dict inspect_segment(const std::string& name) {
     d["total_size"] = h.total_size;
     const std::uint64_t p = h.published.load(std::memory_order_acquire);
     d["generation"] = p >> 1, d["active_slot"] = unsigned(p & 1u);
+    d["loop"] = std::string(h.loop, strnlen(h.loop, sizeof h.loop));
+    // What the published filter was trained for (a snapshot: not seqlock-checked).
+    if (d["error"].cast<std::string>().empty() && (p >> 1) != 0) {
+      const auto* slot = reinterpret_cast<const aopredict::FilterSlot*>(static_cast<const char*>(base) +
+                                                                        h.payload_offset + (p & 1u) * h.slot_stride);
+      d["lag"] = slot->lag, d["pol_delay"] = slot->pol_delay;
+    }
   } else {
     d["error"] = "bad magic (not an aopredict segment, or still being created)";
   }

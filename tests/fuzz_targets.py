@@ -56,7 +56,7 @@ SHM = "/dev/shm"
 STREAM = f"aopredict.{LOOP}.fz"
 FILTER = f"aopredict.{LOOP}.filter"
 MAX_ELEMS = 1 << 20
-_FILTER_HEAD = 128  # dims taken from a fuzzed header, above this are not allocated here
+_FILTER_HEAD = 192  # sizeof(FilterHeader); dims taken from a fuzzed header, above this are not allocated here
 
 
 # Already-reported bugs to let pass, so that a run looks for others (AOPREDICT_FUZZ_KNOWN=a,b):
@@ -176,7 +176,7 @@ def stream_one(data: bytes) -> None:
         counter = r.frame_counter
         if hasattr(r, "read_range") and counter:
             frames, meta = r.read_range(max(1, counter - 3), counter)
-            if frames.shape[1:] != (n,) or meta.shape != (frames.shape[0], 5):
+            if frames.shape[1:] != (n,) or meta.shape != (frames.shape[0], 6):
                 raise FuzzFailure(f"read_range: shapes {frames.shape}, {meta.shape}")
         r.wait_next(counter, 0.0)
         try:
@@ -247,13 +247,13 @@ def filter_one(data: bytes) -> None:
         except ValueError:
             return
         raw = open(path, "rb").read(_FILTER_HEAD)
-        active, stride = struct.unpack_from("<Q", raw, 64)[0] & 1, struct.unpack_from("<Q", raw, 40)[0]
+        active, stride = struct.unpack_from("<Q", raw, 128)[0] & 1, struct.unpack_from("<Q", raw, 40)[0]
         seq_at = struct.unpack_from("<Q", raw, 48)[0] + (1 - active) * stride
         with open(path, "rb") as fh:
             fh.seek(seq_at)
             odd = int.from_bytes(fh.read(8).ljust(8, b"\0"), "little") & 1
         want = (np.arange(m_out * m_in * order, dtype=np.float32) % 17 - 8).reshape(m_out, m_in * order)
-        gen = p.publish(want)
+        gen = p.publish(want, lag=2.0, pol_delay=2.0)
         fresh = _core.FilterConsumer(LOOP, m_out, m_in, order)
         got = fresh.poll()
         if got is None and odd and "filter-odd-seq" in KNOWN:
@@ -271,7 +271,7 @@ def filter_seeds() -> list[bytes]:
         _core.filter_channel_unlink(LOOP)
         p = _core.FilterPublisher(LOOP, m_out, m_in, order)
         for k in range(pubs):
-            p.publish(np.full((m_out, m_in * order), k + 1.0, np.float32))
+            p.publish(np.full((m_out, m_in * order), k + 1.0, np.float32), lag=2.0, pol_delay=2.0)
         raw = open(os.path.join(SHM, FILTER), "rb").read()
         del p
         _core.filter_channel_unlink(LOOP)
@@ -333,7 +333,7 @@ def rechecksum(data: bytes) -> bytes | None:
 
 FITS_KEYS = ["SIMPLE", "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "NAXIS3", "EXTEND", "BSCALE", "BZERO",
              "AOPFMT", "AOPORDER", "AOPLAG", "AOPMIN", "AOPMOUT", "AOPREG", "AOPRANK", "AOPNTRN",
-             "CHECKSUM", "DATASUM", "XTENSION", "END", "COMMENT", "HISTORY", ""]
+             "AOPPOLD", "AOPLOOP", "CHECKSUM", "DATASUM", "XTENSION", "END", "COMMENT", "HISTORY", ""]
 FITS_VALUES = ["T", "F", "0", "1", "-1", "2", "3", "-64", "-32", "8", "16", "64", "1.5", "-1.5", "1E400",
                "-1E400", "NAN", "INF", "1D0", "2.0", "'abc'", "''", "'1'", "99999999999999999999",
                "-99999999999999999999", "1.0E-300", "(1, 2)", "(1.0, 2.0)", "", "1 2", "'", "2147483648",
@@ -396,9 +396,12 @@ def fits_one(data: bytes) -> None:
 def fits_seeds() -> list[bytes]:
     rng = np.random.default_rng(0)
     seeds = []
-    for m_out, m_in, order, rank in ((2, 3, 2, None), (1, 1, 1, 1), (3, 4, 3, 5)):
+    for m_out, m_in, order, rank, pol_delay, loop in ((2, 3, 2, None, None, None),
+                                                      (1, 1, 1, 1, 2.5, "fz"),
+                                                      (3, 4, 3, 5, 1.0, "L" * 64)):
         f = aopredict.Filter(rng.standard_normal((m_out, order * m_in)), order, 1.5,
-                             regularization=1e-3, rank=rank, n_train=100)
+                             regularization=1e-3, rank=rank, n_train=100,
+                             pol_delay=pol_delay, loop=loop)
         f.save(FITS_PATH, overwrite=True)
         seeds.append(open(FITS_PATH, "rb").read())
     return seeds

@@ -133,6 +133,69 @@ def test_save_load_round_trip_is_exact(tmp_path, rank):
     assert "CHECKSUM" in header and "DATASUM" in header
 
 
+def test_pol_delay_and_loop_round_trip(tmp_path):
+    rng = np.random.default_rng(12)
+    path = tmp_path / "f.fits"
+    for pol_delay, loop in ((2.0000000000000004, "demo_loop-1"), (1.0, "L" * 64),
+                            (3, "x"), (None, "only-loop"), (7.25, None)):
+        f = random_filter(rng, pol_delay=pol_delay, loop=loop)
+        assert (f.pol_delay, f.loop) == (None if pol_delay is None else float(pol_delay), loop)
+        f.save(path, overwrite=True)
+        g = Filter.load(path)
+        assert (g.pol_delay, g.loop) == (f.pol_delay, f.loop)
+        assert g.matrix.tobytes() == f.matrix.tobytes() and repr(g) == repr(f)
+        header = fits.getheader(path)
+        assert header.get("AOPPOLD") == f.pol_delay and header.get("AOPLOOP") == f.loop
+
+
+def test_file_without_pol_delay_and_loop_loads_with_none(saved):
+    f, path = saved  # saved with neither: the cards of the files written before them
+    header = fits.getheader(path)
+    assert sorted(k for k in header if k.startswith("AOP")) == sorted(
+        ["AOPFMT", "AOPORDER", "AOPLAG", "AOPMIN", "AOPMOUT", "AOPREG", "AOPRANK", "AOPNTRN"])
+    g = Filter.load(path)
+    assert g.pol_delay is None and g.loop is None
+    assert g.matrix.tobytes() == f.matrix.tobytes()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"pol_delay": 0.5}, "pol_delay must be >= 1"),
+    ({"pol_delay": 0.0}, "pol_delay must be >= 1"),
+    ({"pol_delay": -2.0}, "pol_delay must be finite and >= 0"),
+    ({"pol_delay": np.nan}, "pol_delay must be finite"),
+    ({"pol_delay": np.inf}, "pol_delay must be finite"),
+    ({"pol_delay": "2"}, "pol_delay must be a real number"),
+    ({"pol_delay": True}, "pol_delay must be a real number"),
+    ({"loop": ""}, "loop must be 1-64"),
+    ({"loop": "L" * 65}, "loop must be 1-64"),
+    ({"loop": "a b"}, "loop must be 1-64"),
+    ({"loop": "a/b"}, "loop must be 1-64"),
+    ({"loop": "caf\u00e9"}, "loop must be 1-64"),
+    ({"loop": 3}, "loop must be 1-64"),
+])
+def test_bad_pol_delay_or_loop_refused(kwargs, match):
+    with pytest.raises(FilterError, match=match):
+        Filter(np.ones((2, 4)), 2, 1.0, **kwargs)
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("AOPPOLD", "two", "AOPPOLD to be float"),
+    ("AOPPOLD", True, "AOPPOLD to be float"),
+    ("AOPPOLD", 0.5, "pol_delay must be >= 1"),
+    ("AOPLOOP", 5, "AOPLOOP to be str"),
+    ("AOPLOOP", "a b", "loop must be 1-64"),
+])
+def test_load_refuses_bad_pol_delay_or_loop_card(saved, key, value, match):
+    _, path = saved
+
+    def edit(header, data):
+        header[key] = value
+        return header, data
+    rewrite(path, edit)
+    with pytest.raises(FilterError, match=match):
+        Filter.load(path)
+
+
 def test_save_does_not_overwrite_by_default(tmp_path):
     path = tmp_path / "f.fits"
     Filter.identity(2, 2, 1.0).save(path)
@@ -298,6 +361,17 @@ def test_average_weighted():
     assert a.n_train == 30     # zero-weight filter 2 contributes nothing
     assert a.rank is None      # ranks 1 and 2 differ
     assert average([fs[0]], [2.0]).matrix.tobytes() == fs[0].matrix.tobytes()
+
+
+def test_average_keeps_common_pol_delay_and_loop():
+    rng = np.random.default_rng(13)
+    a = random_filter(rng, pol_delay=2.0, loop="lo")
+    b = random_filter(rng, pol_delay=2.0, loop="lo")
+    c = random_filter(rng, pol_delay=3.0, loop="other")
+    assert (average([a, b]).pol_delay, average([a, b]).loop) == (2.0, "lo")
+    assert (blend(a, b, 0.5).pol_delay, blend(a, b, 0.5).loop) == (2.0, "lo")
+    assert (average([a, c]).pol_delay, average([a, c]).loop) == (None, None)
+    assert average([a, c], [1.0, 0.0]).loop == "lo"  # zero weight: c does not count
 
 
 @pytest.mark.parametrize("other, match", [

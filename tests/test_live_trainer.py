@@ -5,7 +5,9 @@ import pytest
 
 from aopredict.filter import Filter
 from aopredict.gram import normal_equations, row_range
-from aopredict.rtc.trainer import LiveTrainer, contiguous_runs
+from aopredict.rtc.trainer import (DC_GAIN_MAX, FRAME_FLAGS, FRAME_INVALID, META_FLAGS,
+                                   META_TAG, NOISE_GAIN_MAX, LiveTrainer, RunSplitter,
+                                   contiguous_runs, dc_gain, feed_telemetry)
 from aopredict.solve import solve
 from aopredict.training import fit_normal_equations
 from aopredict.tuning import search_lambda
@@ -276,7 +278,7 @@ def test_run_live_reads_the_ring_and_publishes_through_the_filter_channel(tmp_pa
     try:
         status = core.ShmWriter(loop, "status", len(STATUS_FIELDS), 8, dtype="float64")
         values = dict.fromkeys(STATUS_FIELDS, 0.0)
-        values.update(rate_hz=250.0, lag=lag, order=order)
+        values.update(rate_hz=250.0, lag=lag, order=order, pol_delay=1.5)
         status.write(np.array([values[k] for k in STATUS_FIELDS]))
         tele = core.ShmWriter(loop, "telemetry", n_wfs + n_act, 8192)
         channel = core.FilterPublisher(loop, n_wfs, n_wfs, order)  # the daemon's channel
@@ -302,6 +304,13 @@ def test_run_live_reads_the_ring_and_publishes_through_the_filter_channel(tmp_pa
                           duration_s=20.0, poll_s=0.005, backlog=True)
         writer.join()
         in_use = core.FilterConsumer(loop, n_wfs, n_wfs, order).poll()
+        # Published as trained for lag 2 on POL of delay 1.5: a daemon configured so takes it,
+        # one with another lag or POL delay refuses it.
+        takes = core.FilterConsumer(loop, n_wfs, n_wfs, order, lag=lag, pol_delay=1.5)
+        other_lag = core.FilterConsumer(loop, n_wfs, n_wfs, order, lag=1.0, pol_delay=1.5)
+        other_delay = core.FilterConsumer(loop, n_wfs, n_wfs, order, lag=lag, pol_delay=2.0)
+        taken, refused = takes.poll(), [other_lag.poll(), other_delay.poll()]
+        reasons = [other_lag.last_reject, other_delay.last_reject]
         restart = []  # a restarted trainer judges against the published filter
         run_live(loop, log=restart.append, duration_s=0.2, poll_s=0.005)
     finally:
@@ -317,7 +326,12 @@ def test_run_live_reads_the_ring_and_publishes_through_the_filter_channel(tmp_pa
                and "noise_gain=" in ln for ln in published)
     files = sorted(tmp_path.glob("filter_*.fits"))
     assert len(files) == counts["published"]
-    assert Filter.load(files[-1]).matrix.shape == (n_wfs, order * n_wfs)
+    saved = Filter.load(files[-1])
+    assert saved.matrix.shape == (n_wfs, order * n_wfs)
+    assert (saved.lag, saved.pol_delay, saved.loop) == (lag, 1.5, loop)
+    assert taken is not None and taken[0] == counts["generation"]
+    assert refused == [None, None] and "lag" in reasons[0] and "pol_delay" in reasons[1]
+    assert counts["pol_delay"] == 1.5 and counts["invalid_frames"] == 0
     assert f"filter_{counts['generation']:06d}.fits" == files[-1].name
     # What the daemon's side of the channel now holds is the last published filter.
     assert in_use is not None and in_use[0] == counts["generation"]
@@ -336,6 +350,365 @@ def test_main_reports_a_missing_loop_and_fails(capsys):
     args = parser.parse_args(["--loop", "no_such_loop_for_the_trainer", "--duration-s", "1",
                               "--window-s", "30", "--noise-gain-max", "5"])
     assert (args.window_s, args.noise_gain_max, args.interval_s, args.average) == (30, 5, 1.0, 3)
+    assert args.dc_gain_max == DC_GAIN_MAX == 4.0
+    assert parser.parse_args(["--loop", "x", "--dc-gain-max", "2.5"]).dc_gain_max == 2.5
     assert main(args) == 1
     out = capsys.readouterr().out
     assert "no_such_loop_for_the_trainer" in out and "no filter channel" in out
+
+
+# --- telemetry flags: frames not to be learned from ---
+
+REPLACED, GAP, SWAP, CLIPPED, RESET, STALE = (FRAME_FLAGS[k] for k in
+                                              ("replaced", "gap", "swap", "clipped", "reset",
+                                               "stale"))
+
+
+def test_frame_flag_constants_match_the_core():
+    assert FRAME_INVALID == REPLACED | GAP | RESET | STALE == 51
+    assert (SWAP, CLIPPED) == (4, 8) and META_FLAGS == 5 and META_TAG == 3
+    from aopredict import _core
+    assert dict(_core.FRAME_FLAGS) == FRAME_FLAGS and _core.FRAME_INVALID == FRAME_INVALID
+
+
+def test_run_splitter_skips_each_invalid_frame_and_the_frames_after_it():
+    v = np.arange(24, dtype=float).reshape(12, 2)
+    tags = np.arange(100, 112)
+    flags = np.zeros(12, dtype=np.uint64)
+    flags[2] = GAP
+    flags[6], flags[7] = REPLACED, RESET | CLIPPED  # overlapping: the stretch starts again
+    flags[11] = SWAP | CLIPPED  # valid
+    expected = [([0.0, 2.0], False), ([10.0], True), ([20.0, 22.0], True)]
+    whole = RunSplitter(skip_after=2, last_tag=99)
+    assert [(r[:, 0].tolist(), b) for r, b in whole.split(v, tags, flags)] == expected
+    assert (whole.invalid_frames, whole.skipped_frames, whole.pending) == (3, 3 + 4, 0)
+    # The same split over two reads: the stretch being skipped carries over.
+    parts = RunSplitter(skip_after=2, last_tag=99)
+    got = parts.split(v[:7], tags[:7], flags[:7]) + parts.split(v[7:], tags[7:], flags[7:])
+    assert [(r[:, 0].tolist(), b) for r, b in got] == expected
+    assert (parts.invalid_frames, parts.skipped_frames) == (3, 7)
+    # Frames dropped at the end of one read break the first run of the next.
+    tail = RunSplitter(skip_after=0)
+    assert [b for _, b in tail.split(v[:3], tags[:3], flags[:3])] == [False]
+    assert [b for _, b in tail.split(v[3:5], tags[3:5])] == [True]
+    nan = v.copy()
+    nan[4, 0] = np.nan
+    late = RunSplitter()
+    assert [b for _, b in late.split(nan[:5], tags[:5])] == [False]
+    assert [b for _, b in late.split(nan[5:], tags[5:])] == [True]
+    assert late.nonfinite_frames == 1
+    lost = RunSplitter()
+    lost.split(v[:3], tags[:3])
+    lost.frames_lost()
+    assert [b for _, b in lost.split(v[3:], tags[3:])] == [True]
+    # Without flags (or skip_after 0) the old behaviour: only the flagged frame goes.
+    assert [r[:, 0].tolist() for r, _ in contiguous_runs(v, tags, 99, flags)] == [
+        [0.0, 2.0], [6.0, 8.0, 10.0], [16.0, 18.0, 20.0, 22.0]]
+    assert len(contiguous_runs(v, tags, 99)) == 1
+
+
+def sinusoids(n_frames, m, seed=0):
+    """Undamped sinusoids (an exact AR(2) process), mixed over m values by an orthogonal Q.
+
+    Returns the frames (n_frames, m) and the exact lag-2, order-2 predictor (m, 2m):
+    x(t+2) = (a²-1)·x(t) - a·x(t-1) with a = 2cos θ, for every sinusoid of frequency θ.
+    """
+    rng = np.random.default_rng(seed)
+    theta = np.linspace(0.25, 1.1, m) + rng.uniform(0, 0.05, m)
+    phase = rng.uniform(0, 2 * np.pi, m)
+    x = np.cos(np.arange(n_frames)[:, None] * theta + phase)
+    q, _ = np.linalg.qr(rng.standard_normal((m, m)))
+    a = 2 * np.cos(theta)
+    exact = np.hstack([q.T @ np.diag(a * a - 1) @ q, q.T @ np.diag(-a) @ q])
+    return x @ q, exact
+
+
+def clean_segments(tags, skipped):
+    """Maximal runs of rows neither skipped nor after a tag jump: [start, stop) pairs."""
+    segments, start = [], None
+    for i in range(len(tags) + 1):
+        end = i == len(tags) or skipped[i] or (i > 0 and tags[i] != tags[i - 1] + 1)
+        if end and start is not None:
+            segments.append((start, i))
+            start = None
+        if i < len(tags) and not skipped[i] and start is None:
+            start = i
+    return segments
+
+
+def test_flagged_frames_and_their_lagged_products_are_never_learned_from():
+    """Telemetry of an exact AR process with garbage (1e6) POL on flagged frames: the trainer's
+    normal equations are those of the clean training pairs only, bit for bit up to round-off,
+    and the filter solved from them is the exact predictor."""
+    m, order, lag, block = 4, 2, 2.0, 200
+    skip_after = order + 2  # order + ceil(lag)
+    n_signal = 2400
+    y, exact = sinusoids(n_signal + 40, m)
+    # Rows as the daemon writes them: tag = WFS frame number, one stale (repeated old) frame
+    # inserted after row 300, three WFS frames never answered before row 900.
+    tags = list(range(1, 301)) + [295] + list(range(301, 898)) + list(range(901, 901 + n_signal))
+    tags = np.array(tags[: n_signal + 1])
+    flags = np.zeros(len(tags), dtype=np.uint64)
+    for row, flag in ((0, REPLACED), (50, GAP), (52, RESET), (300, STALE), (500, SWAP),
+                      (501, CLIPPED), (684, REPLACED), (1000, REPLACED | CLIPPED),
+                      (1003, GAP | SWAP), (1100, RESET)):
+        flags[row] = flag
+    invalid = (flags & np.uint64(FRAME_INVALID)) != 0
+    skipped = np.zeros(len(tags), dtype=bool)
+    for row in np.flatnonzero(invalid):
+        skipped[row : row + skip_after + 1] = True
+    # As many rows as make exactly 10 blocks of fed frames (so every block is complete).
+    n_rows = 10 * block + int(skipped.sum())
+    tags, flags = tags[:n_rows], flags[:n_rows]
+    invalid, skipped = invalid[:n_rows], skipped[:n_rows]
+    assert not skipped[-50:].any() and int(invalid.sum()) == 8
+    values = y[tags - 1].copy()
+    values[invalid] = 1e6  # fabricated POL: garbage
+    values[300] = 1e6  # and the stale frame's value is not the signal's at its tag either
+
+    trainer = LiveTrainer(m, order, lag, rate_hz=block, block_s=1.0, window_blocks=100,
+                          min_train_blocks=2)
+    splitter = RunSplitter(skip_after=order + int(np.ceil(lag)))
+    decisions = []
+    for k in range(0, n_rows, 137):  # uneven reads, as run_live gets them
+        decisions += feed_telemetry(trainer, splitter, values[k : k + 137], tags[k : k + 137],
+                                    flags[k : k + 137])
+    assert [d.block for d in decisions] == list(range(10))
+    assert splitter.invalid_frames == 8
+    assert splitter.skipped_frames == int(skipped.sum()) == 8 * (skip_after + 1) - 2 - 3
+
+    blocks = trainer.block_normal_equations()
+    total = blocks[0]
+    for b in blocks[1:]:
+        total = total + b
+    segments = clean_segments(tags, skipped)
+    expected = None
+    for a, b in segments:
+        if b - a > trainer.context:
+            neq = neq_of(values[a:b], m, order, lag)
+            expected = neq if expected is None else expected + neq
+    assert total.n_rows == expected.n_rows == sum(max(0, b - a - trainer.context)
+                                                  for a, b in segments)
+    assert_neq_close(total, expected, rtol=1e-12)
+    assert np.abs(total.gram).max() < 1e4  # no 1e6 value got in (1e12 in the products)
+    np.testing.assert_allclose(fit_normal_equations(total, 1e-13).matrix, exact, atol=1e-6)
+    # The same rows without the flags: the garbage is learned from.
+    blind = LiveTrainer(m, order, lag, rate_hz=block, block_s=1.0, window_blocks=100,
+                        min_train_blocks=2)
+    feed_telemetry(blind, RunSplitter(), values, tags)
+    assert max(np.abs(b.gram).max() for b in blind.block_normal_equations()) > 1e11
+
+
+# --- DC gain ---
+
+def _core_dc_gain(f):
+    """The daemon's DC gain of f (2, 6) through a filter channel: the largest limit it refuses."""
+    import itertools
+    import os
+
+    from aopredict import _core as core
+    loop = f"dcg{os.getpid()}"
+    core.filter_channel_unlink(loop)
+    try:
+        pub = core.FilterPublisher(loop, 2, 3, 2)
+        lo, hi = 0.0, 100.0
+        for _ in itertools.repeat(None, 40):  # bisect on the consumer's dc_gain_max
+            mid = 0.5 * (lo + hi)
+            con = core.FilterConsumer(loop, 2, 3, 2, dc_gain_max=mid, adopt=False)
+            pub.publish(f.astype(np.float32), lag=2.0, pol_delay=2.0)
+            if con.poll() is None:
+                lo = mid
+            else:
+                hi = mid
+        return hi
+    finally:
+        core.filter_channel_unlink(loop)
+
+def test_dc_gain_is_the_spectral_norm_of_the_sum_of_the_history_blocks():
+    f = np.array([[1.0, -2.0, 0.5, 3.0, 1.0, -0.5],
+                  [0.0, 1.0, 1.0, 0.0, -4.0, 0.25]])  # m_out 2, m_in 3, order 2
+    blocks_sum = f[:, :3] + f[:, 3:]  # [[4, -1, 0], [0, -3, 1.25]]
+    sigma = np.linalg.svd(blocks_sum, compute_uv=False)[0]
+    assert dc_gain(f, 3, 2) == pytest.approx(sigma, rel=1e-12)
+    # A static wavefront along the top right-singular vector comes out sigma times larger.
+    v = np.linalg.svd(blocks_sum)[2][0]
+    assert np.linalg.norm(blocks_sum @ v) == pytest.approx(dc_gain(f, 3, 2))
+    # The daemon's power iteration agrees.
+    consumer_side = _core_dc_gain(f)
+    assert consumer_side == pytest.approx(sigma, rel=1e-6)
+    assert dc_gain(Filter.identity(5, 3, 2.0).matrix, 5, 3) == 1.0
+    with pytest.raises(ValueError):
+        dc_gain(f, 2, 2)
+    # The trainer's limits are the daemon's defaults (LoopConfig: noise_gain_max, dc_gain_max).
+    from aopredict.rtc.config import LoopConfig
+    fields = LoopConfig.__dataclass_fields__
+    assert (NOISE_GAIN_MAX, DC_GAIN_MAX) == (fields["noise_gain_max"].default,
+                                            fields["dc_gain_max"].default)
+
+
+def test_dc_gain_limit_refuses_and_keeps_the_filter_in_use():
+    m, order, lag, a = 16, 2, 1.0, 0.6
+    w = ar1(7000, m, a, seed=7)
+    trainer = LiveTrainer(m, order, lag, rate_hz=RATE, dc_gain_max=0.3)
+    decisions = [d for d in feed(trainer, w) if d.filter is not None]
+    assert len(decisions) == 4
+    for d in decisions:
+        assert not d.published and d.reason.startswith("refused: DC gain"), d.reason
+        assert d.dc_gain > 0.3 and d.noise_gain <= NOISE_GAIN_MAX
+        assert d.dc_gain == dc_gain(d.filter.matrix.astype(np.float32), m, order)
+    np.testing.assert_array_equal(trainer.current.matrix, Filter.identity(m, order, lag).matrix)
+    control = LiveTrainer(m, order, lag, rate_hz=RATE)  # the default limit, 4
+    published = [d for d in feed(control, w) if d.published]
+    assert published and all(d.dc_gain <= DC_GAIN_MAX for d in published)
+    with pytest.raises(ValueError, match="dc_gain_max"):
+        LiveTrainer(m, order, lag, dc_gain_max=0.0)
+
+
+def test_filters_made_record_the_loop_and_pol_delay():
+    m, order, lag = 6, 3, 2.0
+    w, _ = oscillators(5000, m, seed=4)
+    trainer = LiveTrainer(m, order, lag, rate_hz=RATE, pol_delay=1.5, loop="L1")
+    assert (trainer.current.pol_delay, trainer.current.loop) == (1.5, "L1")
+    made = [d.filter for d in feed(trainer, w) if d.filter is not None]
+    assert made and all((f.pol_delay, f.loop, f.lag) == (1.5, "L1", lag) for f in made)
+
+
+# --- through shared memory ---
+
+@pytest.fixture
+def fake_daemon():
+    """A loop's status, telemetry and filter channel, as the daemon makes them (no daemon)."""
+    import os
+
+    core = _core_with_shm()
+    if core is None:
+        pytest.skip("compiled core without read_range/shm_inspect")
+    from aopredict.rtc.status import STATUS_FIELDS
+
+    loop = f"test_flags_{os.getpid()}"
+    made = {}
+
+    def make(n_wfs, n_act, order, status_values, fields=STATUS_FIELDS, slots=8192):
+        made.clear()  # a second call replaces the loop's segments
+        for stream in ("status", "telemetry"):
+            core.shm_unlink(loop, stream)
+        core.filter_channel_unlink(loop)
+        made["status"] = core.ShmWriter(loop, "status", len(fields), 8, dtype="float64")
+        values = dict.fromkeys(fields, 0.0)
+        values.update({k: v for k, v in status_values.items() if k in values})
+        made["status"].write(np.array([values[k] for k in fields]))
+        made["telemetry"] = core.ShmWriter(loop, "telemetry", n_wfs + n_act, slots)
+        core.FilterPublisher(loop, n_wfs, n_wfs, order)  # the daemon's channel (stays)
+        return made["telemetry"]
+
+    yield core, loop, make
+    made.clear()
+    for stream in ("status", "telemetry"):
+        core.shm_unlink(loop, stream)
+    core.filter_channel_unlink(loop)
+
+
+def test_run_live_skips_flagged_telemetry_and_publishes_for_the_daemons_lag_and_pol_delay(
+        fake_daemon, tmp_path):
+    from aopredict.rtc.trainer import run_live
+
+    core, loop, make = fake_daemon
+    n_wfs, n_act, order, lag, pol_delay, block = 8, 2, 4, 2.0, 1.5, 250
+    w, _ = oscillators(6400, n_wfs, seed=9)
+    flags = np.zeros(len(w), dtype=np.uint64)
+    rows = [100, 103, 1500, 2999, 4100]  # 103: inside the stretch skipped after 100
+    for row, flag in zip(rows, (REPLACED, GAP, RESET, STALE, REPLACED)):
+        flags[row] = flag
+        w[row] = 1e6
+    flags[2000], flags[2001] = SWAP, CLIPPED  # valid frames: learned from
+    skip_after = order + 2
+    skipped = np.zeros(len(w), dtype=bool)
+    for row in rows:
+        skipped[row : row + skip_after + 1] = True
+    n_blocks = (len(w) - int(skipped.sum())) // block
+    tele = make(n_wfs, n_act, order, dict(rate_hz=float(block), lag=lag, order=order,
+                                          pol_delay=pol_delay))
+    for t in range(len(w)):
+        tele.write(np.concatenate([w[t], np.zeros(n_act)]).astype(np.float32), tag=t + 1,
+                   flags=int(flags[t]))
+
+    def run(**kwargs):
+        lines = []
+
+        def log(line):
+            lines.append(line)
+            if sum(ln.startswith(("block ", "generation=")) for ln in lines) == n_blocks:
+                stop.set()
+
+        import threading
+        stop = threading.Event()
+        counts = run_live(loop, log=log, stop=stop, duration_s=30.0, poll_s=0.002,
+                          backlog=True, **kwargs)
+        assert stop.is_set(), lines
+        return counts, lines
+
+    counts, lines = run(save_dir=tmp_path)
+    assert counts["blocks"] == n_blocks and counts["published"] >= 1
+    assert counts["invalid_frames"] == len(rows)
+    assert counts["skipped_frames"] == int(skipped.sum()) == len(rows) * (skip_after + 1) - 4
+    assert counts["pol_delay"] == pol_delay and counts["lost_frames"] == 0
+    assert any("pol_delay=1.5" in ln for ln in lines[:1])
+    reported = [ln for ln in lines if "flagged invalid" in ln]
+    assert reported and reported[-1].endswith(f"{counts['skipped_frames']} in all]")
+    published = [ln for ln in lines if ln.startswith("generation=")]
+    assert all("dc_gain=" in ln for ln in published)
+    # The daemon's side: a consumer with the daemon's lag and POL delay takes the filter, one
+    # configured for another lag or POL delay refuses it.
+    gen = counts["generation"]
+    takes = core.FilterConsumer(loop, n_wfs, n_wfs, order, lag=lag, pol_delay=pol_delay,
+                                noise_gain_max=NOISE_GAIN_MAX, dc_gain_max=DC_GAIN_MAX)
+    got = takes.poll()
+    assert got is not None and got[0] == gen
+    for other in (dict(lag=1.0, pol_delay=pol_delay), dict(lag=3.0, pol_delay=pol_delay),
+                  dict(lag=lag, pol_delay=2.5)):
+        consumer = core.FilterConsumer(loop, n_wfs, n_wfs, order, **other)
+        assert consumer.poll() is None and consumer.rejects == 1, other
+        assert ("lag" if other["lag"] != lag else "pol_delay") in consumer.last_reject
+    saved = Filter.load(tmp_path / f"filter_{gen:06d}.fits")
+    assert (saved.lag, saved.pol_delay, saved.loop) == (lag, pol_delay, loop)
+    np.testing.assert_allclose(got[1], saved.matrix, rtol=1e-6, atol=1e-6)
+    assert np.abs(saved.matrix).max() < 10  # nothing of the 1e6 frames in it
+
+    # The same telemetry with a DC-gain limit no candidate meets: refused, with the reason.
+    counts, lines = run(dc_gain_max=1e-3)
+    assert counts["published"] == 0 and counts["refused"] >= 1
+    assert sum("refused: DC gain" in ln for ln in lines) == counts["refused"]
+    assert counts["generation"] == gen
+
+
+def test_run_live_refuses_to_start_without_the_daemons_pol_delay(fake_daemon, capsys):
+    import argparse
+
+    from aopredict.rtc.status import STATUS_FIELDS
+    from aopredict.rtc.trainer import add_arguments, main, run_live
+
+    core, loop, make = fake_daemon
+    old_fields = tuple(f for f in STATUS_FIELDS if f != "pol_delay")[:17]  # an older daemon
+    assert "pol_delay" not in old_fields
+    make(4, 1, 2, dict(rate_hz=100.0, lag=2.0, order=2), fields=old_fields)
+    with pytest.raises(RuntimeError, match="no pol_delay.*refusing to start"):
+        run_live(loop, duration_s=0.1)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert main(parser.parse_args(["--loop", loop, "--duration-s", "0.1"])) == 1
+    assert "no pol_delay" in capsys.readouterr().out
+
+
+def test_run_live_refuses_a_pol_delay_below_one_and_another_lag_than_the_daemons(fake_daemon):
+    from aopredict.rtc.trainer import run_live
+
+    core, loop, make = fake_daemon
+    make(4, 1, 2, dict(rate_hz=100.0, lag=2.0, order=2, pol_delay=0.0))
+    with pytest.raises(RuntimeError, match=r"no pol_delay \(it reads 0\)"):
+        run_live(loop, duration_s=0.1)
+    make(4, 1, 2, dict(rate_hz=100.0, lag=2.0, order=2, pol_delay=2.0))
+    with pytest.raises(RuntimeError, match="differs from the daemon's lag"):
+        run_live(loop, lag=1.0, duration_s=0.1)
+    lines = []
+    counts = run_live(loop, lag=2.0, duration_s=0.05, log=lines.append)
+    assert counts["pol_delay"] == 2.0 and "pol_delay=2" in lines[0]

@@ -115,6 +115,52 @@ def test_steps_must_be_in_order(phase):
         Plant(phases_nm=phase[:3], lag=0.5)
 
 
+# -- frame drops ------------------------------------------------------------------------------
+def test_drops_are_binomial_and_leave_atmosphere_and_noise_unchanged():
+    frames, p = 2000, 0.1
+    kept = Plant(duration_s=2.0, seed=3, noise_nm=2.0)
+    lossy = Plant(duration_s=2.0, seed=3, noise_nm=2.0, drop_fraction=p)
+    np.testing.assert_array_equal(lossy.phases_nm, kept.phases_nm)  # the same atmosphere
+    zero = lambda k, s, a: np.zeros(N, np.float32)  # noqa: E731
+    r0, s0 = close_loop(kept, zero)
+    r1, s1 = [], []
+    for t in range(frames):
+        r, s = lossy.step(t)
+        r1.append(r)
+        s1.append(s)
+    dropped = [s is None for s in s1]
+    assert lossy.dropped == sum(dropped) and kept.dropped == 0
+    assert abs(lossy.dropped - frames * p) < 5 * np.sqrt(frames * p * (1 - p))
+    assert lossy.stats()["dropped"] == lossy.dropped and kept.stats()["dropped"] == 0
+    np.testing.assert_array_equal(np.array(r1), r0)  # truth is still every step's residual
+    kept_steps = np.flatnonzero(~np.array(dropped))
+    # The noise of a step does not depend on which steps were dropped.
+    np.testing.assert_array_equal(np.array([s1[t] for t in kept_steps]), s0[kept_steps])
+
+
+def test_dropped_step_holds_the_previous_command_and_is_not_late(phase):
+    plant = Plant(phases_nm=phase[:400], lag=2, noise_nm=0.0, drop_fraction=0.3, seed=5)
+    applied, dropped = [], []
+    for t in range(400):
+        _, wfs = plant.step(t)
+        applied.append(plant.applied_nm[0])
+        dropped.append(wfs is None)
+        if wfs is not None:  # the daemon answers every frame it receives: e(t) = t + 1
+            assert plant.deliver(t, np.full(N, t + 1.0, np.float32))
+    assert 0 < plant.dropped == sum(dropped) and plant.late_commands == 0
+    e, last = [], 0.0
+    for t in range(398):
+        last = last if dropped[t] else t + 1.0  # no answer to a dropped frame: e(t−1) held
+        e.append(last)
+    np.testing.assert_array_equal(applied, [0.0, 0.0] + e)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.0, 1.5, float("nan"), float("inf"), "0.1", True])
+def test_invalid_drop_fraction_refused(phase, bad):
+    with pytest.raises(ValueError, match="drop_fraction"):
+        Plant(phases_nm=phase[:3], drop_fraction=bad)
+
+
 def test_pacer_uses_absolute_deadlines():
     now = [10.0]
     slept = []
@@ -252,6 +298,58 @@ def test_run_loop_with_fake_core_and_integrator_daemon(phase):
     expected = phase[2:300] - phase[:298] - noise[:298]
     assert np.abs(truth[2:] - expected).max() < 1e-3
     assert result["residual_rms_nm"] == pytest.approx(rms_nm(truth, True), rel=1e-5)
+
+
+def test_run_with_drops_maps_every_answer_to_its_step(phase):
+    """Dropped frames are not written on wfs, truth still gets every step, and the daemon's
+    answers (tag = wfs frame number) still reach the step they answer."""
+    fake = FakeCore()
+    fake.create("wfs", N, 64, os.getpid())
+    fake.segments["wfs"].frame_counter = 7  # re-attached: frame numbers do not start at 1
+    streams = fake_streams(fake, N)
+    fake.create("dm", N, 64, pid=5)
+    plant = Plant(phases_nm=phase[:400], lag=2, noise_nm=0.0, rate_hz=4000.0,
+                  drop_fraction=0.1, seed=11)
+    original = streams.publish
+
+    def publish_and_answer(t, wfs, residual):  # answers e = step + 1, known from the tag
+        frame = original(t, wfs, residual)
+        if frame is not None:
+            assert wfs is not None and fake.segments["wfs"].frames[frame][1] == t
+            fake.daemon_write(np.full(N, t + 1.0, np.float32), tag=frame)
+        return frame
+
+    streams.publish = publish_and_answer
+    result = plant_mod.run(plant, streams, quiet=True)
+    wfs = fake.segments["wfs"]
+    assert result["frames"] == 400 and 0 < result["dropped"] == plant.dropped
+    assert wfs.frame_counter - 7 == 400 - plant.dropped  # exactly the frames not dropped
+    tags = [wfs.frames[f][1] for f in range(8, wfs.frame_counter + 1)]
+    assert tags == sorted(set(tags)) and len(set(range(400)) - set(tags)) == plant.dropped
+    assert [streams.step_of(f) for f in range(8, wfs.frame_counter + 1)] == tags
+    assert streams.step_of(7) is None  # a previous run's frame
+    assert fake.segments["truth"].frame_counter == 400
+    assert [fake.segments["truth"].frames[t + 1][1] for t in range(400)] == list(range(400))
+    # Every answer arrived in time and went to its step; dropped steps held the last command.
+    assert result["late_commands"] == 0 and result["discarded_commands"] == 0
+    truth = np.array([fake.segments["truth"].frames[t + 1][0] for t in range(400)])
+    applied = (phase[:400] - truth)[:, 0]
+    kept = set(tags)
+    e, last = [], 0.0
+    for t in range(398):
+        last = t + 1.0 if t in kept else last
+        e.append(last)
+    np.testing.assert_allclose(applied, [0.0, 0.0] + e, atol=1e-3)
+
+
+def test_step_map_is_bounded():
+    fake = FakeCore()
+    streams = fake_streams(fake)
+    for t in range(plant_mod.STEP_MAP_FRAMES + 10):
+        streams.publish(t, np.zeros(4), np.zeros(4))
+    assert len(streams._steps) == plant_mod.STEP_MAP_FRAMES
+    assert streams.step_of(10) is None and streams.step_of(11) == 10
+    assert streams.step_of(plant_mod.STEP_MAP_FRAMES + 10) == plant_mod.STEP_MAP_FRAMES + 9
 
 
 # -- real segments (needs the re-attach / read_range bindings) ------------------------------

@@ -124,19 +124,46 @@ double filter_noise_gain(const float* f, int m_out, int m_in, int order) noexcep
   return worst;
 }
 
-double filter_dc_gain(const float* f, int m_out, int m_in, int order) noexcept {
+double filter_dc_gain(const float* f, int m_out, int m_in, int order, double* g, double* u, double* v) noexcept {
   const std::size_t cols = std::size_t(m_in) * std::size_t(order);
-  double worst = 0;
-  for (int r = 0; r < m_out; ++r) {
-    double row = 0;
+  for (int r = 0; r < m_out; ++r)
     for (int i = 0; i < m_in; ++i) {
       double sum = 0;
       for (int j = 0; j < order; ++j) sum += f[r * cols + std::size_t(j) * m_in + i];
-      row += std::fabs(sum);
+      g[std::size_t(r) * m_in + i] = sum;
     }
-    worst = std::fmax(worst, row);
+  // Power iteration on G^T G from a fixed, generic start; sigma grows
+  // monotonically towards ||G||_2 (a lower bound at every step).
+  for (int i = 0; i < m_in; ++i) v[i] = 1.0 + 0.01 * (i % 7);
+  double sigma = 0;
+  for (int it = 0; it < 200; ++it) {
+    double vn = 0;
+    for (int i = 0; i < m_in; ++i) vn += v[i] * v[i];
+    vn = std::sqrt(vn);
+    if (!(vn > 0)) return sigma;
+    for (int i = 0; i < m_in; ++i) v[i] /= vn;
+    double un = 0;
+    for (int r = 0; r < m_out; ++r) {
+      double s = 0;
+      for (int i = 0; i < m_in; ++i) s += g[std::size_t(r) * m_in + i] * v[i];
+      u[r] = s;
+      un += s * s;
+    }
+    const double next = std::sqrt(un);
+    if (!std::isfinite(next)) return next;
+    for (int i = 0; i < m_in; ++i) v[i] = 0;
+    for (int r = 0; r < m_out; ++r)
+      for (int i = 0; i < m_in; ++i) v[i] += g[std::size_t(r) * m_in + i] * u[r];
+    const bool converged = next - sigma <= 1e-9 * next;
+    sigma = std::fmax(sigma, next);
+    if (converged && it > 3) break;
   }
-  return worst;
+  return sigma;
+}
+
+double filter_dc_gain(const float* f, int m_out, int m_in, int order) {
+  std::vector<double> g(std::size_t(m_out) * std::size_t(m_in)), u(std::size_t(m_out) + 0), v(std::size_t(m_in) + 0);
+  return filter_dc_gain(f, m_out, m_in, order, g.data(), u.data(), v.data());
 }
 
 std::string validate_filter_header(const FilterHeader& h, std::uint64_t segment_size) {
@@ -254,7 +281,8 @@ FilterConsumer::FilterConsumer(ShmMapping map, int m_out, int m_in, int order, c
     : map_(std::move(map)), hdr_(static_cast<const FilterHeader*>(map_.base())), m_out_(m_out), m_in_(m_in),
       order_(order), capacity_(std::uint32_t(std::size_t(m_out) * m_in * order)),
       slot_stride_(slot_stride(capacity_)), payload_offset_(round_up(sizeof(FilterHeader))),
-      total_size_(filter_total_size(capacity_)), checks_(checks), buf_(capacity_) {}
+      total_size_(filter_total_size(capacity_)), checks_(checks), buf_(capacity_),
+      g_(std::size_t(m_out) * m_in), u_(std::size_t(m_out)), v_(std::size_t(m_in)) {}
 
 FilterConsumer FilterConsumer::open(const std::string& loop, int m_out, int m_in, int order,
                                     const FilterChecks& checks, bool adopt_existing) {
@@ -302,7 +330,7 @@ const char* FilterConsumer::verify(std::uint64_t gen, std::uint64_t slot_gen, st
     std::snprintf(why_, sizeof why_, "noise gain %.4g exceeds the limit %.4g", ng, checks_.noise_gain_max);
     return why_;
   }
-  const double dc = filter_dc_gain(buf_.data(), m_out_, m_in_, order_);
+  const double dc = filter_dc_gain(buf_.data(), m_out_, m_in_, order_, g_.data(), u_.data(), v_.data());
   if (!(dc <= checks_.dc_gain_max)) {
     std::snprintf(why_, sizeof why_, "DC gain %.4g exceeds the limit %.4g", dc, checks_.dc_gain_max);
     return why_;

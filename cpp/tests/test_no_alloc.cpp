@@ -15,10 +15,14 @@
 #include <new>
 #include <string>
 #include <vector>
+#include <chrono>
+#include <thread>
 
 #include "aopredict/filter_channel.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
+#include "aopredict/rtc.hpp"
+#include "aopredict/shm_stream.hpp"
 #include "reference.hpp"
 
 namespace {
@@ -218,6 +222,92 @@ TEST(NoAlloc, FilterChannelPollAndSwapAllocateNothing) {
   EXPECT_EQ(c.mallocs, 0) << "malloc called in poll/swap";
   EXPECT_EQ(ok, 172);
   EXPECT_EQ(rejected, 28);
+}
+
+// Every per-frame stream call: write (float32, float64), read_latest,
+// read_frame, wait_next (spin, futex, timeout).
+TEST(NoAlloc, StreamCallsAllocateNothing) {
+  using namespace aopredict;
+  const std::string loop = "gnas" + std::to_string(getpid());
+  shm_unlink(loop, "f"), shm_unlink(loop, "d");
+  auto wf = ShmWriter::create(loop, "f", 100, 8);
+  auto wd = ShmWriter::create(loop, "d", 10, 8, ElemType::float64);
+  auto rf = ShmReader::open(loop, "f", 100, ElemType::float32);
+  auto rd = ShmReader::open(loop, "d", 10);
+  std::vector<float> f(100, 1.f), fo(100);
+  std::vector<double> d(10, 2.0), dout(10);
+  long ok = 0;
+  const Counts c = count_in([&] {
+    for (int k = 0; k < 2000; ++k) {
+      ok += wf.write(f.data(), f.size(), 1, 2, 3, frame_gap) == ShmStatus::ok;
+      ok += wd.write(d.data(), d.size()) == ShmStatus::ok;
+      FrameMeta m;
+      std::uint64_t counter = 0;
+      ok += rf.read_latest(fo.data(), fo.size(), &m) == ShmStatus::ok;
+      ok += rf.read_frame(m.frame, fo.data(), fo.size(), &m) == ShmStatus::ok;
+      ok += rd.read_latest(dout.data(), dout.size(), &m) == ShmStatus::ok;
+      ok += rf.wait_next(0, std::chrono::nanoseconds(0), &counter, WaitMode::spin) == ShmStatus::ok;
+      ok += rf.wait_next(~0ull, std::chrono::microseconds(1), &counter, WaitMode::futex) == ShmStatus::timeout;
+    }
+  });
+  shm_unlink(loop, "f"), shm_unlink(loop, "d");
+  EXPECT_EQ(c.news, 0) << "operator new called in a stream call";
+  EXPECT_EQ(c.mallocs, 0) << "malloc called in a stream call";
+  EXPECT_EQ(ok, 7 * 2000);
+}
+
+// Rtc::step on shm streams through every path: normal frames, a gap filled,
+// a gap that resets, bad frames, clipped commands, a stall (safe state zero)
+// and its resume, a filter swap.
+TEST(NoAlloc, RtcStepAllocatesNothing) {
+  using namespace aopredict;
+  const std::string loop = "gnar" + std::to_string(getpid());
+  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(loop, s);
+  constexpr int n = 20, order = 3;
+  auto wfs = ShmWriter::create(loop, "wfs", n, 64);
+  RtcConfig cfg;
+  cfg.loop = loop, cfg.n_wfs = n, cfg.order = order, cfg.clip = 5.f;
+  cfg.stall_timeout_ms = 1, cfg.stall_action = RtcConfig::StallAction::zero;
+  cfg.im.assign(std::size_t(n) * n, 0.f);
+  for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = 0.5f;
+  Rtc rtc(cfg);
+  std::mt19937 rng(4);
+  auto pub = FilterPublisher::open(loop, n, n, order);
+  std::vector<float> filt(std::size_t(n) * n * order, 0.f);
+  for (int i = 0; i < n; ++i) filt[std::size_t(i) * n * order + i] = 0.9f;
+  std::vector<std::vector<float>> frames;
+  for (int k = 0; k < 16; ++k) frames.push_back(ref::randn(n, rng, 3.f));
+  frames[3][2] = std::numeric_limits<float>::quiet_NaN();
+  frames[7][0] = 100.f;  // clipped
+  long handled = 0;
+  for (int round = 0; round < 3; ++round) {
+    pub.publish(filt.data(), filt.size(), 2.0, 2.0);
+    rtc.helper_tick();  // verified and staged: swapped at the next frame
+    const Counts c = count_in([&] {
+      for (int t = 0; t < 300; ++t) {
+        const int burst = t % 50 == 10 ? 2 : t % 50 == 30 ? order + 3 : 1;  // gaps of 1 and order + 2
+        for (int b = 0; b < burst; ++b) wfs.write(frames[std::size_t(t) % frames.size()].data(), n);
+        handled += rtc.step(std::chrono::seconds(1));
+      }
+      // A stall: timeouts past stall_timeout_ms, then the resume.
+      for (int k = 0; k < 5; ++k) {
+        rtc.step(std::chrono::milliseconds(1));
+        std::this_thread::sleep_for(std::chrono::milliseconds(1));
+      }
+      wfs.write(frames[0].data(), n);
+      handled += rtc.step(std::chrono::seconds(1));
+    });
+    EXPECT_EQ(c.news, 0) << "operator new called in Rtc::step";
+    EXPECT_EQ(c.mallocs, 0) << "malloc called in Rtc::step";
+  }
+  EXPECT_EQ(handled, 3 * 301);
+  EXPECT_EQ(rtc.swaps(), 3u);
+  EXPECT_GE(rtc.gaps(), 3u * 12);
+  EXPECT_GE(rtc.resets(), 3u * 6);
+  EXPECT_EQ(rtc.stalls(), 3u);
+  EXPECT_GT(rtc.bad(), 0u);
+  EXPECT_GT(rtc.clipped(), 0u);
+  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(loop, s);
 }
 
 }  // namespace

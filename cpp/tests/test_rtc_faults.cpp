@@ -265,6 +265,18 @@ bool tick_until(Rtc& rtc, F cond) {
 }  // namespace
 
 // A filter trained for another lag or POL delay, or beyond the gain limits, is refused.
+// The DC gain is the spectral norm of sum_j F_j: known singular values.
+TEST(RtcFilterChecks, DcGainIsTheSpectralNormOfTheBlockSum) {
+  // sum_j F_j = R diag(3, 0.5) with R a rotation by 0.3 rad: singular values 3 and 0.5.
+  const float c = std::cos(0.3f), s = std::sin(0.3f);
+  const std::vector<float> f = {1.f * c, -0.2f * s, 2.f * c, -0.3f * s,  // row 0: [F_0 | F_1]
+                                1.f * s, 0.2f * c,  2.f * s, 0.3f * c};
+  EXPECT_NEAR(filter_dc_gain(f.data(), 2, 2, 2), 3.0, 1e-5);
+  const auto id = identity_filter(5, 3);
+  EXPECT_NEAR(filter_dc_gain(id.data(), 5, 5, 3), 1.0, 1e-12);
+  EXPECT_NEAR(filter_noise_gain(f.data(), 2, 2, 2), double(c * c) * (1 + 4) + double(s * s) * (0.04 + 0.09), 1e-5);
+}
+
 TEST(RtcFilterChecks, MeaningAndGainsAreChecked) {
   Loop loop("meaning");
   constexpr int n = 4, order = 2;
@@ -283,7 +295,8 @@ TEST(RtcFilterChecks, MeaningAndGainsAreChecked) {
   EXPECT_TRUE(refused(ok, 3.0, 2.5));  // another lag
   EXPECT_TRUE(refused(ok, 2.0, 2.0));  // another POL delay
   auto loud = identity_filter(n, order);
-  for (int c = 0; c < n * order; ++c) loud[std::size_t(c)] = 1.2f;  // row 0: sum F^2 = 11.5
+  for (int c = 0; c < n * order; ++c) loud[std::size_t(c)] = c < n ? 1.2f : -1.2f;  // row 0: sum F^2 = 11.5
+  ASSERT_LT(filter_dc_gain(loud.data(), n, n, order), 2.0);                      // but F_0 + F_1 = I
   EXPECT_TRUE(refused(loud, 2.0, 2.5));
   auto dc = identity_filter(n, order, 1.2f);
   for (int i = 0; i < n; ++i) dc[std::size_t(i) * n * order + n + i] = 1.2f;  // F_0 + F_1 = 2.4 I

@@ -38,6 +38,12 @@ _CARDS = [
     ("AOPRANK", "rank", "truncated SVD rank; -1 for none"),
     ("AOPNTRN", "n_train", "training rows (history vectors)"),
 ]
+# Optional cards, written only when the attribute is known (None: no card). Files
+# without them (all files before these existed) load with the attribute None.
+_OPTIONAL_CARDS = [
+    ("AOPPOLD", "pol_delay", "POL command-to-WFS delay [frames]"),
+    ("AOPLOOP", "loop", "loop the filter was trained for"),
+]
 
 
 def _integer(value, name, minimum):
@@ -66,6 +72,26 @@ def _real(value, name):
     return value
 
 
+def _pol_delay(value):
+    """`value` as a finite float >= 1 [frames], None for None, or FilterError."""
+    if value is None:
+        return None
+    value = _real(value, "pol_delay")
+    if value < 1:
+        raise FilterError(f"pol_delay must be >= 1 frame, got {value}")
+    return value
+
+
+def _loop_name(value):
+    """`value` as a loop name (1-64 of [A-Za-z0-9_-]), None for None, or FilterError."""
+    if value is None:
+        return None
+    if not (isinstance(value, str) and 1 <= len(value) <= 64
+            and all(c.isascii() and (c.isalnum() or c in "_-") for c in value)):
+        raise FilterError(f"loop must be 1-64 characters of [A-Za-z0-9_-], got {value!r}")
+    return value
+
+
 class Filter:
     """A linear auto-regressive predictive filter.
 
@@ -85,6 +111,12 @@ class Filter:
         Number of singular values kept by a truncated SVD; None for all.
     n_train : int
         Number of training rows (history vectors) the filter was fitted on.
+    pol_delay : float or None
+        Command-to-WFS delay [frames] of the pseudo-open-loop telemetry the
+        filter was trained on, >= 1; None if unknown.
+    loop : str or None
+        Name of the loop the filter was trained for (1-64 characters of
+        [A-Za-z0-9_-]); None if unknown.
 
     Raises
     ------
@@ -93,14 +125,16 @@ class Filter:
     """
 
     __slots__ = ("_matrix", "_order", "_lag", "_regularization", "_rank",
-                 "_n_train")
+                 "_n_train", "_pol_delay", "_loop")
 
     def __init__(self, matrix, order, lag, *, regularization=0.0, rank=None,
-                 n_train=0):
+                 n_train=0, pol_delay=None, loop=None):
         order = _integer(order, "order", 1)
         lag = _real(lag, "lag")
         regularization = _real(regularization, "regularization")
         n_train = _integer(n_train, "n_train", 0)
+        pol_delay = _pol_delay(pol_delay)
+        loop = _loop_name(loop)
         try:
             if np.iscomplexobj(matrix):
                 raise TypeError
@@ -134,6 +168,8 @@ class Filter:
         self._regularization = regularization
         self._rank = rank
         self._n_train = n_train
+        self._pol_delay = pol_delay
+        self._loop = loop
 
     # --- attributes (read-only: a Filter never changes once built) ---
 
@@ -183,6 +219,16 @@ class Filter:
         return self._n_train
 
     @property
+    def pol_delay(self):
+        """Command-to-WFS delay of the training telemetry [frames], or None."""
+        return self._pol_delay
+
+    @property
+    def loop(self):
+        """Name of the loop the filter was trained for, or None."""
+        return self._loop
+
+    @property
     def noise_gain(self):
         """Noise propagation per output, ΣF² over each row, shape ``(m_out,)``.
 
@@ -203,7 +249,8 @@ class Filter:
         return (f"Filter(m_out={self.m_out}, m_in={self.m_in}, "
                 f"order={self._order}, lag={self._lag!r}, "
                 f"regularization={self._regularization!r}, "
-                f"rank={self._rank!r}, n_train={self._n_train})")
+                f"rank={self._rank!r}, n_train={self._n_train}, "
+                f"pol_delay={self._pol_delay!r}, loop={self._loop!r})")
 
     # --- prediction ---
 
@@ -277,7 +324,8 @@ class Filter:
         """Write the filter to a FITS file.
 
         The primary HDU holds the matrix (float64) and one header card per
-        attribute, and carries CHECKSUM and DATASUM cards.
+        attribute (``pol_delay`` and ``loop`` only when known), and carries
+        CHECKSUM and DATASUM cards.
 
         Parameters
         ----------
@@ -290,14 +338,23 @@ class Filter:
                   "m_out": self.m_out, "regularization": self._regularization,
                   "rank": -1 if self._rank is None else self._rank,
                   "n_train": self._n_train}
+        values.update(pol_delay=self._pol_delay, loop=self._loop)
+        cards = _CARDS + [c for c in _OPTIONAL_CARDS if values[c[1]] is not None]
         header = fits.Header()
-        for key, attr, comment in _CARDS:
+        for key, attr, comment in cards:
             value = FORMAT_VERSION if attr is None else values[attr]
             if isinstance(value, float):
                 # repr is the shortest exact form; astropy's default rounds
                 # to ~15 digits. A longer real is valid free-format FITS.
                 header.append(fits.Card.fromstring(
                     f"{key:8}= {repr(value).upper():>20} / {comment}"))
+            elif isinstance(value, str):
+                # One card, no CONTINUE: a 64-character loop name leaves no
+                # room for the comment, which is then left out.
+                image = f"{key:8}= '{value:<8}'"
+                if len(image) + 3 + len(comment) <= 80:
+                    image += f" / {comment}"
+                header.append(fits.Card.fromstring(image))
             else:
                 header[key] = (value, comment)
         hdu = fits.PrimaryHDU(data=self._matrix, header=header)
@@ -324,7 +381,8 @@ class Filter:
         FilterError
             If the file is not a valid filter file: not FITS, truncated, a
             missing or failed checksum, a missing card, an unknown format
-            version, dimensions that disagree with the data, or NaN/Inf.
+            version, dimensions that disagree with the data, or NaN/Inf, or
+            an optional card (AOPPOLD, AOPLOOP) of the wrong type or value.
         """
         path = os.fspath(path)
         try:
@@ -365,6 +423,14 @@ class Filter:
                 raise FilterError(f"expected {key} to be {want.__name__}, "
                                   f"found {value!r}")
             cards[key] = value
+        for key, attr, _ in _OPTIONAL_CARDS:
+            value = header.get(key)
+            want = float if attr == "pol_delay" else str
+            if value is not None and (isinstance(value, bool) or not isinstance(
+                    value, (int, float) if want is float else str)):
+                raise FilterError(f"expected {key} to be {want.__name__}, "
+                                  f"found {value!r}")
+            cards[key] = value
         if cards["AOPFMT"] != FORMAT_VERSION:
             raise FilterError(f"expected format version AOPFMT = "
                               f"{FORMAT_VERSION}, found {cards['AOPFMT']}")
@@ -391,7 +457,8 @@ class Filter:
         return cls(data, order, cards["AOPLAG"],
                    regularization=cards["AOPREG"],
                    rank=None if rank == -1 else rank,
-                   n_train=cards["AOPNTRN"])
+                   n_train=cards["AOPNTRN"], pol_delay=cards["AOPPOLD"],
+                   loop=cards["AOPLOOP"])
 
 
 # --- filter averaging (§3.3) ---
@@ -449,8 +516,8 @@ def average(filters, weights=None):
     -------
     Filter
         Matrix and regularization are the weighted means. Over the filters
-        with a positive weight: n_train is the sum, and rank is their common
-        rank (None unless all are equal).
+        with a positive weight: n_train is the sum, and rank, pol_delay and
+        loop are their common value (None unless all are equal).
 
     Raises
     ------
@@ -478,11 +545,15 @@ def average(filters, weights=None):
     matrix = np.zeros(filters[0].matrix.shape)
     for w, f in used:
         matrix += w * f.matrix
-    ranks = {f.rank for _, f in used}
+
+    def common(attr):
+        values = {getattr(f, attr) for _, f in used}
+        return values.pop() if len(values) == 1 else None
+
     return Filter(matrix, filters[0].order, filters[0].lag,
                   regularization=sum(w * f.regularization for w, f in used),
-                  rank=ranks.pop() if len(ranks) == 1 else None,
-                  n_train=sum(f.n_train for _, f in used))
+                  rank=common("rank"), n_train=sum(f.n_train for _, f in used),
+                  pol_delay=common("pol_delay"), loop=common("loop"))
 
 
 def blend(current, new, gain):

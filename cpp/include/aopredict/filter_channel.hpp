@@ -72,17 +72,20 @@ const char* to_string(FilterStatus s) noexcept;
 // (m_out, order*m_in), F_j its m_out x m_in block at delay j:
 //  * noise gain of a row r: sum over its columns of F[r, c]^2 (the white-noise
 //    amplification of that output; 1 for the integrator [I, 0, ...]);
-//  * DC gain: || sum_j F_j ||_inf, the largest output for a constant input of
-//    unit amplitude (1 for the integrator).
+//  * DC gain: || sum_j F_j ||_2, the largest RMS amplification of a constant
+//    (static) input (1 for the integrator), by power iteration.
 struct FilterChecks {
   double lag = std::numeric_limits<double>::quiet_NaN();
   double pol_delay = std::numeric_limits<double>::quiet_NaN();
   double noise_gain_max = std::numeric_limits<double>::infinity();
   double dc_gain_max = std::numeric_limits<double>::infinity();
 };
-// Largest noise gain over the rows, and the DC gain, of a row-major F.
+// Largest noise gain over the rows, and the DC gain, of a row-major F. The
+// DC gain needs scratch: g (m_out*m_in), u (m_out) and v (m_in) doubles.
 double filter_noise_gain(const float* rowmajor, int m_out, int m_in, int order) noexcept;
-double filter_dc_gain(const float* rowmajor, int m_out, int m_in, int order) noexcept;
+double filter_dc_gain(const float* rowmajor, int m_out, int m_in, int order, double* g, double* u,
+                      double* v) noexcept;
+double filter_dc_gain(const float* rowmajor, int m_out, int m_in, int order);  // allocates its scratch
 
 // CRC-32 (IEEE 802.3, reflected 0xEDB88320; equals zlib's crc32).
 std::uint32_t crc32_ieee(const void* data, std::size_t bytes) noexcept;
@@ -177,6 +180,7 @@ class FilterConsumer {
   bool corrupt_ = false;
   char why_[160] = {};      // the last reject's reason
   std::vector<float> buf_;  // private copy, preallocated at open
+  std::vector<double> g_, u_, v_;  // DC-gain scratch
   std::uint64_t seen_ = 0;  // newest generation taken or rejected
   std::uint64_t rejects_ = 0, accepted_ = 0;
 };

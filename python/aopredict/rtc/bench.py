@@ -115,7 +115,7 @@ class Daemon:
         self.log = tempfile.TemporaryFile(mode="w+")
         config = LoopConfig(name=loop, n_wfs=n_wfs, order=order, command_clip=1e6, wait=wait,
                             cpu=-1 if cpu is None else cpu)
-        cmd = daemon_command(config, tempfile.gettempdir())  # no matrices: nothing is written
+        cmd = daemon_command(config)  # no matrices: nothing is written
         self.cmd = cmd
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self.log,
                                      preexec_fn=_pdeathsig)
@@ -144,6 +144,14 @@ class Daemon:
                 return
             time.sleep(0.02)
         raise BenchError(f"aopredict-rtc did not start within {timeout_s} s:\n{self.stderr()}")
+
+    def trained_for(self) -> tuple[float, float]:
+        """``(lag, pol_delay)`` a filter must be published with for this daemon to take it
+        (its status values)."""
+        st = read_status(self.loop)
+        if st is None or not st.get("pol_delay", 0) >= 1:
+            raise BenchError(f"aopredict-rtc status has no lag/pol_delay: {st}")
+        return float(st["lag"]), float(st["pol_delay"])
 
     def stop(self, timeout_s: float = 10.0) -> int:
         if self.proc.poll() is None:
@@ -417,13 +425,14 @@ def soak(duration_s: float = 600.0, n_wfs: int = 400, order: int = 12, rate_hz: 
                                preexec_fn=_pdeathsig)
         daemon.wait_running()
         pub = _core.FilterPublisher(loop, n_wfs, n_wfs, order, attach=True)
+        lag, pol_delay = daemon.trained_for()
         t0 = time.monotonic()
         next_swap, next_rss = t0 + swap_period_s, t0 + rss_period_s
         rss.append((0.0, rss_kb(daemon.pid)))
         while emu.poll() is None:
             now = time.monotonic()
             if now >= next_swap:
-                pub.publish(filters[published % 2])
+                pub.publish(filters[published % 2], lag=lag, pol_delay=pol_delay)
                 published += 1
                 next_swap += swap_period_s
                 if next_swap < now:  # fell behind (machine busy): no burst

@@ -14,6 +14,15 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     wait = "futex"           # or "spin" (owns a core, lowest latency)
     cpu = 1                  # pin the real-time thread (-1: no pinning)
     priority = 0             # SCHED_FIFO priority (0: normal scheduling)
+    # group = "aoteam"       # segments 0660 with this group (name or gid); unset: 0600
+    stall_timeout_ms = 200   # WFS silent this long, ms: safe state (history reset on resume)
+    stall_action = "hold"    # the safe state: "hold" the last DM command, or "zero" it
+    trainer_max_age_s = 0.0  # no new filter for this long, s: back to the identity (0: off)
+    noise_gain_max = 50.0    # refuse a filter whose noise gain (sum of F^2 per output) is above
+    dc_gain_max = 4.0        # refuse a filter whose DC gain is above this
+    adopt_filter = false     # true: use a filter published before the daemon started
+    frame_clock = "stream"   # count frames by WFS "stream" number, or by the plant's "tag"
+                             # (sees frames the camera dropped)
 
     [matrices]
     interaction = "im.fits"  # (n_wfs, n_act); default identity
@@ -22,15 +31,25 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
 
 The daemon reads neither TOML nor FITS: :func:`daemon_command` checks the
 configuration, converts the matrices to float32 ``.npy`` files and returns the
-command line.
+command line, which gives every ``[loop]`` setting explicitly (the daemon's own
+defaults never apply).
+
+The ``.npy`` files go to a fresh private directory (``tempfile.mkdtemp``, mode 0700)
+made for each command line: inside ``workdir`` when one is given (which must then be
+owned by this user and writable by nobody else), else in the system temporary
+directory. Nobody else can replace them between their writing and the daemon's
+reading; they are left in place for the daemon, which reads them once at start.
 """
 from __future__ import annotations
 
 import dataclasses
+import grp
 import math
 import os
 import shutil
+import stat
 import sys
+import tempfile
 import tomllib
 from pathlib import Path
 
@@ -39,7 +58,8 @@ import numpy as np
 from ..filter import Filter
 
 _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_clip", "wait",
-              "cpu", "priority", "telemetry_slots"}
+              "cpu", "priority", "telemetry_slots", "group", "stall_timeout_ms", "stall_action",
+              "trainer_max_age_s", "noise_gain_max", "dc_gain_max", "adopt_filter", "frame_clock"}
 _MATRIX_KEYS = {"interaction", "control", "filter"}
 
 
@@ -58,6 +78,14 @@ class LoopConfig:
     cpu: int = -1
     priority: int = 0
     telemetry_slots: int = 8192
+    group: str | int | None = None
+    stall_timeout_ms: int = 200
+    stall_action: str = "hold"
+    trainer_max_age_s: float = 0.0
+    noise_gain_max: float = 50.0
+    dc_gain_max: float = 4.0
+    adopt_filter: bool = False
+    frame_clock: str = "stream"
     interaction: Path | None = None
     control: Path | None = None
     filter: Path | None = None
@@ -79,10 +107,72 @@ class LoopConfig:
             raise ValueError(f"loop.pol_delay must be >= 1 frame, got {self.pol_delay!r}")
         if self.wait not in ("futex", "spin"):
             raise ValueError(f'loop.wait must be "futex" or "spin", got {self.wait!r}')
+        self._check_daemon_settings()
+
+    def _check_daemon_settings(self) -> None:
+        """Refuse a bad group, stall, filter-acceptance or frame-clock setting, by key."""
+        _group_id(self.group)  # ValueError for a group that does not exist
+        if not _is_int(self.stall_timeout_ms) or self.stall_timeout_ms < 1:
+            raise ValueError(f"loop.stall_timeout_ms must be an integer >= 1 (ms), "
+                             f"got {self.stall_timeout_ms!r}")
+        if self.stall_action not in ("hold", "zero"):
+            raise ValueError(f'loop.stall_action must be "hold" or "zero", '
+                             f"got {self.stall_action!r}")
+        if not (_is_real(self.trainer_max_age_s) and self.trainer_max_age_s >= 0):
+            raise ValueError(f"loop.trainer_max_age_s must be finite and >= 0 (s; 0: off), "
+                             f"got {self.trainer_max_age_s!r}")
+        for key in ("noise_gain_max", "dc_gain_max"):
+            value = getattr(self, key)
+            if not (_is_real(value) and value > 0):
+                raise ValueError(f"loop.{key} must be finite and > 0, got {value!r}")
+        if not isinstance(self.adopt_filter, bool):
+            raise ValueError(f"loop.adopt_filter must be true or false, got {self.adopt_filter!r}")
+        if self.frame_clock not in ("stream", "tag"):
+            raise ValueError(f'loop.frame_clock must be "stream" or "tag", '
+                             f"got {self.frame_clock!r}")
 
     @property
     def actuators(self) -> int:
         return self.n_act or self.n_wfs
+
+    @property
+    def gid(self) -> int | None:
+        """Numeric id of ``group`` (None when no group is set)."""
+        return _group_id(self.group)
+
+
+def _group_id(group: str | int | None) -> int | None:
+    """The gid of a group name or gid (None for None).
+
+    Raises
+    ------
+    ValueError
+        If ``group`` is neither the name nor the gid of a group known to the system.
+    """
+    if group is None:
+        return None
+    if isinstance(group, str):
+        try:
+            return grp.getgrnam(group).gr_gid
+        except KeyError:
+            raise ValueError(f"loop.group: no group named {group!r}") from None
+    if not _is_int(group) or group < 0:
+        raise ValueError(f"loop.group must be a group name or a gid >= 0, got {group!r}")
+    try:
+        return grp.getgrgid(group).gr_gid
+    except KeyError:
+        raise ValueError(f"loop.group: no group with gid {group}") from None
+
+
+def _is_int(value) -> bool:
+    """An int that is not a bool (TOML's true/false are bools)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_real(value) -> bool:
+    """A finite int or float that is not a bool."""
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
 
 
 def load_config(path) -> LoopConfig:
@@ -153,25 +243,80 @@ def rtc_binary() -> str:
     return installed_program("aopredict-rtc")
 
 
-def daemon_command(config: LoopConfig, workdir, duration_s: float | None = None) -> list[str]:
-    """Command line of ``aopredict-rtc`` for ``config``; matrices are written to ``workdir``."""
+def _checked_workdir(workdir) -> Path:
+    """``workdir``, created (mode 0700) if missing, once it is known to be private.
+
+    Raises
+    ------
+    ValueError
+        If it is owned by another uid than the effective one, or is writable by group or
+        others (anyone could then swap the files in it before the daemon reads them).
+    """
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    workdir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    info = workdir.stat()
+    if info.st_uid != os.geteuid():
+        raise ValueError(f"workdir {str(workdir)!r} is owned by uid {info.st_uid}, not by "
+                         f"this user (uid {os.geteuid()})")
+    if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise ValueError(f"workdir {str(workdir)!r} is writable by group or others "
+                         f"(mode {stat.S_IMODE(info.st_mode):04o}); use a private one")
+    return workdir
+
+
+def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = None) -> list[str]:
+    """Command line of ``aopredict-rtc`` for ``config``.
+
+    Parameters
+    ----------
+    config : LoopConfig
+        The loop.
+    workdir : str or os.PathLike, optional
+        Where the private directory of the converted matrices is made (see the module
+        docstring): created if missing, and refused unless owned by the effective uid and
+        not writable by group or others, matrices or not. Default: the system temporary
+        directory. The private directory is only made when there is a matrix to write.
+    duration_s : float, optional
+        Stop the daemon after this long, s.
+
+    Returns
+    -------
+    list of str
+        ``argv`` of the daemon, every setting given explicitly (``--group -1`` when
+        ``config.group`` is not set: segments 0600).
+
+    Raises
+    ------
+    ValueError
+        For a matrix or filter that does not fit the loop, or a bad ``workdir``.
+    """
+    if workdir is not None:
+        workdir = _checked_workdir(workdir)
     n, a = config.n_wfs, config.actuators
     argv = [rtc_binary(), "--loop", config.name, "--n-wfs", str(n), "--n-act", str(a),
             "--order", str(config.order), "--lag", repr(float(config.lag)),
             "--pol-delay", repr(float(config.pol_delay or config.lag)),
             "--clip", repr(float(config.command_clip)), "--wait", config.wait,
             "--cpu", str(config.cpu), "--priority", str(config.priority),
-            "--telemetry-slots", str(config.telemetry_slots)]
+            "--telemetry-slots", str(config.telemetry_slots),
+            "--stall-timeout-ms", str(config.stall_timeout_ms),
+            "--stall-action", config.stall_action,
+            "--trainer-max-age-s", repr(float(config.trainer_max_age_s)),
+            "--noise-gain-max", repr(float(config.noise_gain_max)),
+            "--dc-gain-max", repr(float(config.dc_gain_max)),
+            "--adopt-filter", "1" if config.adopt_filter else "0",
+            "--frame-clock", config.frame_clock,
+            "--group", str(-1 if config.gid is None else config.gid)]
     matrices = {
         "im": config.interaction and _fits_matrix(config.interaction, (n, a), "interaction matrix"),
         "cm": config.control and _fits_matrix(config.control, (a, n), "control matrix"),
         "filter": config.filter and _filter_matrix(config),
     }
-    for flag, matrix in matrices.items():
-        if matrix is not None:
-            file = workdir / f"{config.name}.{flag}.npy"
+    matrices = {flag: matrix for flag, matrix in matrices.items() if matrix is not None}
+    if matrices:
+        directory = Path(tempfile.mkdtemp(prefix="aopredict-", dir=workdir))  # 0700, new
+        for flag, matrix in matrices.items():
+            file = directory / f"{config.name}.{flag}.npy"
             np.save(file, matrix)
             argv += [f"--{flag}", str(file)]
     if duration_s:
@@ -182,7 +327,9 @@ def daemon_command(config: LoopConfig, workdir, duration_s: float | None = None)
 def add_arguments(parser) -> None:
     parser.add_argument("--config", required=True, help="loop TOML file")
     parser.add_argument("--workdir", default=None,
-                        help="where the converted matrices go (default: a per-user runtime dir)")
+                        help="where the private directory of the converted matrices is made "
+                             "(default: the system temporary directory); must be yours and "
+                             "not writable by others")
     parser.add_argument("--duration-s", type=float, default=None, help="stop after this long")
     parser.add_argument("--dry-run", action="store_true", help="print the daemon command, do not start it")
 
@@ -191,9 +338,7 @@ def main(args) -> int:
     """``aopredict rtc --config loop.toml``: check the file, then become the daemon."""
     try:
         config = load_config(args.config)
-        workdir = args.workdir or os.path.join(os.environ.get("XDG_RUNTIME_DIR", "/tmp"),
-                                               f"aopredict-{os.getuid()}")
-        argv = daemon_command(config, workdir, args.duration_s)
+        argv = daemon_command(config, args.workdir, args.duration_s)
     except (ValueError, OSError) as err:
         print(f"aopredict rtc: {err}", file=sys.stderr)
         return 2

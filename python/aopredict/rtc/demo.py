@@ -140,9 +140,10 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
     out_dir.mkdir(parents=True, exist_ok=True)
     n_wfs = Pupil(n_across=n_across).n_elements
     # SCHED_FIFO for the daemon where permitted (it warns otherwise): on two shared cores
-    # the trainer's solves must never delay a frame.
+    # the trainer's solves must never delay a frame. The plant's tag is its step index, so
+    # with frame_clock "tag" the daemon sees any frame the plant's camera dropped.
     config = LoopConfig(name=loop, n_wfs=n_wfs, command_clip=20000.0, order=12, lag=2.0,
-                        priority=50)
+                        priority=50, frame_clock="tag")
     remove_loop(loop)
     logs = {name: open(out_dir / f"demo_{name}.log", "w") for name in ("plant", "rtc", "trainer")}
     procs: dict[str, subprocess.Popen] = {}
@@ -152,7 +153,7 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
             _python("plant", "--loop", loop, "--n-across", str(n_across),
                     "--duration-s", str(duration_s + 30), "--quiet"),
             stdout=logs["plant"], stderr=subprocess.STDOUT, preexec_fn=_niced(-10))
-        procs["rtc"] = subprocess.Popen(daemon_command(config, out_dir / "demo_matrices"),
+        procs["rtc"] = subprocess.Popen(daemon_command(config),
                                         stdout=logs["rtc"], stderr=subprocess.STDOUT)
         watch = _Watch(loop, n_wfs)  # the daemon's segments exist from here on
         # The trainer joins once the loop has settled (its first second is a transient).

@@ -14,6 +14,11 @@ values in nm of optical path):
   where ``e(k)`` is the command the daemon computed at step k (its answer to the WFS frame of step
   k), or, when that answer has not arrived by the time it is due, the previous ``e(k−1)``
   (the DM holds its last command; counted in ``late_commands``). ``e(k) = 0`` for ``k < 0``.
+- a fraction ``drop_fraction`` of the steps, drawn at random, are frame drops: the WFS camera
+  lost the frame, so ``s(t)`` is not written on ``wfs`` (``r(t)`` still is on ``truth``), the
+  daemon never answers step t, and the DM holds ``e(t−1)`` in its place (counted in
+  ``dropped``, not in ``late_commands``). The ``wfs`` tag stays the step index t, so that a
+  gap in the tags shows each drop (the daemon's ``frame_clock = "tag"``).
 
 Three layers, so that the logic is testable without a clock or shared memory:
 
@@ -27,6 +32,7 @@ Three layers, so that the logic is testable without a clock or shared memory:
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import sys
 import threading
@@ -43,6 +49,9 @@ WFS_SLOTS = 64
 TRUTH_SLOTS = 64
 #: Frames of WFS noise drawn at a time.
 NOISE_BLOCK_FRAMES = 256
+#: WFS frames whose step the plant remembers (answers to older ones are ignored): far more
+#: than the 64 slots of ``dm``, so that any answer the daemon can still hold maps to its step.
+STEP_MAP_FRAMES = 4096
 
 
 class Plant:
@@ -68,12 +77,16 @@ class Plant:
     r0_m : float
         Fried parameter at 0.5 µm of the paper's profile (table 1) before the scaling.
     seed : int
-        Seeds the atmosphere (``seed``) and the noise (``[seed, 1]``).
+        Seeds the atmosphere (``seed``), the noise (``[seed, 1]``) and the frame drops
+        (``[seed, 2]``): each has its own generator, so the atmosphere and the noise of a
+        step do not depend on ``drop_fraction``.
     duration_s : float
         Length of the precomputed, continuous frozen-flow sequence in s; the plant runs
         ``round(duration_s · rate_hz)`` steps.
     phases_nm : ndarray (n_frames, n_wfs), optional
         An open-loop phase to play instead of the atmosphere (tests); used as given.
+    drop_fraction : float
+        Probability, in [0, 1), that a step's WFS frame is lost (independently per step).
 
     Attributes
     ----------
@@ -82,7 +95,10 @@ class Plant:
     frames : int
         Steps done.
     late_commands : int
-        Steps at which the command due had not arrived (the previous one was held).
+        Steps at which the command due had not arrived (the previous one was held), not
+        counting the answers to dropped frames (which never come).
+    dropped : int
+        Steps whose WFS frame was dropped.
     discarded_commands : int
         Commands that arrived after they were due, or answer no step of this run.
     overruns : int
@@ -96,9 +112,14 @@ class Plant:
     def __init__(self, loop: str = "plant", n_across: int = 12, rate_hz: float = 1000.0,
                  lag: float = 2.0, noise_nm: float = 1.51, input_rms_nm: float | None = 2000.0,
                  r0_m: float = 0.2, seed: int = 1, duration_s: float = 60.0,
-                 phases_nm: np.ndarray | None = None):
+                 phases_nm: np.ndarray | None = None, drop_fraction: float = 0.0):
         if not (np.isfinite(lag) and lag >= 1):
             raise ValueError(f"lag must be ≥ 1 frame, got {lag}")
+        if isinstance(drop_fraction, bool) or not (
+                isinstance(drop_fraction, (int, float, np.floating, np.integer))
+                and 0 <= drop_fraction < 1):
+            raise ValueError(f"drop_fraction must be a number in [0, 1), got {drop_fraction!r}")
+        self.drop_fraction = float(drop_fraction)
         if not (rate_hz > 0 and noise_nm >= 0):
             raise ValueError(f"need rate_hz > 0 and noise_nm >= 0, got {rate_hz}, {noise_nm}")
         self.loop, self.rate_hz, self.lag = loop, float(rate_hz), float(lag)
@@ -119,6 +140,8 @@ class Plant:
         self._i = int(np.floor(self.lag))
         self._f = np.float32(self.lag - self._i)
         self._rng = np.random.default_rng([self.seed, 1])
+        self._drop_rng = np.random.default_rng([self.seed, 2])
+        self._dropped_steps: set[int] = set()  # dropped steps whose e(k) is not fixed yet
         # e(k) ring: e(t−i) and e(t−i−1) are needed at step t.
         self._depth = self._i + 2
         self._effective = np.zeros((self._depth, self.n_wfs), dtype=np.float32)
@@ -130,6 +153,7 @@ class Plant:
         self._noise_next = 0
         self.applied_nm = np.zeros(self.n_wfs, dtype=np.float32)
         self.frames = self.late_commands = self.discarded_commands = self.overruns = 0
+        self.dropped = 0
 
     # -- commands ------------------------------------------------------------------------
     def deliver(self, step: int, command_nm: np.ndarray) -> bool:
@@ -150,9 +174,12 @@ class Plant:
         """Fix e(k): the command answering step k if it arrived, else hold e(k−1)."""
         previous = self._effective[(k - 1) % self._depth]
         command = self._arrived.pop(k, None)
+        was_dropped = k in self._dropped_steps
+        self._dropped_steps.discard(k)
         if command is None:
             command = previous
-            self.late_commands += 1
+            if not was_dropped:  # no frame, no answer: not the daemon's lateness
+                self.late_commands += 1
         self._effective[k % self._depth] = command
         self._resolved = k
         for stale in [s for s in self._arrived if s < k]:  # empty unless misuse
@@ -165,14 +192,16 @@ class Plant:
         return np.zeros(self.n_wfs, dtype=np.float32)
 
     # -- physics -------------------------------------------------------------------------
-    def step(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, t: int) -> tuple[np.ndarray, np.ndarray | None]:
         """Advance to step ``t`` (0, 1, 2, … in order): apply the due command, measure.
 
         Returns
         -------
-        residual_nm, wfs_nm : ndarray (n_wfs,) float32
-            The true residual ``r(t) = φ(t) − u_applied(t)`` and the measurement
-            ``s(t) = r(t) + n(t)``, nm.
+        residual_nm : ndarray (n_wfs,) float32
+            The true residual ``r(t) = φ(t) − u_applied(t)``, nm.
+        wfs_nm : ndarray (n_wfs,) float32 or None
+            The measurement ``s(t) = r(t) + n(t)``, nm; None when this step's frame is
+            dropped (its noise is drawn all the same, so later steps see the same noise).
         """
         if t != self.frames:
             raise ValueError(f"steps must come in order: expected {self.frames}, got {t}")
@@ -189,6 +218,10 @@ class Plant:
         wfs = residual + self._next_noise()
         self._recent[t % len(self._recent)] = residual
         self.frames = t + 1
+        if self._drop_rng.random() < self.drop_fraction:  # drawn every step, drops or not
+            self.dropped += 1
+            self._dropped_steps.add(t)
+            return residual, None
         return residual, wfs
 
     def _next_noise(self) -> np.ndarray:
@@ -220,7 +253,7 @@ class Plant:
         """Counters and the last-second residual, as a dict of plain numbers."""
         return {"frames": self.frames, "late_commands": self.late_commands,
                 "discarded_commands": self.discarded_commands, "overruns": self.overruns,
-                "residual_rms_nm": self.residual_rms_nm}
+                "dropped": self.dropped, "residual_rms_nm": self.residual_rms_nm}
 
 
 def frozen_flow_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
@@ -301,7 +334,9 @@ class PlantStreams:
     """The plant's end of the shm streams (docs/rtc.md).
 
     Creates or re-attaches ``wfs`` and ``truth`` (float32, ``n_wfs``, 64 slots, tag = step),
-    and follows ``dm``: opened when it appears, re-opened when its writer changes, its
+    remembers which step each ``wfs`` frame number carries (the daemon's answers name the
+    frame number; with dropped frames the two no longer differ by a constant), and follows
+    ``dm``: opened when it appears, re-opened when its writer changes, its
     segment is replaced, or reading fails; absent or silent, the plant just sees no commands.
 
     Parameters
@@ -333,7 +368,8 @@ class PlantStreams:
         self.log = log or (lambda message: None)
         self.wfs = self.core.ShmWriter(loop, "wfs", self.n_wfs, WFS_SLOTS, attach=True)
         self.truth = self.core.ShmWriter(loop, "truth", self.n_wfs, TRUTH_SLOTS, attach=True)
-        self._offset: int | None = None  # wfs frame number − step
+        self._steps: dict[int, int] = {}  # wfs frame number -> step, the last STEP_MAP_FRAMES
+        self._frames: collections.deque[int] = collections.deque()  # their keys, oldest first
         self._dm = None
         self._dm_inode = None
         self._dm_last = 0  # last dm frame number read
@@ -346,20 +382,29 @@ class PlantStreams:
     def dm_path(self) -> str:
         return f"/dev/shm/aopredict.{self.loop}.dm"
 
-    def publish(self, t: int, wfs_nm: np.ndarray, residual_nm: np.ndarray) -> int:
-        """Write step ``t``'s measurement and true residual; returns the wfs frame number."""
-        self.wfs.write(wfs_nm, tag=t)
-        frame = int(self.wfs.frame_counter)
-        if self._offset is None:
-            self._offset = frame - t
+    def publish(self, t: int, wfs_nm: np.ndarray | None, residual_nm: np.ndarray) -> int | None:
+        """Write step ``t``'s measurement (unless dropped: ``wfs_nm`` None) and true residual.
+
+        Returns
+        -------
+        int or None
+            The wfs frame number of the measurement, None when it was dropped.
+        """
+        frame = None
+        if wfs_nm is not None:
+            self.wfs.write(wfs_nm, tag=t)
+            frame = int(self.wfs.frame_counter)
+            self._steps[frame] = t
+            self._frames.append(frame)
+            if len(self._frames) > STEP_MAP_FRAMES:
+                del self._steps[self._frames.popleft()]
         self.truth.write(residual_nm, tag=t)
         return frame
 
     def step_of(self, wfs_frame: int) -> int | None:
-        """The step whose WFS frame number is ``wfs_frame`` (None if not of this run)."""
-        if self._offset is None or wfs_frame < self._offset:
-            return None
-        return wfs_frame - self._offset
+        """The step whose WFS frame number is ``wfs_frame``: None if it is not of this run
+        or older than the last :data:`STEP_MAP_FRAMES` frames written."""
+        return self._steps.get(wfs_frame)
 
     def poll(self, now_s: float) -> list[tuple[int, np.ndarray]]:
         """New ``dm`` commands as (step answered, command) pairs, oldest first.
@@ -451,9 +496,9 @@ def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event
     """Drive ``plant`` in real time through the shm streams until its sequence ends or
     ``stop`` is set; returns :meth:`Plant.stats` plus ``dm_opens`` and ``elapsed_s``.
 
-    Each frame: wait for the deadline, take the new ``dm`` commands, step, write ``wfs`` and
-    ``truth``. A status line per second unless ``quiet``. Segments are left in place (the
-    orchestrator removes them) unless ``unlink``.
+    Each frame: wait for the deadline, take the new ``dm`` commands, step, write ``wfs``
+    (unless the frame is dropped) and ``truth``. A status line per second unless ``quiet``.
+    Segments are left in place (the orchestrator removes them) unless ``unlink``.
     """
     stop = stop or threading.Event()
     def log(message: str) -> None:
@@ -494,7 +539,7 @@ def status_line(plant: Plant, streams: PlantStreams, work_s: float) -> str:
     s = plant.stats()
     dm = f"dm pid {streams.dm_pid}" if streams.dm_pid else "dm absent"
     return (f"t={plant.frames / plant.rate_hz:7.1f} s  frames {s['frames']}  "
-            f"late {s['late_commands']}  overruns {s['overruns']}  "
+            f"late {s['late_commands']}  dropped {s['dropped']}  overruns {s['overruns']}  "
             f"residual {s['residual_rms_nm']:8.2f} nm  {dm}  work {work_s * 1e6:5.0f} µs/frame")
 
 
@@ -512,6 +557,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--input-rms-nm", type=float, default=2000.0,
                         help="open-loop WFE (piston removed), nm")
     parser.add_argument("--r0-m", type=float, default=0.2, help="Fried parameter at 0.5 µm")
+    parser.add_argument("--drop-fraction", type=float, default=0.0,
+                        help="fraction of WFS frames the camera loses, in [0, 1) (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no status lines")
     parser.add_argument("--unlink", action="store_true",
                         help="remove the plant's wfs and truth segments at exit")
@@ -522,10 +569,12 @@ def main(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop:
         plant = Plant(loop=args.loop, n_across=args.n_across, rate_hz=args.rate_hz,
                       lag=args.lag, noise_nm=args.noise_nm, input_rms_nm=args.input_rms_nm,
-                      r0_m=args.r0_m, seed=args.seed, duration_s=args.duration_s)
+                      r0_m=args.r0_m, seed=args.seed, duration_s=args.duration_s,
+                      drop_fraction=args.drop_fraction)
         if not args.quiet:
             print(f"plant {args.loop}: {plant.n_wfs} elements, {plant.n_frames} frames at "
-                  f"{plant.rate_hz:g} Hz, lag {plant.lag:g}, atmosphere in "
+                  f"{plant.rate_hz:g} Hz, lag {plant.lag:g}, drop fraction "
+                  f"{plant.drop_fraction:g}, atmosphere in "
                   f"{plant.atmosphere_s:.1f} s", flush=True)
         result = run(plant, stop=stop, quiet=args.quiet, unlink=args.unlink)
     if not args.quiet:

@@ -162,6 +162,8 @@ def inspect(name: str) -> dict:
         d = _inspect_fallback(segment)
     d.setdefault("error", "")
     d["valid"] = bool(d.get("valid")) and not d["error"]
+    if "loop" in d and d["loop"] != loop:  # a header's own loop name (the filter channel's)
+        d["header_loop"] = d["loop"]
     if d.get("kind") == "filter" and "generation" not in d and "published" in d:
         d["generation"] = int(d["published"]) >> 1
     d.update(name=segment, loop=loop, stream=stream)
@@ -235,6 +237,8 @@ def format_list(segments: list[dict]) -> str:
     rows = [["NAME", "KIND", "TYPE", "SHAPE", "SLOTS", "COUNTER", "WRITER", "STATUS"]]
     for d in segments:
         slots = d.get("slots", 2 if d.get("kind") == "filter" and "m_out" in d else None)
+        if isinstance(slots, (list, tuple)):  # per-slot details rather than a count
+            slots = len(slots)
         rows.append([d["name"], str(d.get("kind", "?")), _dtype(d), _shape(d),
                      "-" if slots is None else str(slots), _counter(d), _writer(d),
                      "ok" if d["valid"] else f"INVALID: {d['error']}"])
@@ -290,6 +294,19 @@ def format_show(d: dict, first: int = 8) -> str:
     return "\n".join(lines)
 
 
+def frame_flags(flags) -> str:
+    """Frame validity word as ``0x3 (replaced|gap)`` (names from ``_core.FRAME_FLAGS``)."""
+    flags = int(flags)
+    known = {str(k): int(v) for k, v in dict(getattr(_core, "FRAME_FLAGS", {})).items()}
+    names = [k for k, bit in sorted(known.items(), key=lambda kv: kv[1]) if flags & bit]
+    rest = flags & ~sum(known.values())
+    if rest:
+        names.append(f"0x{rest:x}")
+    invalid = getattr(_core, "FRAME_INVALID", 0)
+    tail = ", not to be learned from" if flags & int(invalid) else ""
+    return f"0x{flags:x}" + (f" ({'|'.join(names)}{tail})" if names else "")
+
+
 def _show_stream(d: dict, first: int) -> list[str]:
     r = _core.ShmReader(d["loop"], d["stream"])
     if hasattr(r, "read_latest_meta"):
@@ -299,6 +316,8 @@ def _show_stream(d: dict, first: int) -> list[str]:
         values, meta = got
         head = "latest frame: " + "  ".join(f"{k} {meta[k]}" for k in ("frame", "time_ns", "source_ns", "tag", "aux")
                                             if k in meta)
+        if "flags" in meta:
+            head += f"  flags {frame_flags(meta['flags'])}"
     else:
         frame, values = r.read_latest()
         if values is None:
@@ -307,9 +326,50 @@ def _show_stream(d: dict, first: int) -> list[str]:
     return [head] + _summary(values, first)
 
 
+_SLOT_KEYS = ("slot_info", "filter_slots", "slots")
+
+
+def _slot_details(d: dict) -> list[dict]:
+    """Per-slot ``generation``/``lag``/``pol_delay`` from the inspect dict, if it has them:
+    a list of dicts under one of _SLOT_KEYS, or flat ``slot<k>_<field>`` keys; else []."""
+    for key in _SLOT_KEYS:
+        v = d.get(key)
+        if isinstance(v, (list, tuple)) and v and all(isinstance(x, dict) for x in v):
+            return [dict(x, slot=x.get("slot", k)) for k, x in enumerate(v)]
+    flat = {}
+    for key, v in d.items():
+        m = re.fullmatch(r"slot(\d+)_(generation|lag|pol_delay)", str(key))
+        if m:
+            flat.setdefault(int(m.group(1)), {"slot": int(m.group(1))})[m.group(2)] = v
+    return [flat[k] for k in sorted(flat)]
+
+
+def _filter_slot_lines(d: dict) -> list[str]:
+    """What each published generation was trained for (lag, pol_delay), where known."""
+    lines = []
+    active = d.get("active_slot")
+    for s in _slot_details(d):
+        if "lag" not in s and "pol_delay" not in s:
+            continue
+        gen = s.get("generation", "-")
+        mark = " (active)" if active is not None and s.get("slot") == active else ""
+        lines.append(f"slot {s.get('slot', '?')}{mark}: generation {gen}, lag {s.get('lag', '-')}, "
+                     f"pol_delay {s.get('pol_delay', '-')}")
+    if not lines and ("lag" in d or "pol_delay" in d):
+        lines.append(f"active slot: generation {d.get('generation', '-')}, lag {d.get('lag', '-')}, "
+                     f"pol_delay {d.get('pol_delay', '-')}")
+    if not lines:
+        lines.append("lag/pol_delay per slot: not reported by this core's shm_inspect")
+    return lines
+
+
 def _show_filter(d: dict, first: int) -> list[str]:
     lines = [f"filter: generation {d.get('generation', '-')}, m_out {d['m_out']}, m_in {d['m_in']}, "
              f"order {d['order']} (matrix {d['m_out']} x {int(d['order']) * int(d['m_in'])})"]
+    header_loop = d.get("header_loop")
+    lines.append(f"loop: {header_loop if header_loop is not None else d['loop']}"
+                 + (f" (the segment is named for loop {d['loop']})" if header_loop is not None else ""))
+    lines += _filter_slot_lines(d)
     c = _core.FilterConsumer(d["loop"], int(d["m_out"]), int(d["m_in"]), int(d["order"]))
     got = c.poll()  # a private consumer: the daemon's own is not affected
     if got is None:

@@ -21,9 +21,17 @@ Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
 3. The filter is refit with that λ on all training blocks (``b_{n-W} … b_{n-1}``, W =
    ``window_blocks``), and the last ``average`` such filters are averaged (§3.3).
 4. The average is published only if its coefficients are finite, its noise gain ΣF² (§2.4) is
-   at most ``noise_gain_max`` on every output, and its residual on ``b_n`` is lower than that of
-   the filter in use. Residuals come from the block's normal equations
-   (:meth:`NormalEquations.residual_power`): exact, without a prediction pass over the frames.
+   at most ``noise_gain_max`` on every output, its DC gain ``||Σ_j F_j||_∞`` is at most
+   ``dc_gain_max`` (the daemon's two checks, computed the same way on the float32 matrix that
+   is published), and its residual on ``b_n`` is lower than that of the filter in use.
+   Residuals come from the block's normal equations (:meth:`NormalEquations.residual_power`):
+   exact, without a prediction pass over the frames.
+
+Telemetry frames the daemon flags as not to be learned from (``FRAME_INVALID``: a fabricated
+POL for a bad WFS frame, the first frame after missed frames, a history reset, a frame number
+that went back) are never fed: such a frame and the ``order + ceil(lag)`` frames after it are
+skipped and the sequence is broken there (:class:`RunSplitter`), so that no training row
+(history window and target) holds one.
 
 Normal equations are additive over training rows, so the window is a running sum: each new
 training block is added and the one leaving the window subtracted (recomputed from its stored
@@ -61,6 +69,11 @@ from .status import read_status
 #: filters have 3–15 while they already beat the integrator 5–8× (10 held the first one back
 #: for a minute), so the default is 50 (√50 ≈ 7× the noise RMS).
 NOISE_GAIN_MAX = 50.0
+#: Default largest DC gain ``||Σ_j F_j||_∞`` (the largest row sum of |Σ_j F_j|, F_j the
+#: m_out×m_in block of the j-th history frame): the steady-state gain of the filter on a constant
+#: input. The integrator has 1. The daemon refuses filters above its ``dc_gain_max`` (default 4):
+#: the trainer's limit must be at most the daemon's.
+DC_GAIN_MAX = 4.0
 #: Default training window: the most recent seconds of telemetry summed for a solve.
 WINDOW_S = 60.0
 #: Default number of training blocks before the first solve (λ tuning needs at least 2).
@@ -68,7 +81,15 @@ MIN_TRAIN_BLOCKS = 3
 #: Default number of recent block filters averaged (§3.3).
 AVERAGE = 3
 #: Telemetry meta columns (``ShmReader.read_range``).
-META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX = range(5)
+META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX, META_FLAGS = range(6)
+try:  # the daemon's frame-validity bits (docs/rtc.md)
+    from .._core import FRAME_FLAGS, FRAME_INVALID
+except ImportError:  # a core without them: the same values
+    FRAME_FLAGS = {"replaced": 1, "gap": 2, "swap": 4, "clipped": 8, "reset": 16, "stale": 32}
+    FRAME_INVALID = 1 | 2 | 16 | 32
+FRAME_FLAGS = {str(k): int(v) for k, v in dict(FRAME_FLAGS).items()}
+#: Flags of frames whose POL must not be learned from (replaced | gap | reset | stale).
+FRAME_INVALID = int(FRAME_INVALID)
 
 
 @dataclass(frozen=True)
@@ -92,6 +113,8 @@ class Decision:
         The same for the filter in use before this decision.
     noise_gain : float or None
         Largest ΣF² over the candidate's output rows.
+    dc_gain : float or None
+        The candidate's DC gain ``||Σ_j F_j||_∞`` (:func:`dc_gain`).
     filter : Filter or None
         The candidate (the average of the last ``average`` block filters), if one was solved.
     solve_s : float
@@ -105,6 +128,7 @@ class Decision:
     residual_rms: float | None = None
     current_rms: float | None = None
     noise_gain: float | None = None
+    dc_gain: float | None = None
     filter: Filter | None = None
     solve_s: float = 0.0
 
@@ -139,10 +163,16 @@ class LiveTrainer:
         Recent block filters averaged into a candidate (§3.3).
     noise_gain_max : float
         Largest ΣF² allowed on any output (see :data:`NOISE_GAIN_MAX`).
+    dc_gain_max : float
+        Largest DC gain ``||Σ_j F_j||_∞`` allowed (see :data:`DC_GAIN_MAX`).
     min_train_blocks : int
         Training blocks needed before the first solve (≥ 2: λ is tuned on the newest of them).
     current : Filter, optional
         The filter in use; default :meth:`Filter.identity`, the unity-gain integrator.
+    pol_delay : float, optional
+        POL delay [frames] of the telemetry (the daemon's): recorded on every filter made.
+    loop : str, optional
+        Loop name, recorded on every filter made.
 
     Notes
     -----
@@ -160,7 +190,9 @@ class LiveTrainer:
     def __init__(self, m: int, order: int, lag: float, *, rate_hz: float = 1000.0,
                  block_s: float = 1.0, window_blocks: int | None = None,
                  average: int = AVERAGE, noise_gain_max: float = NOISE_GAIN_MAX,
-                 min_train_blocks: int = MIN_TRAIN_BLOCKS, current: Filter | None = None):
+                 dc_gain_max: float = DC_GAIN_MAX, min_train_blocks: int = MIN_TRAIN_BLOCKS,
+                 current: Filter | None = None, pol_delay: float | None = None,
+                 loop: str | None = None):
         self.m, self.order, self.lag = int(m), int(order), float(lag)
         if self.m < 1 or self.order < 1 or not (self.lag >= 0 and math.isfinite(self.lag)):
             raise ValueError(f"need m ≥ 1, order ≥ 1 and a finite lag ≥ 0, got "
@@ -181,9 +213,13 @@ class LiveTrainer:
             raise ValueError(f"average must be ≥ 1, got {average}")
         if not noise_gain_max > 0:
             raise ValueError(f"noise_gain_max must be > 0, got {noise_gain_max}")
+        if not dc_gain_max > 0:
+            raise ValueError(f"dc_gain_max must be > 0, got {dc_gain_max}")
         self.window_blocks, self.min_train_blocks = int(window_blocks), int(min_train_blocks)
-        self.noise_gain_max = float(noise_gain_max)
-        self._current = Filter.identity(self.m, self.order, self.lag)
+        self.noise_gain_max, self.dc_gain_max = float(noise_gain_max), float(dc_gain_max)
+        #: Recorded on every filter made (the Filter constructor checks them).
+        self.pol_delay, self.loop = pol_delay, loop
+        self._current = self._make(Filter.identity(self.m, self.order, self.lag).matrix)
         if current is not None:
             self.set_current(current)
         self._outputs = _tuning_outputs(self.m)
@@ -201,6 +237,11 @@ class LiveTrainer:
         #: Blocks completed, sequence breaks seen.
         self.n_blocks = 0
         self.n_breaks = 0
+
+    def _make(self, matrix, **attrs) -> Filter:
+        """A filter of this trainer's order, lag, pol_delay and loop."""
+        return Filter(matrix, self.order, self.lag, pol_delay=self.pol_delay, loop=self.loop,
+                      **attrs)
 
     # --- state ---
 
@@ -331,8 +372,7 @@ class LiveTrainer:
         if not np.isfinite(matrix).all():
             return Decision(index, False, "refused: the solved filter holds NaN or Inf", lam=lam,
                             solve_s=time.perf_counter() - t0)
-        self._filters.append(Filter(matrix, self.order, self.lag, regularization=lam,
-                                    n_train=self._sum.n_rows))
+        self._filters.append(self._make(matrix, regularization=lam, n_train=self._sum.n_rows))
         candidate = average_filters(self._filters)
         return self._judge(index, candidate, check, lam, t0)
 
@@ -354,17 +394,23 @@ class LiveTrainer:
         return lam
 
     def _judge(self, index, candidate: Filter, check: NormalEquations, lam, t0) -> Decision:
-        """The checks: noise gain, then the held-out residual against the filter in use."""
+        """The checks: noise gain and DC gain (the daemon's, on the float32 matrix that would
+        be published), then the held-out residual against the filter in use."""
         rms_new = _rms(check, candidate.matrix)
         rms_old = _rms(check, self._current.matrix)
-        gain = float(candidate.noise_gain.max())
+        published = published_matrix(candidate.matrix).astype(np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            gain = float(np.max(np.sum(published * published, axis=1)))
+            dc = dc_gain(published, self.m, self.order)
         result = dict(lam=lam, residual_rms=rms_new, current_rms=rms_old, noise_gain=gain,
-                      filter=candidate)
+                      dc_gain=dc, filter=candidate)
         if not math.isfinite(rms_new):
             reason = "refused: held-out residual not finite"
-        elif gain > self.noise_gain_max:
+        elif not gain <= self.noise_gain_max:
             reason = (f"refused: noise gain {gain:.3g} above the limit "
                       f"{self.noise_gain_max:.3g}")
+        elif not dc <= self.dc_gain_max:
+            reason = (f"refused: DC gain {dc:.3g} above the limit {self.dc_gain_max:.3g}")
         elif not rms_new < rms_old:
             reason = (f"refused: not better than the filter in use on the newest block "
                       f"({rms_new:.4g} vs {rms_old:.4g} RMS)")
@@ -374,6 +420,28 @@ class LiveTrainer:
                                          f"on the newest block", **result,
                             solve_s=time.perf_counter() - t0)
         return Decision(index, False, reason, **result, solve_s=time.perf_counter() - t0)
+
+
+# --- filter checks ---
+
+def published_matrix(matrix) -> np.ndarray:
+    """``matrix`` as the filter channel carries it: C-contiguous float32."""
+    return np.ascontiguousarray(matrix, dtype=np.float32)
+
+
+def dc_gain(matrix, m_in: int, order: int) -> float:
+    """DC gain ``||Σ_j F_j||_2`` of a filter matrix (m_out, order·m_in).
+
+    ``F_j`` is the m_out×m_in block of columns ``j·m_in … (j+1)·m_in`` (history frame j), so
+    ``Σ_j F_j`` is the filter's response to a constant (static) input, and its spectral norm the
+    largest RMS amplification of a static wavefront (1 for the integrator): the daemon's
+    ``dc_gain_max`` check (``filter_dc_gain``, by power iteration).
+    """
+    a = np.asarray(matrix, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != int(m_in) * int(order):
+        raise ValueError(f"expected a matrix (m_out, {int(order) * int(m_in)}), got {a.shape}")
+    total = a.reshape(a.shape[0], int(order), int(m_in)).sum(axis=1)
+    return float(np.linalg.norm(total, 2)) if total.size else 0.0
 
 
 # --- normal-equation helpers ---
@@ -423,8 +491,129 @@ def _rms(neq: NormalEquations, matrix: np.ndarray) -> float:
 
 # --- shared-memory glue ---
 
-def contiguous_runs(values: np.ndarray, tags: np.ndarray, last_tag: int | None):
-    """Split telemetry rows into runs of consecutive, finite frames.
+class RunSplitter:
+    """Cuts telemetry rows into runs of consecutive frames that may be learned from.
+
+    A run ends at a skipped WFS frame number (``tag``), at a frame holding NaN or Inf (dropped),
+    and at a frame whose ``flags`` have a bit of ``invalid`` (default :data:`FRAME_INVALID`):
+    such a frame and the ``skip_after`` telemetry frames after it are skipped (the live
+    trainer's ``skip_after`` is ``order + ceil(lag)``: every lagged product of the flagged
+    frame, and the frames the daemon's reset or gap handling may still have touched). A
+    flagged frame inside a skipped stretch starts it again. The state (last tag, frames still to
+    skip) carries over from one :meth:`split` call to the next.
+
+    Parameters
+    ----------
+    skip_after : int
+        Frames skipped after each invalid frame (≥ 0).
+    last_tag : int, optional
+        Tag of the frame before the first one split (None: unknown, no gap before it).
+    invalid : int
+        Flag bits that make a frame invalid.
+
+    Attributes
+    ----------
+    invalid_frames : int
+        Frames seen with an invalid flag.
+    skipped_frames : int
+        Frames not passed on because of flags: the invalid frames and those skipped after them.
+    nonfinite_frames : int
+        Frames dropped for a NaN or Inf value (outside the skipped stretches).
+    """
+
+    def __init__(self, skip_after: int = 0, last_tag: int | None = None,
+                 invalid: int = FRAME_INVALID):
+        if int(skip_after) < 0:
+            raise ValueError(f"skip_after must be ≥ 0, got {skip_after}")
+        self.skip_after, self.invalid = int(skip_after), int(invalid)
+        self.last_tag = None if last_tag is None else int(last_tag)
+        self.pending = 0  # frames still to skip
+        self._gap = False  # frames dropped at the end of the last call: the next run is broken
+        self.invalid_frames = self.skipped_frames = self.nonfinite_frames = 0
+
+    def frames_lost(self) -> None:
+        """Frames were lost unseen (the ring overran): the next run is broken.
+
+        A stretch still being skipped goes on: the lost frames may have been flagged too.
+        """
+        self.last_tag, self._gap = None, True
+
+    def split(self, values, tags, flags=None) -> list:
+        """Runs of the rows ``values`` (k, m) with WFS frame numbers ``tags`` (k,) and telemetry
+        ``flags`` (k,; None: all valid).
+
+        Returns
+        -------
+        list of (ndarray, bool)
+            ``(run, broken)``: frames of one run (views of ``values``) and whether a gap (a
+            skipped tag, a dropped NaN/Inf frame, skipped invalid frames) precedes it.
+        """
+        tags = np.asarray(tags, dtype=np.int64)
+        if len(tags) != len(values):
+            raise ValueError(f"{len(values)} rows but {len(tags)} tags")
+        finite = np.isfinite(values).all(axis=1)
+        if flags is None:
+            bad = np.zeros(len(values), dtype=bool)
+        else:
+            flags = np.asarray(flags).astype(np.uint64)
+            if len(flags) != len(values):
+                raise ValueError(f"{len(values)} rows but {len(flags)} flags")
+            bad = (flags & np.uint64(self.invalid)) != 0
+        runs = []
+        previous, gap, start = self.last_tag, self._gap, None
+        for i in range(len(values)):
+            tag = int(tags[i])
+            if bad[i]:
+                self.invalid_frames += 1
+                self.pending = self.skip_after + 1  # this frame and skip_after after it
+            follows = previous is None or tag == previous + 1
+            previous = tag
+            drop = self.pending > 0 or not finite[i]
+            if drop or not follows:
+                if start is not None:
+                    runs.append((values[start:i], gap))
+                    start, gap = None, False
+                gap = gap or not follows
+            if self.pending > 0:
+                self.pending -= 1
+                self.skipped_frames += 1
+                gap = True
+            elif not finite[i]:
+                self.nonfinite_frames += 1
+                gap = True
+            elif start is None:
+                start = i
+        if start is not None:
+            runs.append((values[start:], gap))
+            gap = False
+        self._gap = gap
+        self.last_tag = previous
+        return runs
+
+
+def feed_telemetry(trainer: LiveTrainer, splitter: RunSplitter, values, tags, flags=None,
+                   on_decision: Callable[[Decision], None] | None = None) -> list[Decision]:
+    """Feed telemetry rows to ``trainer``: the runs of :meth:`RunSplitter.split`, the sequence
+    broken before each run that follows a gap. What :func:`run_live` does with each read.
+
+    ``on_decision`` (if given) gets each :class:`Decision` as soon as it is made, before the
+    next frames are added; all of them are also returned.
+    """
+    decisions = []
+    for run, broken in splitter.split(values, tags, flags):
+        if broken:
+            trainer.break_sequence()
+        for decision in trainer.add(run):
+            if on_decision is not None:
+                on_decision(decision)
+            decisions.append(decision)
+    return decisions
+
+
+def contiguous_runs(values: np.ndarray, tags: np.ndarray, last_tag: int | None, flags=None,
+                    skip_after: int = 0):
+    """Split telemetry rows into runs of consecutive, finite, valid frames (one
+    :meth:`RunSplitter.split` from a fresh state; see :class:`RunSplitter`).
 
     Parameters
     ----------
@@ -434,34 +623,19 @@ def contiguous_runs(values: np.ndarray, tags: np.ndarray, last_tag: int | None):
         The WFS frame number each row answers (telemetry ``tag``).
     last_tag : int or None
         Tag of the last frame fed before these (None: unknown, the first run starts a sequence).
+    flags : ndarray (k,), optional
+        Telemetry ``flags``; frames with a :data:`FRAME_INVALID` bit and the ``skip_after``
+        frames after each are skipped.
+    skip_after : int
+        See ``flags``.
 
     Returns
     -------
     list of (ndarray, bool)
-        ``(run, broken)``: frames of one run and whether a gap (a skipped tag or a dropped
-        NaN/Inf frame) precedes it.
+        ``(run, broken)``: frames of one run and whether a gap (a skipped tag, a dropped
+        NaN/Inf frame, skipped invalid frames) precedes it.
     """
-    tags = np.asarray(tags, dtype=np.int64)
-    finite = np.isfinite(values).all(axis=1)
-    runs = []
-    previous = None if last_tag is None else int(last_tag)
-    gap = False
-    start = None
-    for i in range(len(values) + 1):
-        end = i == len(values) or not finite[i] or (
-            previous is not None and int(tags[i]) != previous + 1)
-        if end and start is not None:
-            runs.append((values[start:i], gap))
-            start, gap = None, False
-        if i == len(values):
-            break
-        if not finite[i]:
-            gap = True
-        elif start is None:
-            gap = gap or (previous is not None and int(tags[i]) != previous + 1)
-            start = i
-        previous = int(tags[i])
-    return runs
+    return RunSplitter(skip_after, last_tag).split(values, tags, flags)
 
 
 def _stopper(stop) -> Callable[[], bool]:
@@ -480,25 +654,46 @@ def _status(core, loop: str) -> dict:
     return status
 
 
-def _filter_in_use(core, loop, m_out, m_in, order, lag, log) -> Filter:
-    """The filter the daemon applies, read from the channel; the identity if none was published."""
+def _status_pol_delay(status: dict, loop: str) -> float:
+    """The daemon's POL delay from its status, or RuntimeError if it does not say."""
+    value = status.get("pol_delay")
+    if value is None or not (math.isfinite(value) and value >= 1):
+        raise RuntimeError(
+            f"loop {loop!r}: the daemon's status stream has no pol_delay"
+            + ("" if value is None else f" (it reads {value:g})")
+            + ": every published filter must carry the POL delay of the telemetry it was "
+              "trained on, and a daemon that does not report it cannot check it (an older "
+              "aopredict-rtc?); refusing to start")
+    return float(value)
+
+
+def _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log) -> Filter:
+    """The filter the daemon applies, read from the channel; the identity if none was published
+    or the channel's filter was trained for another lag or POL delay (the daemon refuses it)."""
+    identity = Filter.identity(m_out, order, lag, m_extra=m_in - m_out)
     try:
-        got = core.FilterConsumer(loop, m_out, m_in, order).poll()
+        consumer = core.FilterConsumer(loop, m_out, m_in, order, lag=lag, pol_delay=pol_delay)
+        got = consumer.poll()
     except (ValueError, RuntimeError) as exc:
         log(f"cannot read the published filter ({exc}); judging against the integrator")
-        got = None
+        got, consumer = None, None
     if got is None:
-        return Filter.identity(m_out, order, lag, m_extra=m_in - m_out)
+        if consumer is not None and getattr(consumer, "last_reject", ""):
+            log(f"the published filter is not one the daemon takes ({consumer.last_reject}); "
+                f"judging against the integrator")
+        return Filter(identity.matrix, order, lag, pol_delay=pol_delay, loop=loop)
     generation, matrix = got
     log(f"filter in use: generation {generation}")
-    return Filter(np.asarray(matrix, dtype=np.float64), order, lag)
+    return Filter(np.asarray(matrix, dtype=np.float64), order, lag, pol_delay=pol_delay,
+                  loop=loop)
 
 
 def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
              average: int = AVERAGE, window_s: float = WINDOW_S,
-             noise_gain_max: float = NOISE_GAIN_MAX, save_dir=None,
-             duration_s: float | None = None, log: Callable[[str], None] = print,
-             stop=None, poll_s: float = 0.01, core=None, backlog: bool = False) -> dict:
+             noise_gain_max: float = NOISE_GAIN_MAX, dc_gain_max: float = DC_GAIN_MAX,
+             save_dir=None, duration_s: float | None = None,
+             log: Callable[[str], None] = print, stop=None, poll_s: float = 0.01, core=None,
+             backlog: bool = False) -> dict:
     """Train on loop ``loop``'s telemetry and publish checked filters until stopped.
 
     Parameters
@@ -506,7 +701,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     loop : str
         Loop name: segments ``aopredict.<loop>.{telemetry,status,filter}``.
     lag : float, optional
-        Prediction lag in frames; default the daemon's (status ``lag``).
+        Prediction lag in frames; default the daemon's (status ``lag``). Another lag than the
+        daemon's is refused (RuntimeError): the daemon would refuse every filter.
     interval_s : float
         Seconds of telemetry per block, i.e. between solves.
     average : int
@@ -514,7 +710,11 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     window_s : float
         Seconds of telemetry summed for a solve.
     noise_gain_max : float
-        Largest ΣF² of any output row of a published filter.
+        Largest ΣF² of any output row of a published filter (the daemon refuses filters above
+        its own ``noise_gain_max``, default 50: keep this at most that).
+    dc_gain_max : float
+        Largest DC gain ``||Σ_j F_j||_∞`` of a published filter (likewise, the daemon's
+        ``dc_gain_max``, default 4).
     save_dir : path, optional
         Write each published filter to ``save_dir/filter_<generation>.fits``.
     duration_s : float, optional
@@ -534,14 +734,20 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     Returns
     -------
     dict
-        ``blocks``, ``published``, ``refused``, ``lost_frames``, ``breaks``, ``generation``.
+        ``blocks``, ``published``, ``refused``, ``lost_frames``, ``breaks``, ``generation``,
+        ``invalid_frames`` (telemetry frames flagged :data:`FRAME_INVALID`),
+        ``skipped_frames`` (those and the ``order + ceil(lag)`` frames after each, not learned
+        from), ``pol_delay``.
 
     Notes
     -----
     Only reads the telemetry and status streams; the filter channel is the only segment
     written. The filter channel must exist (the daemon creates it); its m_out, m_in, order are
     the filter's shape, and the first m_in telemetry values (POL w) are the filter's inputs.
-    The first candidate is judged against the filter the channel holds (the identity if none).
+    The status stream must report the daemon's ``pol_delay``: each filter is published with
+    the trainer's lag and that POL delay, and the saved files record both and the loop name.
+    The first candidate is judged against the filter the channel holds (the identity if none,
+    or if it was trained for another lag or POL delay).
 
     Cost per block, on a 2-core VM with one BLAS thread: m=100, order 12 (q=1200) about 0.05 s
     of normal equations and 0.5 s of tuning, refit and checks; m=404, order 12 (q=4848) about
@@ -565,8 +771,14 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         raise RuntimeError(f"the live trainer predicts its own inputs; the filter channel has "
                            f"m_out={m_out}, m_in={m_in}")
     status = _status(core, loop)
+    pol_delay = _status_pol_delay(status, loop)
+    daemon_lag = status.get("lag")
     if lag is None:
-        lag = status["lag"]
+        lag = daemon_lag
+    elif daemon_lag is not None and daemon_lag > 0 and float(lag) != float(daemon_lag):
+        raise RuntimeError(f"loop {loop!r}: --lag {float(lag):g} differs from the daemon's lag "
+                           f"{daemon_lag:g}: the daemon refuses filters trained for another lag")
+    lag = float(lag)
     if int(status.get("order", order)) != order:
         log(f"warning: status order {status['order']:g} differs from the filter channel's "
             f"{order}; using {order}")
@@ -578,23 +790,29 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     trainer = LiveTrainer(m_in, order, lag, rate_hz=rate_hz, block_s=interval_s,
                           window_blocks=max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s))),
                           average=average, noise_gain_max=noise_gain_max,
-                          current=_filter_in_use(core, loop, m_out, m_in, order, lag, log))
+                          dc_gain_max=dc_gain_max, pol_delay=pol_delay, loop=loop,
+                          current=_filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay,
+                                                 log))
     if save_dir is not None:
         os.makedirs(save_dir, exist_ok=True)
     log(f"live training on loop {loop!r}: m={m_in} order={order} lag={lag:g} frames, "
-        f"{trainer.block_frames} frames per block, window {trainer.window_blocks} blocks, "
-        f"average {average}")
+        f"pol_delay={pol_delay:g} frames, {trainer.block_frames} frames per block, window "
+        f"{trainer.window_blocks} blocks, average {average}, noise gain <= {noise_gain_max:g}, "
+        f"DC gain <= {dc_gain_max:g}")
 
     stopped = _stopper(stop)
     deadline = None if duration_s is None else time.monotonic() + duration_s
     counts = dict(blocks=0, published=0, refused=0, lost_frames=0, breaks=0,
-                  generation=publisher.generation)
+                  invalid_frames=0, skipped_frames=0, generation=publisher.generation,
+                  pol_delay=pol_delay)
     in_use = {"filter": trainer.current}  # the last filter the channel accepted
+    # Each flagged frame is skipped with the frames whose lagged products reach it.
+    splitter = RunSplitter(skip_after=order + math.ceil(lag))
+    report = _Reporter(trainer, publisher, counts, in_use, splitter, save_dir, log)
     slots = telemetry.slots
     # By default start with the next frame: the ring's backlog may hold a start-up transient.
     cursor = (max(1, telemetry.frame_counter - slots + 2) if backlog
               else telemetry.frame_counter + 1)
-    last_tag = None
     while not stopped() and (deadline is None or time.monotonic() < deadline):
         newest = telemetry.frame_counter
         if newest < cursor:
@@ -603,8 +821,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         oldest_safe = newest - slots + 2
         if cursor < oldest_safe:  # fell behind by more than the ring
             counts["lost_frames"] += oldest_safe - cursor
-            cursor, last_tag = oldest_safe, None
-            trainer.break_sequence()
+            cursor = oldest_safe
+            splitter.frames_lost()
         frames, meta = telemetry.read_range(cursor, newest)
         if len(frames) == 0:
             time.sleep(poll_s)
@@ -613,50 +831,67 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         first = int(meta[0, META_FRAME])
         if first > cursor:  # overwritten while we read
             counts["lost_frames"] += first - cursor
-            last_tag = None
-            trainer.break_sequence()
+            splitter.frames_lost()
         cursor = int(meta[-1, META_FRAME]) + 1
         values = np.asarray(frames)[:, :m_in]
-        tags = meta[:, META_TAG]
-        for run, broken in contiguous_runs(values, tags, last_tag):
-            if broken:
-                trainer.break_sequence()
-            for decision in trainer.add(run):
-                _report(decision, trainer, publisher, counts, in_use, save_dir, log)
-        last_tag = int(tags[-1])
+        flags = meta[:, META_FLAGS] if meta.shape[1] > META_FLAGS else None
+        feed_telemetry(trainer, splitter, values, meta[:, META_TAG], flags, report)
+        counts["invalid_frames"] = splitter.invalid_frames
+        counts["skipped_frames"] = splitter.skipped_frames
         time.sleep(poll_s)
     counts["breaks"] = trainer.n_breaks
     counts["generation"] = publisher.generation
     return counts
 
 
-def _report(decision: Decision, trainer: LiveTrainer, publisher, counts, in_use, save_dir,
-            log) -> None:
-    """Publish a passing candidate, count and log the decision.
+class _Reporter:
+    """Publishes a passing candidate, counts and logs each decision (the periodic report).
 
     If publishing fails the trainer goes back to judging against the filter still in use.
+    Each line ends with the telemetry frames skipped as invalid since the previous line.
     """
-    counts["blocks"] += 1
-    if not decision.published:
-        if decision.filter is not None:
-            counts["refused"] += 1
-        log(f"block {decision.block}: {decision.reason}")
-        return
-    filt = decision.filter
-    try:
-        generation = publisher.publish(np.ascontiguousarray(filt.matrix, dtype=np.float32))
-    except (ValueError, RuntimeError) as exc:
-        trainer.set_current(in_use["filter"])
-        log(f"block {decision.block}: publish failed: {exc}")
-        return
-    in_use["filter"] = filt
-    counts["published"] += 1
-    counts["generation"] = generation
-    log(f"generation={generation} lambda={decision.lam:.3g} "
-        f"residual_nm={decision.residual_rms:.4g} (in use {decision.current_rms:.4g}) "
-        f"noise_gain={decision.noise_gain:.3g} solve_s={decision.solve_s:.3f}")
-    if save_dir is not None:
-        filt.save(os.path.join(save_dir, f"filter_{generation:06d}.fits"), overwrite=True)
+
+    def __init__(self, trainer: LiveTrainer, publisher, counts: dict, in_use: dict,
+                 splitter: RunSplitter, save_dir, log):
+        self.trainer, self.publisher, self.counts, self.in_use = trainer, publisher, counts, in_use
+        self.splitter, self.save_dir, self.log = splitter, save_dir, log
+        self._seen = (0, 0)  # (invalid, skipped) at the last line
+
+    def _skipped(self) -> str:
+        invalid, skipped = self.splitter.invalid_frames, self.splitter.skipped_frames
+        new_invalid, new_skipped = invalid - self._seen[0], skipped - self._seen[1]
+        self._seen = (invalid, skipped)
+        if not new_skipped:
+            return ""
+        return (f" [skipped {new_skipped} frames: {new_invalid} flagged invalid and the "
+                f"{new_skipped - new_invalid} after them; {skipped} in all]")
+
+    def __call__(self, decision: Decision) -> None:
+        counts, trainer = self.counts, self.trainer
+        counts["blocks"] += 1
+        if not decision.published:
+            if decision.filter is not None:
+                counts["refused"] += 1
+            self.log(f"block {decision.block}: {decision.reason}{self._skipped()}")
+            return
+        filt = decision.filter
+        try:
+            generation = self.publisher.publish(published_matrix(filt.matrix), lag=trainer.lag,
+                                                pol_delay=counts["pol_delay"])
+        except (ValueError, RuntimeError) as exc:
+            trainer.set_current(self.in_use["filter"])
+            self.log(f"block {decision.block}: publish failed: {exc}{self._skipped()}")
+            return
+        self.in_use["filter"] = filt
+        counts["published"] += 1
+        counts["generation"] = generation
+        self.log(f"generation={generation} lambda={decision.lam:.3g} "
+                 f"residual_nm={decision.residual_rms:.4g} (in use {decision.current_rms:.4g}) "
+                 f"noise_gain={decision.noise_gain:.3g} dc_gain={decision.dc_gain:.3g} "
+                 f"solve_s={decision.solve_s:.3f}{self._skipped()}")
+        if self.save_dir is not None:
+            filt.save(os.path.join(self.save_dir, f"filter_{generation:06d}.fits"),
+                      overwrite=True)
 
 
 # --- command line ---
@@ -673,8 +908,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--window-s", type=float, default=WINDOW_S,
                         help=f"seconds of telemetry per solve (default {WINDOW_S:g})")
     parser.add_argument("--noise-gain-max", type=float, default=NOISE_GAIN_MAX,
-                        help=f"largest ΣF² of a published filter row "
-                             f"(default {NOISE_GAIN_MAX:g})")
+                        help=f"largest ΣF² of a published filter row (default "
+                             f"{NOISE_GAIN_MAX:g}; the daemon refuses filters above its own "
+                             f"noise_gain_max)")
+    parser.add_argument("--dc-gain-max", type=float, default=DC_GAIN_MAX,
+                        help=f"largest DC gain ||Σ_j F_j||_inf of a published filter (default "
+                             f"{DC_GAIN_MAX:g}; the daemon refuses filters above its own "
+                             f"dc_gain_max)")
     parser.add_argument("--save-dir", default=None,
                         help="write each published filter to DIR/filter_<generation>.fits")
     parser.add_argument("--duration-s", type=float, default=None,
@@ -687,7 +927,8 @@ def main(args: argparse.Namespace) -> int:
         with stop_on_signals() as stop:
             counts = run_live(args.loop, lag=args.lag, interval_s=args.interval_s,
                               average=args.average, window_s=args.window_s,
-                              noise_gain_max=args.noise_gain_max, save_dir=args.save_dir,
+                              noise_gain_max=args.noise_gain_max,
+                              dc_gain_max=args.dc_gain_max, save_dir=args.save_dir,
                               duration_s=args.duration_s, stop=stop,
                               log=lambda line: print(line, flush=True))
     except (RuntimeError, ValueError) as exc:
@@ -695,5 +936,6 @@ def main(args: argparse.Namespace) -> int:
         return 1
     print(f"stopped: {counts['blocks']} blocks, {counts['published']} published, "
           f"{counts['refused']} refused, {counts['lost_frames']} frames lost, "
-          f"generation {counts['generation']}", flush=True)
+          f"{counts['skipped_frames']} frames skipped ({counts['invalid_frames']} flagged "
+          f"invalid), generation {counts['generation']}", flush=True)
     return 0

@@ -1,0 +1,172 @@
+"""Loop TOML → daemon command line (aopredict.rtc.config): the daemon settings of issue 8
+(group, stall, filter acceptance, frame clock) and the private directory of the matrices.
+Nothing here starts the daemon."""
+import grp
+import os
+import stat
+import tempfile
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from aopredict.rtc.config import LoopConfig, daemon_command, load_config
+
+BASE = '[loop]\nname = "abc"\nn_wfs = 4\ncommand_clip = 5.0\n'
+
+
+def flag(argv, name):
+    """The value after ``--name`` (exactly one occurrence)."""
+    assert argv.count(f"--{name}") == 1, name
+    return argv[argv.index(f"--{name}") + 1]
+
+
+def loop_file(tmp_path, extra=""):
+    path = tmp_path / "loop.toml"
+    path.write_text(BASE + extra)
+    return path
+
+
+def own_group():
+    """(name, gid) of a group that exists: the process's effective group."""
+    gid = os.getegid()
+    return grp.getgrgid(gid).gr_name, gid
+
+
+def unused_gid():
+    gids = {g.gr_gid for g in grp.getgrall()}
+    return next(g for g in range(60000, 2**31 - 1) if g not in gids)
+
+
+def test_defaults_are_passed_explicitly(tmp_path):
+    argv = daemon_command(load_config(loop_file(tmp_path)))
+    assert flag(argv, "stall-timeout-ms") == "200"
+    assert flag(argv, "stall-action") == "hold"
+    assert float(flag(argv, "trainer-max-age-s")) == 0.0
+    assert float(flag(argv, "noise-gain-max")) == 50.0
+    assert float(flag(argv, "dc-gain-max")) == 4.0
+    assert flag(argv, "adopt-filter") == "0"
+    assert flag(argv, "frame-clock") == "stream"
+    assert flag(argv, "group") == "-1"  # no group: the daemon's segments stay 0600
+
+
+def test_each_new_key_maps_to_its_flag(tmp_path):
+    name, gid = own_group()
+    extra = (f'group = "{name}"\nstall_timeout_ms = 35\nstall_action = "zero"\n'
+             'trainer_max_age_s = 2.5\nnoise_gain_max = 12.0\ndc_gain_max = 1.5\n'
+             'adopt_filter = true\nframe_clock = "tag"\n')
+    config = load_config(loop_file(tmp_path, extra))
+    assert (config.group, config.gid, config.stall_timeout_ms, config.stall_action,
+            config.trainer_max_age_s, config.noise_gain_max, config.dc_gain_max,
+            config.adopt_filter, config.frame_clock) == (
+        name, gid, 35, "zero", 2.5, 12.0, 1.5, True, "tag")
+    argv = daemon_command(config)
+    assert flag(argv, "group") == str(gid)  # numeric, whatever the file says
+    assert flag(argv, "stall-timeout-ms") == "35"
+    assert flag(argv, "stall-action") == "zero"
+    assert float(flag(argv, "trainer-max-age-s")) == 2.5
+    assert float(flag(argv, "noise-gain-max")) == 12.0
+    assert float(flag(argv, "dc-gain-max")) == 1.5
+    assert flag(argv, "adopt-filter") == "1"
+    assert flag(argv, "frame-clock") == "tag"
+    # A gid works as well as a name, and integers are accepted for the real-valued keys.
+    config = load_config(loop_file(tmp_path, f"group = {gid}\ntrainer_max_age_s = 3\n"))
+    argv = daemon_command(config)
+    assert flag(argv, "group") == str(gid) and float(flag(argv, "trainer-max-age-s")) == 3.0
+
+
+@pytest.mark.parametrize("line, key", [
+    ('group = "no-such-group-aopredict"', "loop.group"),
+    ("group = -1", "loop.group"),
+    ("group = 1.5", "loop.group"),
+    ("group = true", "loop.group"),
+    ("stall_timeout_ms = 0", "loop.stall_timeout_ms"),
+    ("stall_timeout_ms = 20.5", "loop.stall_timeout_ms"),
+    ("stall_timeout_ms = true", "loop.stall_timeout_ms"),
+    ('stall_action = "freeze"', "loop.stall_action"),
+    ("trainer_max_age_s = -0.1", "loop.trainer_max_age_s"),
+    ("trainer_max_age_s = nan", "loop.trainer_max_age_s"),
+    ('trainer_max_age_s = "1"', "loop.trainer_max_age_s"),
+    ("noise_gain_max = 0.0", "loop.noise_gain_max"),
+    ("noise_gain_max = inf", "loop.noise_gain_max"),
+    ("dc_gain_max = -4.0", "loop.dc_gain_max"),
+    ("dc_gain_max = false", "loop.dc_gain_max"),
+    ("adopt_filter = 1", "loop.adopt_filter"),
+    ('adopt_filter = "yes"', "loop.adopt_filter"),
+    ('frame_clock = "wall"', "loop.frame_clock"),
+    ("frame_clocks = 1", "frame_clocks"),  # unknown key, refused by name
+])
+def test_bad_values_are_refused_by_key(tmp_path, line, key):
+    with pytest.raises(ValueError, match=key):
+        load_config(loop_file(tmp_path, line + "\n"))
+
+
+def test_unknown_gid_is_refused():
+    with pytest.raises(ValueError, match="loop.group: no group with gid"):
+        LoopConfig(name="abc", n_wfs=4, command_clip=1.0, group=unused_gid())
+
+
+# -- where the matrices go -----------------------------------------------------------------
+@pytest.fixture
+def with_matrix(tmp_path):
+    """A config with an interaction matrix, so that daemon_command writes a .npy file."""
+    im = tmp_path / "im.fits"
+    fits.writeto(im, np.arange(16, dtype=np.float32).reshape(4, 4))
+    return LoopConfig(name="abc", n_wfs=4, command_clip=1.0, interaction=im)
+
+
+def matrix_file(argv):
+    return flag(argv, "im")
+
+
+def test_default_directory_is_fresh_and_private(with_matrix, tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # mkdtemp's default parent
+    first, second = (os.path.dirname(matrix_file(daemon_command(with_matrix))) for _ in "ab")
+    assert first != second  # a new directory per command line, never a predictable one
+    for directory in (first, second):
+        info = os.stat(directory)
+        assert os.path.dirname(directory) == str(tmp_path)
+        assert os.path.basename(directory).startswith("aopredict-")
+        assert stat.S_IMODE(info.st_mode) == 0o700 and info.st_uid == os.geteuid()
+    np.testing.assert_array_equal(np.load(os.path.join(first, "abc.im.npy")),
+                                  np.arange(16).reshape(4, 4))
+
+
+def test_no_matrices_no_directory(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    daemon_command(LoopConfig(name="abc", n_wfs=4, command_clip=1.0))
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("aopredict-")]
+
+
+def test_given_workdir_gets_a_private_subdirectory(with_matrix, tmp_path):
+    workdir = tmp_path / "new" / "work"  # made if missing
+    file = matrix_file(daemon_command(with_matrix, workdir))
+    directory = os.path.dirname(file)
+    assert os.path.dirname(directory) == str(workdir)
+    assert stat.S_IMODE(os.stat(directory).st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(workdir).st_mode) & 0o077 == 0
+    assert os.path.dirname(matrix_file(daemon_command(with_matrix, workdir))) != directory
+
+
+@pytest.mark.parametrize("mode", [0o777, 0o1777, 0o770, 0o720, 0o702])
+def test_group_or_world_writable_workdir_is_refused(with_matrix, tmp_path, mode):
+    workdir = tmp_path / "shared"
+    workdir.mkdir()
+    workdir.chmod(mode)
+    with pytest.raises(ValueError, match="writable by group or others"):
+        daemon_command(with_matrix, workdir)
+    with pytest.raises(ValueError, match="writable by group or others"):  # matrices or not
+        daemon_command(LoopConfig(name="abc", n_wfs=4, command_clip=1.0), workdir)
+    assert list(workdir.iterdir()) == []  # nothing written there
+    workdir.chmod(0o755)
+    assert daemon_command(with_matrix, workdir)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to chown a directory to another uid")
+def test_workdir_of_another_user_is_refused(with_matrix, tmp_path):
+    workdir = tmp_path / "theirs"
+    workdir.mkdir(mode=0o700)
+    os.chown(workdir, 65534, 65534)
+    with pytest.raises(ValueError, match="owned by uid 65534"):
+        daemon_command(with_matrix, workdir)
+    assert list(workdir.iterdir()) == []
