@@ -170,3 +170,35 @@ def test_workdir_of_another_user_is_refused(with_matrix, tmp_path):
     with pytest.raises(ValueError, match="owned by uid 65534"):
         daemon_command(with_matrix, workdir)
     assert list(workdir.iterdir()) == []
+
+
+def test_group_option_sets_the_policy_of_this_process(loop):
+    """--group on the plant and trainer: this process then creates 0660 segments with the
+    group, accepts them, and refuses them again without the group (0660 > 0600)."""
+    import argparse
+    import os
+    import stat
+
+    from aopredict import _core
+    from aopredict.rtc import config as cfgmod
+
+    parser = argparse.ArgumentParser()
+    cfgmod.add_group_argument(parser)
+    gid = os.getgid()
+    try:
+        cfgmod.apply_group(parser.parse_args(["--group", str(gid)]).group)
+        assert _core.shm_mode() == 0o660
+        w = _core.ShmWriter(loop, "g", 4, 2)
+        st = os.stat(f"/dev/shm/aopredict.{loop}.g")
+        assert stat.S_IMODE(st.st_mode) == 0o660 and st.st_gid == gid
+        _core.ShmReader(loop, "g")
+        cfgmod.apply_group(parser.parse_args([]).group)
+        assert _core.shm_mode() == 0o600
+        with pytest.raises(ValueError, match="mode 0660"):
+            _core.ShmReader(loop, "g")
+        del w
+        with pytest.raises(ValueError, match="no group"):
+            cfgmod.apply_group("no-such-group-aopredict")
+    finally:
+        _core.set_shm_group(-1)
+        _core.shm_unlink(loop, "g")

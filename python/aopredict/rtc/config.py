@@ -164,6 +164,25 @@ def _group_id(group: str | int | None) -> int | None:
         raise ValueError(f"loop.group: no group with gid {group}") from None
 
 
+def add_group_argument(parser) -> None:
+    """``--group``: the loop's shm group, for the processes beside the daemon (plant, trainer)."""
+    parser.add_argument("--group", default=None,
+                        help="group (name or gid) of the loop's segments, as [loop] group in the "
+                             "daemon's TOML: segments 0660 with that group instead of 0600")
+
+
+def apply_group(group: str | int | None) -> None:
+    """Make this process create and accept the loop's segments as the daemon does: mode 0660
+    with ``group`` (a name, a gid, or its decimal string), or 0600 when None (docs/rtc.md,
+    "Permission model"). Raises ValueError for an unknown group."""
+    from .. import _core
+
+    if isinstance(group, str) and group.isdigit():
+        group = int(group)
+    gid = _group_id(group)
+    _core.set_shm_group(-1 if gid is None else gid)
+
+
 def _is_int(value) -> bool:
     """An int that is not a bool (TOML's true/false are bools)."""
     return isinstance(value, int) and not isinstance(value, bool)

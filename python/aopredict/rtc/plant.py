@@ -42,6 +42,7 @@ import numpy as np
 
 from ..sim.atmosphere import PAPER_PROFILE, FrozenFlowAtmosphere, rms_nm, scale_to_rms_nm
 from ..sim.pupil import Pupil
+from .config import add_group_argument, apply_group
 from .signals import stop_on_signals
 
 #: Slots of the plant's streams (docs/rtc.md).
@@ -562,10 +563,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no status lines")
     parser.add_argument("--unlink", action="store_true",
                         help="remove the plant's wfs and truth segments at exit")
+    add_group_argument(parser)
 
 
 def main(args: argparse.Namespace) -> int:
     """``aopredict plant``: build the plant, run it until done or SIGINT/SIGTERM."""
+    apply_group(args.group)
     with stop_on_signals() as stop:
         plant = Plant(loop=args.loop, n_across=args.n_across, rate_hz=args.rate_hz,
                       lag=args.lag, noise_nm=args.noise_nm, input_rms_nm=args.input_rms_nm,

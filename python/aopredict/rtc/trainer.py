@@ -59,6 +59,7 @@ from ..gram import NormalEquations, normal_equations, row_range
 from ..solve import solve
 from ..training import _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
+from .config import add_group_argument, apply_group
 from .signals import stop_on_signals
 from .status import read_status
 
@@ -899,6 +900,7 @@ class _Reporter:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``aopredict train --live`` (``--live`` itself is the caller's)."""
     parser.add_argument("--loop", required=True, help="loop name (segments aopredict.<loop>.*)")
+    add_group_argument(parser)
     parser.add_argument("--lag", type=float, default=None,
                         help="prediction lag in frames (default: the daemon's)")
     parser.add_argument("--interval-s", type=float, default=1.0,
@@ -923,6 +925,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run :func:`run_live` from parsed :func:`add_arguments` options; SIGINT/SIGTERM stop it."""
+    apply_group(args.group)
     try:
         with stop_on_signals() as stop:
             counts = run_live(args.loop, lag=args.lag, interval_s=args.interval_s,
