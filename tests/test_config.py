@@ -202,3 +202,24 @@ def test_group_option_sets_the_policy_of_this_process(loop):
     finally:
         _core.set_shm_group(-1)
         _core.shm_unlink(loop, "g")
+
+
+def test_filter_file_of_another_pol_delay_or_loop_is_refused(tmp_path):
+    """A Filter file that says what it was trained for must match the loop (docs/rtc.md)."""
+    from aopredict.filter import Filter
+    from aopredict.rtc.config import LoopConfig, daemon_command
+
+    matrix = np.zeros((4, 8), np.float32)
+    matrix[:, :4] = np.eye(4)
+    base = dict(name="fl", n_wfs=4, order=2, command_clip=1.0, lag=2.0, pol_delay=1.5)
+    cases = {"good": (1.5, "fl", None), "old": (None, None, None),
+             "delay": (2.0, "fl", "pol_delay 2.0"), "loop": (1.5, "other", "loop 'other'")}
+    for name, (pol_delay, loop, error) in cases.items():
+        path = tmp_path / f"{name}.fits"
+        Filter(matrix, 2, 2.0, pol_delay=pol_delay, loop=loop).save(path)
+        config = LoopConfig(filter=path, **base)
+        if error is None:
+            assert "--filter" in daemon_command(config)
+        else:
+            with pytest.raises(ValueError, match=error):
+                daemon_command(config)

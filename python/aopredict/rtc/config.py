@@ -242,6 +242,13 @@ def _filter_matrix(config: LoopConfig) -> np.ndarray:
             f"needs m_out = m_in = n_wfs = {config.n_wfs} and order = {config.order}")
     if abs(filt.lag - config.lag) > 1e-9:
         raise ValueError(f"filter {config.filter}: lag {filt.lag} differs from loop.lag {config.lag}")
+    # A filter file records what it was trained for when it knows (older files do not).
+    pol_delay = config.lag if config.pol_delay is None else config.pol_delay
+    if filt.pol_delay is not None and abs(filt.pol_delay - pol_delay) > 1e-9:
+        raise ValueError(f"filter {config.filter}: trained on POL of pol_delay {filt.pol_delay}, the "
+                         f"loop's pol_delay is {pol_delay}")
+    if filt.loop is not None and filt.loop != config.name:
+        raise ValueError(f"filter {config.filter}: trained for loop {filt.loop!r}, not {config.name!r}")
     return np.ascontiguousarray(filt.matrix, dtype=np.float32)
 
 
