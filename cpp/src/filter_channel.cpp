@@ -301,6 +301,7 @@ bool FilterConsumer::intact() noexcept {
   const auto& h = *hdr_;
   const bool same = !map_.faulted() && load_word(&h.magic) == kFilterMagic &&
                     load_word(&h.version) == kFilterVersion && load_word(&h.header_size) == sizeof(FilterHeader) &&
+                    load_word(&h.elem_type) == std::uint32_t(ElemType::float32) &&
                     load_word(&h.m_out) == std::uint32_t(m_out_) && load_word(&h.m_in) == std::uint32_t(m_in_) &&
                     load_word(&h.order) == std::uint32_t(order_) && load_word(&h.capacity) == capacity_ &&
                     load_word(&h.slot_stride) == slot_stride_ && load_word(&h.payload_offset) == payload_offset_ &&
@@ -341,8 +342,8 @@ const char* FilterConsumer::verify(std::uint64_t gen, std::uint64_t slot_gen, st
 FilterStatus FilterConsumer::poll(FilterMatrix& staging, std::uint64_t* generation) noexcept {
   if (staging.m_out() != m_out_ || staging.m_in() != m_in_ || staging.order() != order_)
     return FilterStatus::shape_mismatch;
-  if (!intact()) return FilterStatus::corrupt;
   for (int attempt = 0; attempt < kPollRetries; ++attempt) {
+    if (!intact()) return FilterStatus::corrupt;  // also after a copy that met a truncation
     const std::uint64_t w = hdr_->published.load(std::memory_order_acquire);
     const std::uint64_t gen = w >> 1;
     if (gen == 0 || gen <= seen_) return FilterStatus::no_update;

@@ -31,7 +31,9 @@ class HoldingChild {
   explicit HoldingChild(const std::function<void(const std::function<void()>& ready)>& hold) {
     if (pipe(fd_) != 0) throw std::runtime_error("pipe failed");
     pid_ = fork();
+    if (pid_ < 0) throw std::runtime_error("fork failed");
     if (pid_ == 0) {  // never return into the test runner from here
+      close(fd_[0]);
       try {
         hold([this] {
           char c = 1;
@@ -42,16 +44,22 @@ class HoldingChild {
       }
       _exit(1);  // hold threw or returned without ready()
     }
+    close(fd_[1]);  // only the child holds the write end: its death ends the read below
+    fd_[1] = -1;
     char c = 0;
-    if (read(fd_[0], &c, 1) != 1) throw std::runtime_error("the child died before it was ready");
+    if (read(fd_[0], &c, 1) != 1) {
+      kill();
+      close(fd_[0]);
+      throw std::runtime_error("the child died before it was ready");
+    }
   }
   HoldingChild(const HoldingChild&) = delete;
   HoldingChild& operator=(const HoldingChild&) = delete;
   ~HoldingChild() {
     kill();
     close(fd_[0]);
-    close(fd_[1]);
   }
+  pid_t pid() const { return pid_; }
   // SIGKILL, as a crash: the child's pid stays behind in the segment, dead.
   void kill() {
     if (pid_ <= 0) return;
