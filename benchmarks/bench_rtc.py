@@ -3,6 +3,12 @@
 Usage: python benchmarks/bench_rtc.py [--out BENCHMARKS.md] [--repeats 3] [--frames 20000]
                                       [--png docs/figures/rtc_latency.png] [--quick]
                                       [--soak] [--soak-s 600]
+                                      [--baseline PYTHON --baseline-commit C --pairs 3]
+
+--baseline: the interpreter of another install of aopredict (e.g. a venv of an earlier commit);
+the same latency benchmark then runs alternately with it and with this one, ``--pairs`` times,
+on this machine, and the "## RTC against a baseline" section gives each figure of both with the
+ratio new / baseline (min / median / max over the pairs).
 
 Not a test: CI does not run it. Runs ``aopredict.rtc.bench.bench_rtc`` (400 × 12: the 1 kHz
 latency ``--repeats`` times, the maximum rate, the futex-wait run) and, with ``--soak``, the
@@ -23,6 +29,66 @@ from aopredict.rtc import bench
 MARKER = "<!-- sections below are written by other benchmark scripts -->"
 LATENCY_HEADING = "## RTC latency"
 SOAK_HEADING = "## Soak"
+BASELINE_HEADING = "## RTC against a baseline"
+# One latency benchmark in a given interpreter, printed as JSON (the API of bench_rtc is the
+# same in the baseline).
+_ONE_RUN = ("import json, sys; from aopredict.rtc import bench; "
+            "r = bench.bench_rtc(frames=int(sys.argv[1]), repeats=int(sys.argv[2]), futex=False, "
+            "control_order=None); print(json.dumps({k: r[k] for k in "
+            "('p50_us', 'p99_us', 'p999_us', 'max_rate_hz', 'missed_frames', 'frames')}))")
+BASELINE_FIGURES = (("p50", "p50_us", "µs"), ("p99", "p99_us", "µs"), ("p99.9", "p999_us", "µs"),
+                    ("maximum rate", "max_rate_hz", "Hz"))
+
+
+def run_one(python: str, frames: int, repeats: int) -> dict:
+    """The latency figures of one ``bench_rtc`` run in interpreter ``python``."""
+    out = subprocess.run([python, "-c", _ONE_RUN, str(frames), str(repeats)], check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def against_baseline(baseline: str, pairs: int, frames: int, repeats: int) -> list[tuple[dict, dict]]:
+    """(baseline, new) figures of ``pairs`` alternating runs, baseline first in each pair."""
+    import sys
+    results = []
+    for i in range(pairs):
+        old = run_one(baseline, frames, repeats)
+        new = run_one(sys.executable, frames, repeats)
+        print(f"pair {i + 1}/{pairs}: baseline {old}\n            new      {new}", flush=True)
+        results.append((old, new))
+    return results
+
+
+def baseline_section(results, commit: str, baseline_commit: str, frames: int, repeats: int,
+                     machine: str, note: str = "") -> str:
+    def stats(values):
+        v = sorted(values)
+        return v[0], v[len(v) // 2], v[-1]
+
+    lines = [
+        f"{BASELINE_HEADING} (`benchmarks/bench_rtc.py --baseline`, {datetime.date.today()}, commit "
+        f"`{commit}` against `{baseline_commit}`)",
+        "",
+        f"Machine: {machine}. Method: the latency benchmark above (400 × 12, spin wait, "
+        f"{repeats} × {frames} frames at 1 kHz, then the closed-loop maximum rate), run "
+        f"alternately by the baseline install and by this one, {len(results)} pairs, on the same "
+        "machine in one session; each figure is pooled within a run. Ratio = new / baseline of "
+        "the same pair (for the rate, above 1 is better; for latencies, below 1).",
+        "",
+        *([note, ""] if note else []),
+        "| figure | baseline min / median / max | new min / median / max | ratio min / median / max | unit |",
+        "|---|---|---|---|---|",
+    ]
+    for label, key, unit in BASELINE_FIGURES:
+        old = stats([o[key] for o, _ in results])
+        new = stats([n[key] for _, n in results])
+        ratio = stats([n[key] / o[key] for o, n in results])
+        lines.append(f"| {label} | {old[0]:.1f} / {old[1]:.1f} / {old[2]:.1f} | {new[0]:.1f} / "
+                     f"{new[1]:.1f} / {new[2]:.1f} | {ratio[0]:.2f} / {ratio[1]:.2f} / {ratio[2]:.2f} "
+                     f"| {unit} |")
+    missed = ", ".join(f"{o['missed_frames']}/{n['missed_frames']}" for o, n in results)
+    lines += ["", f"Missed frames per pair (baseline/new, of {results[0][1]['frames']}): {missed}."]
+    return "\n".join(lines)
 
 
 def replace_section(text: str, heading: str, body: str) -> str:
@@ -169,11 +235,21 @@ def main() -> None:
     ap.add_argument("--soak-s", type=float, default=600.0)
     ap.add_argument("--soak-only", action="store_true", help="run the soak alone")
     ap.add_argument("--note", default="", help="a paragraph added to each section written")
+    ap.add_argument("--baseline", metavar="PYTHON",
+                    help="interpreter of a baseline install: compare against it (only that section)")
+    ap.add_argument("--baseline-commit", default="baseline", help="the baseline's commit, for the text")
+    ap.add_argument("--pairs", type=int, default=3, help="alternating baseline/new runs")
     args = ap.parse_args()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     sections = []
-    if not args.soak_only:
+    if args.baseline:
+        frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
+        res = against_baseline(args.baseline, args.pairs, frames, repeats)
+        sections.append((BASELINE_HEADING, baseline_section(res, commit, args.baseline_commit, frames,
+                                                            repeats, _machine(bench.machine()),
+                                                            args.note)))
+    elif not args.soak_only:
         frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
         r = bench.bench_rtc(frames=frames, repeats=repeats, png=args.png)
         sections.append((LATENCY_HEADING, latency_section(r, args.png, commit, args.note)))

@@ -2,7 +2,8 @@
 
 Runs the real daemon and WFS emulator (installed next to the interpreter); checks the JSON
 object's keys and that no segment or process is left behind. Latency targets are not
-asserted: the machine is shared.
+asserted: the machine is shared. The short soak asserts the soak targets (missed frames
+<= 0.1 %, flat RSS).
 """
 import json
 import os
@@ -74,11 +75,35 @@ def test_histogram_png(tmp_path):
     assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def rss_slope_kb_per_min(samples):
+    """Least-squares slope of the daemon's RSS samples [[t_s, kB], ...], kB/min."""
+    import numpy as np
+    t, kb = np.array([(t, k) for t, k in samples if k is not None], dtype=float).T
+    return float(np.polyfit(t, kb, 1)[0]) * 60.0
+
+
 def test_soak_short():
-    s = bench.soak(duration_s=3, n_wfs=16, order=2)
+    """3 s at 1 kHz with a filter swap every second. The issue's soak targets, on a short run:
+    missed frames <= 0.1 % (emulator timeouts + the daemon's own count), and a flat RSS (a
+    line fitted to samples every 0.25 s: slope < 1 MB/min and growth < 1 %). A daemon that
+    leaked per frame (>= ~20 bytes) or per swap, or that stalled on a swap, fails.
+
+    RSS here is VmRSS with the daemon's memory locked (mlockall, MCL_FUTURE): every heap page
+    it ever touches counts at once. Where mlockall is refused (the daemon warns), its shm
+    rings fault in on first write and VmRSS grows for a while without any leak."""
+    s = bench.soak(duration_s=3, n_wfs=16, order=2, rss_period_s=0.25)
     assert s["frames"] == 3000 and s["daemon_exit_code"] == 0
     assert s["published"] >= 1 and s["swaps"] >= 1 and s["rejects"] == 0
     assert s["rss_kb"]["first"] is not None
-    assert 0 <= s["missed_pct"] <= 100
+    assert s["missed_pct"] <= 0.1, (
+        f"missed {s['missed_frames']} of {s['frames']} frames ({s['missed_pct']:.3f} %): "
+        f"emulator {s['emulator_missed']}, daemon {s['daemon_missed']}; latency {s['latency']}; "
+        f"load average at start {s['machine']['loadavg_at_start']}")
+    samples = s["rss_kb"]["samples"]
+    assert len(samples) >= 8, samples
+    slope = rss_slope_kb_per_min(samples)
+    growth = s["rss_kb"]["growth"] / s["rss_kb"]["first"]
+    assert slope < 1024 and growth < 0.01, (
+        f"RSS slope {slope:.0f} kB/min, growth {100 * growth:.2f} % over {s['duration_s']} s: {samples}")
     assert not [n for n in os.listdir("/dev/shm") if n.startswith(f"aopredict.soak{os.getpid()}-")]
     assert _children_of(os.getpid()) == []

@@ -114,8 +114,10 @@ struct Rtc::HelperState {
   std::vector<std::uint32_t> scratch;
   std::vector<Event> events;
   std::chrono::steady_clock::time_point next_status{}, next_check{}, next_verified_log{};
-  std::uint64_t verified = 0, consumer_rejects = 0;
+  std::uint64_t verified = 0;
   std::string channel_error, reject_reason;
+  std::pair<dev_t, ino_t> channel_id{0, 0};  // the channel segment last opened or refused
+  std::uint64_t status_logged = 0;
   bool logged_stall = false;
 };
 
@@ -166,9 +168,12 @@ Rtc::Rtc(Streams st)
   }
   // A channel that exists but is unusable (not ours, another shape or loop)
   // is refused, logged and re-checked every second; the loop runs without it.
+  const std::string channel = shm_name(cfg_.loop, "filter");
   try {
     consumer_ = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), cfg_.adopt_filter);
+    helper_state_->channel_id = {consumer_->mapping().dev(), consumer_->mapping().ino()};
   } catch (const ShmError& e) {
+    helper_state_->channel_id = shm_segment_id(channel);
     helper_state_->channel_error = e.what();
     bump(channel_errors_);
     std::fprintf(stderr, "aopredict-rtc[%s]: filter channel refused: %s\n", cfg_.loop.c_str(), e.what());
@@ -178,6 +183,7 @@ Rtc::Rtc(Streams st)
               {"WFS stalls (safe state)", &stalls_}, {"WFS stream errors", &wfs_errors_},
               {"DM stream errors", &dm_errors_}, {"telemetry stream errors", &telemetry_errors_},
               {"filter channel errors", &channel_errors_}, {"filter channel re-opened", &channel_reopens_},
+              {"status stream errors", &status_errors_},
               {"reverted to the identity filter (trainer silent)", &reverts_}};
   last_wfs_ = wfs_->frame_counter();  // start with the next frame, not the backlog
   start_ns_ = monotonic_ns();
@@ -389,22 +395,28 @@ void Rtc::helper_loop() {
 }
 
 // Re-opens the channel when it is missing, was removed and re-created, or its
-// header changed; logs a refusal once per distinct reason.
+// header changed; logs a refusal once per distinct reason. Only a segment
+// other than the one last opened or refused (a new inode) has its existing
+// generations adopted: a header rewritten and restored does not make a
+// stale filter acceptable.
 void Rtc::check_channel(HelperState& h) {
   const bool usable = consumer_ && consumer_->intact() && !consumer_->mapping().replaced();
   if (usable) return;
-  const bool replaced = !consumer_ || consumer_->mapping().replaced();
   if (consumer_ && !consumer_->intact() && h.channel_error.empty()) bump(channel_errors_);
+  const std::string name = shm_name(cfg_.loop, "filter");
+  const auto id = shm_segment_id(name);
+  const bool adopt = id.second == 0 || id != h.channel_id;  // missing (created empty now) or new
   try {
-    // A new segment holds only filters published after we started: adopt them.
-    auto c = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), replaced);
-    h.consumer_rejects = 0;
+    auto c = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), adopt);
+    h.channel_id = {c->mapping().dev(), c->mapping().ino()};
     consumer_ = std::move(c);
     bump(channel_reopens_);
-    std::fprintf(stderr, "aopredict-rtc[%s]: filter channel (re-)opened\n", cfg_.loop.c_str());
+    std::fprintf(stderr, "aopredict-rtc[%s]: filter channel (re-)opened%s\n", cfg_.loop.c_str(),
+                 adopt ? "" : " (its earlier generations are not adopted)");
     h.channel_error.clear();
   } catch (const std::exception& e) {
     consumer_.reset();
+    h.channel_id = shm_segment_id(name);
     if (e.what() != h.channel_error) {
       bump(channel_errors_);
       std::fprintf(stderr, "aopredict-rtc[%s]: filter channel refused: %s\n", cfg_.loop.c_str(), e.what());
@@ -528,7 +540,8 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_telemetry_errors] = double(telemetry_errors());
   v[st_channel_errors] = double(channel_errors());
   v[st_channel_reopens] = double(channel_reopens());
-  status_.write(v, kStatusFields);
+  v[st_status_errors] = double(status_errors());
+  if (status_.write(v, kStatusFields) != ShmStatus::ok) bump(status_errors_);
 }
 
 }  // namespace aopredict

@@ -135,11 +135,13 @@ bool ShmMapping::faulted() const noexcept {
   return guard_ >= 0 && g_guard[guard_].faulted.load(std::memory_order_acquire);
 }
 
-bool ShmMapping::replaced() const noexcept {
+std::pair<dev_t, ino_t> shm_segment_id(const std::string& name) noexcept {
   struct stat st {};
-  if (::stat(("/dev/shm/" + name_).c_str(), &st) != 0) return true;
-  return st.st_dev != dev_ || st.st_ino != ino_;
+  if (::stat(("/dev/shm/" + name).c_str(), &st) != 0) return {0, 0};
+  return {st.st_dev, st.st_ino};
 }
+
+bool ShmMapping::replaced() const noexcept { return shm_segment_id(name_) != std::make_pair(dev_, ino_); }
 
 ShmMapping ShmMapping::create(const std::string& name, std::uint64_t size) {
   const std::string path = "/" + name;

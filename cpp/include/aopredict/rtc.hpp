@@ -69,7 +69,7 @@ enum StatusField : int {
   st_frames, st_missed, st_bad, st_generation, st_rejects, st_swaps, st_p50_us, st_p99_us, st_p999_us,
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
-  st_telemetry_errors, st_channel_errors, st_channel_reopens,
+  st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors,
   kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
@@ -77,7 +77,7 @@ inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps", "p50_us", "p99_us", "p999_us",
     "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
     "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
-    "telemetry_errors", "channel_errors", "channel_reopens"};
+    "telemetry_errors", "channel_errors", "channel_reopens", "status_errors"};
 
 // Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
 // filter state never drops into the slow denormal path.
@@ -125,6 +125,7 @@ class Rtc {
   std::uint64_t reverts() const noexcept { return reverts_.load(std::memory_order_relaxed); }
   std::uint64_t channel_errors() const noexcept { return channel_errors_.load(std::memory_order_relaxed); }
   std::uint64_t channel_reopens() const noexcept { return channel_reopens_.load(std::memory_order_relaxed); }
+  std::uint64_t status_errors() const noexcept { return status_errors_.load(std::memory_order_relaxed); }
   const RtcConfig& config() const noexcept { return cfg_; }
   // Run the helper's work once on the calling thread (tests: poll the
   // channel, check its segment, publish status). Not while the helper runs.
@@ -189,6 +190,7 @@ class Rtc {
   std::atomic<std::uint64_t> gaps_{0}, resets_{0}, stalls_{0}, wfs_errors_{0}, dm_errors_{0}, telemetry_errors_{0};
   std::atomic<bool> stalled_{false};
   std::atomic<std::uint64_t> rejects_{0}, accepted_{0}, reverts_{0}, channel_errors_{0}, channel_reopens_{0};
+  std::atomic<std::uint64_t> status_errors_{0};  // helper thread only
   std::atomic<std::uint64_t> accepted_ns_{0};  // when the filter in use was verified (0: not from the channel)
   std::uint64_t start_ns_ = 0;
   std::unique_ptr<HelperState> helper_state_;

@@ -23,6 +23,7 @@
 #include <cstdint>
 #include <stdexcept>
 #include <string>
+#include <utility>
 
 namespace aopredict {
 
@@ -74,6 +75,8 @@ class ShmMapping {
   // True if /dev/shm/<name> is gone or is another segment (removed and
   // re-created). One stat(2): not for the per-frame path.
   bool replaced() const noexcept;
+  dev_t dev() const noexcept { return dev_; }
+  ino_t ino() const noexcept { return ino_; }
 
  private:
   ShmMapping(std::string name, void* base, std::size_t size, int fd, dev_t dev, ino_t ino, bool writable);
@@ -86,6 +89,9 @@ class ShmMapping {
   bool writable_ = false;
   int guard_ = -1;  // slot in the SIGBUS guard's table, -1 if unguarded
 };
+
+// (device, inode) of /dev/shm/<name>; (0, 0) if missing. One stat(2).
+std::pair<dev_t, ino_t> shm_segment_id(const std::string& name) noexcept;
 
 // True if a process with this pid exists (kill(pid, 0); EPERM counts as alive).
 bool process_alive(std::int32_t pid) noexcept;
