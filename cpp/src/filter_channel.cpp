@@ -62,7 +62,11 @@ std::string loop_of(const FilterHeader& h) { return std::string(h.loop, strnlen(
 // from one private snapshot of the header.
 ShmMapping open_validated(const std::string& loop, const std::string& name, int m_out, int m_in, int order,
                           ShmMapping::Access access, FilterHeader* snap) {
-  ShmMapping map = ShmMapping::open(name, sizeof(FilterHeader), access);
+  ShmMapping map = ShmMapping::open(name, sizeof(FilterHeader), access, [](const void* p, std::uint64_t size) {
+    FilterHeader h;
+    std::memcpy(static_cast<void*>(&h), p, offsetof(FilterHeader, published));
+    return validate_filter_header(h, size);
+  });
   const auto* h = static_cast<const FilterHeader*>(map.base());
   // Acquire on the magic pairs with the creator's release store.
   (void)reinterpret_cast<const std::atomic<std::uint64_t>*>(&h->magic)->load(std::memory_order_acquire);
@@ -124,7 +128,8 @@ double filter_noise_gain(const float* f, int m_out, int m_in, int order) noexcep
   return worst;
 }
 
-double filter_dc_gain(const float* f, int m_out, int m_in, int order, double* g, double* u, double* v) noexcept {
+double filter_dc_gain(const float* f, int m_out, int m_in, int order, double* g, double* u, double* v,
+                      double bound_ok) noexcept {
   const std::size_t cols = std::size_t(m_in) * std::size_t(order);
   for (int r = 0; r < m_out; ++r)
     for (int i = 0; i < m_in; ++i) {
@@ -132,31 +137,54 @@ double filter_dc_gain(const float* f, int m_out, int m_in, int order, double* g,
       for (int j = 0; j < order; ++j) sum += f[r * cols + std::size_t(j) * m_in + i];
       g[std::size_t(r) * m_in + i] = sum;
     }
-  // Power iteration on G^T G from a fixed, generic start; sigma grows
-  // monotonically towards ||G||_2 (a lower bound at every step).
-  for (int i = 0; i < m_in; ++i) v[i] = 1.0 + 0.01 * (i % 7);
-  double sigma = 0;
-  for (int it = 0; it < 200; ++it) {
-    double vn = 0;
-    for (int i = 0; i < m_in; ++i) vn += v[i] * v[i];
-    vn = std::sqrt(vn);
-    if (!(vn > 0)) return sigma;
-    for (int i = 0; i < m_in; ++i) v[i] /= vn;
-    double un = 0;
-    for (int r = 0; r < m_out; ++r) {
-      double s = 0;
-      for (int i = 0; i < m_in; ++i) s += g[std::size_t(r) * m_in + i] * v[i];
-      u[r] = s;
-      un += s * s;
+  // ||G||_2 <= sqrt(||G||_1 ||G||_inf): enough when it is already within the limit.
+  double row_max = 0, col_max = 0;
+  for (int i = 0; i < m_in; ++i) v[i] = 0;
+  for (int r = 0; r < m_out; ++r) {
+    double row = 0;
+    for (int i = 0; i < m_in; ++i) {
+      row += std::fabs(g[std::size_t(r) * m_in + i]);
+      v[i] += std::fabs(g[std::size_t(r) * m_in + i]);
     }
-    const double next = std::sqrt(un);
-    if (!std::isfinite(next)) return next;
-    for (int i = 0; i < m_in; ++i) v[i] = 0;
-    for (int r = 0; r < m_out; ++r)
-      for (int i = 0; i < m_in; ++i) v[i] += g[std::size_t(r) * m_in + i] * u[r];
-    const bool converged = next - sigma <= 1e-9 * next;
-    sigma = std::fmax(sigma, next);
-    if (converged && it > 3) break;
+    row_max = std::fmax(row_max, row);
+  }
+  for (int i = 0; i < m_in; ++i) col_max = std::fmax(col_max, v[i]);
+  const double bound = std::sqrt(row_max * col_max);
+  if (!std::isfinite(bound) || bound <= bound_ok || bound == 0) return bound;
+  // Power iteration on G^T G from a random start (no fixed start vector that a
+  // crafted G could be orthogonal to): sigma is a lower bound at every step and
+  // tends to ||G||_2; a start with no component in G's row space is redrawn.
+  static std::atomic<std::uint64_t> draws{0};
+  std::uint64_t x = monotonic_ns() ^ (0x9e3779b97f4a7c15ull * (draws.fetch_add(1) + 1));
+  const auto next_unit = [&x] {
+    x ^= x << 13, x ^= x >> 7, x ^= x << 17;
+    return double(x >> 11) * (1.0 / 9007199254740992.0) - 0.5;
+  };
+  double sigma = 0;
+  for (int attempt = 0; attempt < 4 && sigma == 0; ++attempt) {
+    for (int i = 0; i < m_in; ++i) v[i] = next_unit();
+    for (int it = 0; it < 300; ++it) {
+      double vn = 0;
+      for (int i = 0; i < m_in; ++i) vn += v[i] * v[i];
+      vn = std::sqrt(vn);
+      if (!(vn > 0)) break;
+      for (int i = 0; i < m_in; ++i) v[i] /= vn;
+      double un = 0;
+      for (int r = 0; r < m_out; ++r) {
+        double s = 0;
+        for (int i = 0; i < m_in; ++i) s += g[std::size_t(r) * m_in + i] * v[i];
+        u[r] = s;
+        un += s * s;
+      }
+      const double est = std::sqrt(un);
+      if (!std::isfinite(est)) return est;
+      for (int i = 0; i < m_in; ++i) v[i] = 0;
+      for (int r = 0; r < m_out; ++r)
+        for (int i = 0; i < m_in; ++i) v[i] += g[std::size_t(r) * m_in + i] * u[r];
+      const bool converged = est - sigma <= 1e-10 * est && it > 5;
+      sigma = std::fmax(sigma, est);
+      if (converged) break;
+    }
   }
   return sigma;
 }
@@ -292,9 +320,11 @@ FilterConsumer FilterConsumer::open(const std::string& loop, int m_out, int m_in
   ShmMapping map = open_validated(loop, name, m_out, m_in, order, ShmMapping::Access::read_only, &snap);
   FilterConsumer c(std::move(map), m_out, m_in, order, checks);
   if (!c.intact()) throw ShmError("/" + name + ": header changed while being opened");
-  if (!adopt_existing) c.seen_ = c.published_generation();
+  if (!adopt_existing) c.skip_published();
   return c;
 }
+
+void FilterConsumer::skip_published() noexcept { seen_ = hdr_->published.load(std::memory_order_acquire); }
 
 bool FilterConsumer::intact() noexcept {
   if (corrupt_) return false;
@@ -331,7 +361,8 @@ const char* FilterConsumer::verify(std::uint64_t gen, std::uint64_t slot_gen, st
     std::snprintf(why_, sizeof why_, "noise gain %.4g exceeds the limit %.4g", ng, checks_.noise_gain_max);
     return why_;
   }
-  const double dc = filter_dc_gain(buf_.data(), m_out_, m_in_, order_, g_.data(), u_.data(), v_.data());
+  const double dc =
+      filter_dc_gain(buf_.data(), m_out_, m_in_, order_, g_.data(), u_.data(), v_.data(), checks_.dc_gain_max);
   if (!(dc <= checks_.dc_gain_max)) {
     std::snprintf(why_, sizeof why_, "DC gain %.4g exceeds the limit %.4g", dc, checks_.dc_gain_max);
     return why_;
@@ -346,7 +377,9 @@ FilterStatus FilterConsumer::poll(FilterMatrix& staging, std::uint64_t* generati
     if (!intact()) return FilterStatus::corrupt;  // also after a copy that met a truncation
     const std::uint64_t w = hdr_->published.load(std::memory_order_acquire);
     const std::uint64_t gen = w >> 1;
-    if (gen == 0 || gen <= seen_) return FilterStatus::no_update;
+    // A new word is a new filter: a generation that jumps (another process
+    // wrote the word) is judged once, and cannot hide the publisher's next ones.
+    if (gen == 0 || w == seen_) return FilterStatus::no_update;
     FilterSlot* s = slot_at(map_.base(), payload_offset_, slot_stride_, w & 1u);
     const std::uint64_t s1 = s->seq.load(std::memory_order_acquire);
     if (s1 & 1u) {  // cannot happen under the rule unless we were lapped
@@ -369,7 +402,7 @@ FilterStatus FilterConsumer::poll(FilterMatrix& staging, std::uint64_t* generati
     }
     if (!intact()) return FilterStatus::corrupt;
     // A consistent copy of generation `gen`: verify it, never retry it.
-    seen_ = gen;
+    seen_ = w;
     if (const char* why = verify(gen, slot_gen, count, crc, lag, pol_delay)) {
       ++rejects_;
       if (why != why_) std::snprintf(why_, sizeof why_, "%s", why);

@@ -145,7 +145,6 @@ Rtc::Rtc(Streams st)
       pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act),
       predictor_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
       s_(std::size_t(cfg_.n_wfs), 0.f),
-      s_good_(std::size_t(cfg_.n_wfs), 0.f),
       record_(std::size_t(cfg_.n_wfs + cfg_.n_act), 0.f),
       w_last_(std::size_t(cfg_.n_wfs), 0.f),
       w_fill_(std::size_t(cfg_.n_wfs), 0.f),
@@ -208,7 +207,11 @@ void Rtc::account(std::uint64_t index, std::uint64_t* flags) noexcept {
     *flags |= frame_reset;
     return;
   }
-  if (!have_frame_) return;
+  if (!have_frame_) {
+    // The first frame: the POL state knows nothing of what the DM held before.
+    if (frames_.load(std::memory_order_relaxed) == 0) *flags |= frame_reset;
+    return;
+  }
   if (index <= last_index_) {  // re-delivered, or the sensor's counter went back (restart)
     reset_history();
     *flags |= frame_stale | frame_reset;
@@ -261,27 +264,33 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   if (wfs_->read_latest(s_.data(), n, &meta) != ShmStatus::ok) {  // lapped or unusable: counted, skipped
     bump(wfs_errors_);
     last_wfs_ = counter;
+    on_timeout();  // no usable frame for stall_timeout_ms is a stall, whatever the counter does
     return true;
   }
   last_wfs_ = meta.frame;
+  // 1. A bad WFS frame (NaN/Inf): its POL is replaced by the last one (the DM
+  // holds its course); bad frames alone for stall_timeout_ms are a stall.
+  const bool good = all_finite(s_.data(), n);
+  if (!good) {
+    bump(bad_);
+    on_timeout();
+    if (stalled_.load(std::memory_order_relaxed)) return true;  // safe state: no command
+  }
   std::uint64_t flags = pending_flags_;
   pending_flags_ = 0;
   const std::uint64_t index = cfg_.frame_clock == RtcConfig::Clock::tag ? meta.tag : meta.frame;
   account(index, &flags);
   const std::uint64_t fill = (flags & frame_gap) && !(flags & frame_reset) ? index - last_index_ - 1 : 0;
 
-  // 1. A bad WFS frame is replaced by the last good one (zeros before any).
-  const float* s = s_.data();
-  if (all_finite(s_.data(), n)) {
-    std::memcpy(s_good_.data(), s_.data(), n * sizeof(float));
-  } else {
-    bump(bad_);
-    flags |= frame_replaced;
-    s = s_good_.data();
-  }
   // 2. POL w(t) = s(t) + IM . u_applied(t), into the telemetry record.
   float* w = record_.data();
-  pol_.push(s, n, previous_.data(), a, w, n);
+  if (good) {
+    pol_.push(s_.data(), n, previous_.data(), a, w, n);
+  } else {
+    flags |= frame_replaced;
+    pol_.hold(previous_.data(), a);
+    std::memcpy(w, w_last_.data(), n * sizeof(float));
+  }
   // 3. Missed frames' POL: linear interpolation between the frames either side.
   for (std::uint64_t j = 1; j <= fill; ++j) {
     const float t = float(j) / float(fill + 1);
@@ -321,7 +330,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   frames_.store(f + 1, std::memory_order_release);
   have_frame_ = true;
   last_index_ = index;
-  last_frame_ns_ = t_in;
+  if (good) last_frame_ns_ = t_in;
   // Frame boundary: swap in a verified filter.
   if (ready_.load(std::memory_order_acquire)) {
     predictor_.swap_filter(staging_);
@@ -404,11 +413,12 @@ void Rtc::check_channel(HelperState& h) {
   if (usable) return;
   if (consumer_ && !consumer_->intact() && h.channel_error.empty()) bump(channel_errors_);
   const std::string name = shm_name(cfg_.loop, "filter");
-  const auto id = shm_segment_id(name);
-  const bool adopt = id.second == 0 || id != h.channel_id;  // missing (created empty now) or new
   try {
-    auto c = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), adopt);
-    h.channel_id = {c->mapping().dev(), c->mapping().ino()};
+    auto c = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), true);
+    const std::pair<dev_t, ino_t> id{c->mapping().dev(), c->mapping().ino()};
+    const bool adopt = id != h.channel_id;  // decided on the segment opened, not on its name
+    if (!adopt) c->skip_published();
+    h.channel_id = id;
     consumer_ = std::move(c);
     bump(channel_reopens_);
     std::fprintf(stderr, "aopredict-rtc[%s]: filter channel (re-)opened%s\n", cfg_.loop.c_str(),

@@ -13,6 +13,7 @@
 #include <cstdio>
 #include <cstring>
 #include <utility>
+#include <vector>
 
 namespace aopredict {
 
@@ -36,29 +37,41 @@ GuardSlot g_guard[kGuardSlots];
 struct sigaction g_previous {};
 std::atomic<bool> g_installed{false};
 
+constexpr std::uintptr_t kClaimed = 1;  // a slot being filled in: never an address of ours
+
 void on_sigbus(int sig, siginfo_t* info, void* context) {
-  const auto addr = reinterpret_cast<std::uintptr_t>(info->si_addr);
-  for (auto& s : g_guard) {
-    const std::uintptr_t b = s.base.load(std::memory_order_acquire);
-    const std::size_t n = s.size.load(std::memory_order_acquire);
-    if (b != 0 && addr >= b && addr < b + n) {
-      // The segment was truncated under us: zero pages over the whole mapping
-      // (mmap is a plain syscall, safe here), then the access is retried.
-      void* p = mmap(reinterpret_cast<void*>(b), n, PROT_READ | PROT_WRITE, MAP_FIXED | MAP_PRIVATE | MAP_ANONYMOUS,
-                     -1, 0);
-      if (p != MAP_FAILED) {
-        s.faulted.store(true, std::memory_order_release);
-        return;
+  const int saved_errno = errno;
+  // Only a fault the kernel raised for an access (not a kill(2)) can be a truncated segment.
+  if (info->si_code > 0) {
+    const auto addr = reinterpret_cast<std::uintptr_t>(info->si_addr);
+    for (auto& s : g_guard) {
+      const std::uintptr_t b = s.base.load(std::memory_order_acquire);
+      if (b == 0 || b == kClaimed) continue;
+      const std::size_t n = s.size.load(std::memory_order_acquire);
+      if (addr >= b && addr < b + n) {
+        // The segment was truncated under us: zero pages over the whole mapping
+        // (mmap is a plain syscall, safe here), then the access is retried.
+        void* p = mmap(reinterpret_cast<void*>(b), n, PROT_READ | PROT_WRITE,
+                       MAP_FIXED | MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+        if (p != MAP_FAILED) {
+          s.faulted.store(true, std::memory_order_release);
+          errno = saved_errno;
+          return;
+        }
       }
     }
   }
   // Not ours: whoever handled SIGBUS before, else the default action.
+  errno = saved_errno;
   if (g_previous.sa_flags & SA_SIGINFO) {
     if (g_previous.sa_sigaction) return g_previous.sa_sigaction(sig, info, context);
   } else if (g_previous.sa_handler != SIG_DFL && g_previous.sa_handler != SIG_IGN && g_previous.sa_handler) {
     return g_previous.sa_handler(sig);
+  } else if (g_previous.sa_handler == SIG_IGN && info->si_code <= 0) {
+    return;  // a sent SIGBUS that was ignored before us stays ignored
   }
-  signal(SIGBUS, SIG_DFL);  // the faulting access is retried and ends the process
+  signal(SIGBUS, SIG_DFL);
+  raise(SIGBUS);  // a sent signal ends the process now; a fault, when the access is retried
 }
 
 int guard_add(void* base, std::size_t size) {
@@ -71,12 +84,12 @@ int guard_add(void* base, std::size_t size) {
   }
   for (int i = 0; i < kGuardSlots; ++i) {
     std::uintptr_t expected = 0;
-    if (g_guard[i].base.load(std::memory_order_relaxed) == 0) {
-      g_guard[i].size.store(size, std::memory_order_release);
-      g_guard[i].faulted.store(false, std::memory_order_release);
-      if (g_guard[i].base.compare_exchange_strong(expected, reinterpret_cast<std::uintptr_t>(base),
-                                                  std::memory_order_acq_rel))
-        return i;
+    // Claim the slot first, fill it in, then publish the address.
+    if (g_guard[i].base.compare_exchange_strong(expected, kClaimed, std::memory_order_acq_rel)) {
+      g_guard[i].size.store(size, std::memory_order_relaxed);
+      g_guard[i].faulted.store(false, std::memory_order_relaxed);
+      g_guard[i].base.store(reinterpret_cast<std::uintptr_t>(base), std::memory_order_release);
+      return i;
     }
   }
   return -1;  // table full: this mapping is not guarded
@@ -145,16 +158,17 @@ bool ShmMapping::replaced() const noexcept { return shm_segment_id(name_) != std
 
 ShmMapping ShmMapping::create(const std::string& name, std::uint64_t size) {
   const std::string path = "/" + name;
-  const int fd = ::shm_open(path.c_str(), O_CREAT | O_EXCL | O_RDWR | O_CLOEXEC, shm_mode());
+  // Owner-only until it has its group: no moment with the creator's primary group.
+  const int fd = ::shm_open(path.c_str(), O_CREAT | O_EXCL | O_RDWR | O_CLOEXEC, 0600);
   if (fd < 0) throw ShmError(errno_text("cannot create", name, errno));
   const auto fail = [&](const std::string& what, int err) {
     ::close(fd);
     ::shm_unlink(path.c_str());
     throw ShmError(errno_text(what, name, err));
   };
+  if (shm_group() >= 0 && fchown(fd, uid_t(-1), gid_t(shm_group())) != 0) fail("cannot set the group of", errno);
   // umask can only clear bits; fchmod pins the mode exactly.
   if (fchmod(fd, shm_mode()) != 0) fail("cannot set the mode of", errno);
-  if (shm_group() >= 0 && fchown(fd, uid_t(-1), gid_t(shm_group())) != 0) fail("cannot set the group of", errno);
   if (flock(fd, LOCK_EX | LOCK_NB) != 0) fail("cannot lock", errno);
   if (ftruncate(fd, off_t(size)) != 0) fail("cannot size", errno);
   // Real pages now: a full /dev/shm fails here, not with SIGBUS later.
@@ -166,9 +180,11 @@ ShmMapping ShmMapping::create(const std::string& name, std::uint64_t size) {
   return ShmMapping(name, base, std::size_t(size), fd, st.st_dev, st.st_ino, true);
 }
 
-ShmMapping ShmMapping::open(const std::string& name, std::uint64_t min_size, Access access) {
+ShmMapping ShmMapping::open(const std::string& name, std::uint64_t min_size, Access access,
+                            const HeaderCheck& check) {
   const bool rw = access != Access::read_only;
-  const int fd = ::shm_open(("/" + name).c_str(), (rw ? O_RDWR : O_RDONLY) | O_CLOEXEC, 0);
+  // O_NONBLOCK: a FIFO planted under the name would block a read-only open for ever.
+  const int fd = ::shm_open(("/" + name).c_str(), (rw ? O_RDWR : O_RDONLY) | O_CLOEXEC | O_NONBLOCK, 0);
   if (fd < 0) throw ShmError(errno_text("cannot open", name, errno));
   const auto fail = [&](const std::string& why) {
     ::close(fd);
@@ -179,6 +195,11 @@ ShmMapping ShmMapping::open(const std::string& name, std::uint64_t min_size, Acc
   if (const std::string why = check_owner(st); !why.empty()) fail(why);
   const std::uint64_t size = std::uint64_t(st.st_size);
   if (size < min_size) fail("segment too small for a header (" + std::to_string(size) + " bytes)");
+  if (check) {  // the header, read once, decides whether the size is worth mapping
+    std::vector<unsigned char> head(min_size);
+    if (pread(fd, head.data(), head.size(), 0) != ssize_t(head.size())) fail("cannot read the header");
+    if (const std::string why = check(head.data(), size); !why.empty()) fail(why);
+  }
   void* base = mmap(nullptr, size, rw ? PROT_READ | PROT_WRITE : PROT_READ, MAP_SHARED, fd, 0);
   if (base == MAP_FAILED) fail(std::string("cannot map: ") + std::strerror(errno));
   if (access != Access::writer) ::close(fd);

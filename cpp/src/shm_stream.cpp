@@ -60,7 +60,13 @@ void check_shape(std::uint32_t n, std::uint32_t slots, ElemType type) {
 // Maps and validates an existing stream; throws ShmError naming it. *lay
 // gets the validated layout, from one private snapshot of the header.
 ShmMapping open_validated(const std::string& name, ShmMapping::Access access, ShmLayout* lay, std::int32_t* pid) {
-  ShmMapping map = ShmMapping::open(name, sizeof(ShmHeader), access);
+  // The size a header declares is checked before the segment is mapped (a
+  // huge file is never mapped, let alone locked by mlockall).
+  ShmMapping map = ShmMapping::open(name, sizeof(ShmHeader), access, [](const void* p, std::uint64_t size) {
+    ShmHeader h;
+    std::memcpy(static_cast<void*>(&h), p, offsetof(ShmHeader, frame_counter));
+    return validate_header(h, size);
+  });
   const auto* h = static_cast<const ShmHeader*>(map.base());
   // Acquire on the magic pairs with the creator's release store.
   (void)reinterpret_cast<const std::atomic<std::uint64_t>*>(&h->magic)->load(std::memory_order_acquire);

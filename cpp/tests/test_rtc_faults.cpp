@@ -174,6 +174,10 @@ TEST(RtcValidity, ReplacedFrameIsFlagged) {
   ++b.t;
   EXPECT_TRUE(b.last_telemetry().flags & frame_replaced);
   for (float v : b.dm->written.back().values) EXPECT_TRUE(std::isfinite(v));
+  // Its POL is the last one (the loop holds its course), not a stale residual
+  // integrated once more.
+  const auto& before = b.tel->written[b.tel->written.size() - 2].values;
+  for (int i = 0; i < Bench::n; ++i) EXPECT_EQ(b.last_telemetry().values[std::size_t(i)], before[std::size_t(i)]);
   for (int k = 0; k < 4; ++k) {
     b.step();
     b.expect_pol_is_phi(b.t - 1, "after a replaced frame");
@@ -236,6 +240,55 @@ TEST_P(RtcStall, SafeStateThenResetOnResume) {
   for (int k = 0; k < 5; ++k) b.step(), b.expect_pol_is_phi(b.t - 1, "after the stall");
 }
 
+// A sensor that sends only NaN frames is a stall too: after stall_timeout_ms
+// of bad frames the safe state, no command; the first good frame resets.
+TEST(RtcStallBad, OnlyBadFramesReachTheSafeState) {
+  Loop loop("nanstall");
+  Bench b(loop.name, 3, RtcConfig::Clock::stream);
+  RtcConfig cfg = b.cfg;
+  cfg.stall_timeout_ms = 20;
+  cfg.stall_action = RtcConfig::StallAction::zero;
+  auto src = std::make_unique<MemorySource>(Bench::n);
+  auto d = std::make_unique<MemorySink>(Bench::n);
+  auto te = std::make_unique<MemorySink>(2 * Bench::n);
+  b.wfs = src.get(), b.dm = d.get(), b.tel = te.get();
+  b.rtc.reset();
+  b.rtc = std::make_unique<Rtc>(cfg, std::move(src), std::move(d), std::move(te));
+  b.cfg = cfg;
+  for (int k = 0; k < 6; ++k) b.step(), b.expect_pol_is_phi(b.t - 1, "before");
+  const auto t0 = std::chrono::steady_clock::now();
+  std::size_t commands_after_stall = 0;
+  while (std::chrono::steady_clock::now() - t0 < 60ms) {
+    b.wfs->deliver(std::vector<float>(Bench::n, NAN), std::uint64_t(b.t) + 1, std::uint64_t(b.t) + 1);
+    const std::size_t before = b.dm->written.size();
+    EXPECT_TRUE(b.rtc->step(0ns));
+    if (b.rtc->stalled()) commands_after_stall += b.dm->written.size() - before;
+    b.e.push_back(b.dm->written.back().values);  // what the DM holds (zero once stalled)
+    ++b.t;
+    std::this_thread::sleep_for(1ms);
+  }
+  ASSERT_TRUE(b.rtc->stalled());
+  EXPECT_EQ(b.rtc->stalls(), 1u);
+  EXPECT_EQ(commands_after_stall, 1u) << "one zero command, then none while the frames are bad";
+  for (float v : b.dm->written.back().values) EXPECT_EQ(v, 0.f);
+  for (int k = 0; k < 3; ++k) b.e.push_back(std::vector<float>(Bench::n, 0.f)), ++b.t;
+  b.step();
+  EXPECT_FALSE(b.rtc->stalled());
+  EXPECT_TRUE(b.last_telemetry().flags & frame_reset);
+  b.expect_pol_is_phi(b.t - 1, "first good frame after the bad ones");
+}
+
+// The first frame the daemon handles is flagged reset: its POL state does not
+// know what the DM held before it started.
+TEST(RtcValidity, FirstFrameIsFlaggedReset) {
+  Loop loop("first");
+  Bench b(loop.name, 3, RtcConfig::Clock::stream);
+  b.step();
+  EXPECT_TRUE(b.last_telemetry().flags & frame_reset);
+  b.step();
+  EXPECT_EQ(b.last_telemetry().flags & kFrameInvalid, 0u);
+}
+
 INSTANTIATE_TEST_SUITE_P(Actions, RtcStall,
                          ::testing::Values(RtcConfig::StallAction::hold, RtcConfig::StallAction::zero),
                          [](const auto& info) { return info.param == RtcConfig::StallAction::zero ? "zero" : "hold"; });
@@ -274,6 +327,17 @@ TEST(RtcFilterChecks, DcGainIsTheSpectralNormOfTheBlockSum) {
   EXPECT_NEAR(filter_dc_gain(f.data(), 2, 2, 2), 3.0, 1e-5);
   const auto id = identity_filter(5, 3);
   EXPECT_NEAR(filter_dc_gain(id.data(), 5, 5, 3), 1.0, 1e-12);
+  // Rows c (e_0 - e_7): orthogonal to a start vector with v_0 = v_7, as a
+  // fixed start would be; the true gain is c sqrt(2 m).
+  constexpr int m = 16, order = 4;
+  std::vector<float> crafted(std::size_t(m) * m * order, 0.f);
+  for (int r = 0; r < m; ++r)
+    for (int j = 0; j < order; ++j) {
+      crafted[std::size_t(r) * m * order + std::size_t(j) * m + 0] = 10.f / order;
+      crafted[std::size_t(r) * m * order + std::size_t(j) * m + 7] = -10.f / order;
+    }
+  for (int trial = 0; trial < 20; ++trial)
+    EXPECT_NEAR(filter_dc_gain(crafted.data(), m, m, order), 10.0 * std::sqrt(2.0 * m), 1e-3);
   EXPECT_NEAR(filter_noise_gain(f.data(), 2, 2, 2), double(c * c) * (1 + 4) + double(s * s) * (0.04 + 0.09), 1e-5);
 }
 

@@ -560,6 +560,83 @@ TEST(ShmHostile, UnguardedSigbusStillKills) {
   EXPECT_TRUE(sigbus) << "child " << describe(st);
 }
 
+// A SIGBUS sent with kill(2) is not a truncation: the guard does not swallow
+// it (the process dies of it, as it would without the guard).
+TEST(ShmHostile, SentSigbusIsNotSwallowed) {
+  Segment seg("sentbus");
+  const int st = in_child([&] {
+    const struct rlimit no_core {0, 0};
+    setrlimit(RLIMIT_CORE, &no_core);
+    auto w = ShmWriter::create(seg.loop, seg.stream, 4, 2);  // installs the guard
+    kill(getpid(), SIGBUS);
+    return 10;  // survived: swallowed
+  });
+#if defined(HOSTILE_ASAN) || defined(HOSTILE_TSAN)
+  const char* opts = std::getenv(
+#ifdef HOSTILE_ASAN
+      "ASAN_OPTIONS"
+#else
+      "TSAN_OPTIONS"
+#endif
+  );
+  if (!(opts && std::strstr(opts, "handle_sigbus=0"))) {
+    EXPECT_FALSE(WIFEXITED(st) && WEXITSTATUS(st) == 10) << "child " << describe(st);
+    return;
+  }
+#endif
+  EXPECT_TRUE(WIFSIGNALED(st) && WTERMSIG(st) == SIGBUS) << "child " << describe(st);
+}
+
+// A FIFO planted under a segment's name (/dev/shm is world-writable) is
+// refused at once: a read-only open must not block waiting for a writer.
+TEST(ShmHostile, PlantedFifoIsRefusedWithoutBlocking) {
+  Segment seg("fifo");
+  const std::string path = "/dev/shm/" + shm_name(seg.loop, seg.stream);
+  ASSERT_EQ(mkfifo(path.c_str(), 0600), 0);
+  const int st = in_child([&] {
+    alarm(5);  // a blocked open ends the child with SIGALRM
+    try {
+      ShmReader::open(seg.loop, seg.stream);
+    } catch (const ShmError& e) {
+      return std::strstr(e.what(), "not a regular file") ? 0 : 3;
+    }
+    return 4;
+  });
+  EXPECT_TRUE(WIFEXITED(st) && WEXITSTATUS(st) == 0) << "child " << describe(st);
+}
+
+// A file much larger than its header says is refused before it is mapped.
+TEST(ShmHostile, OversizedSegmentRefusedBeforeMapping) {
+  Segment seg("big");
+  { auto w = ShmWriter::create(seg.loop, seg.stream, 4, 2); }
+  const std::string path = "/dev/shm/" + shm_name(seg.loop, seg.stream);
+  ASSERT_EQ(truncate(path.c_str(), off_t(1) << 40), 0);  // sparse: 1 TiB declared
+  const std::string why = error_of([&] { ShmReader::open(seg.loop, seg.stream); });
+  EXPECT_NE(why.find("does not match the header"), std::string::npos) << why;
+}
+
+// A published word rewritten to a huge generation is judged once and does
+// not hide the publisher's next filters.
+TEST(ShmHostile, RewrittenGenerationDoesNotBlockLaterFilters) {
+  Channel ch("bump");
+  auto pub = FilterPublisher::create(ch.loop, 2, 2, 1);
+  auto con = FilterConsumer::open(ch.loop, 2, 2, 1);
+  FilterMatrix staging(std::vector<float>(4, 0.f).data(), 2, 2, 1);
+  const std::vector<float> f = {1.f, 0.f, 0.f, 1.f};
+  std::uint64_t gen = 0;
+  ASSERT_EQ(pub.publish(f.data(), 4, 2.0, 2.0), 1u);
+  ASSERT_EQ(con.poll(staging, &gen), FilterStatus::ok);
+  {
+    testutil::RawMap raw(shm_name(ch.loop, "filter"));
+    raw.at<FilterHeader>(0)->published.store((std::uint64_t(1) << 62) << 1);
+  }
+  EXPECT_EQ(con.poll(staging, &gen), FilterStatus::rejected);
+  EXPECT_EQ(con.poll(staging, &gen), FilterStatus::no_update);  // judged once
+  ASSERT_EQ(pub.publish(f.data(), 4, 2.0, 2.0), 2u);            // the publisher's own count goes on
+  EXPECT_EQ(con.poll(staging, &gen), FilterStatus::ok);
+  EXPECT_EQ(gen, 2u);
+}
+
 // ---------------------------------------------------------------- 4. foreign segments
 
 TEST(ShmHostile, WorldWritableSegmentsRefused) {

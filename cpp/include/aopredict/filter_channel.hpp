@@ -73,7 +73,8 @@ const char* to_string(FilterStatus s) noexcept;
 //  * noise gain of a row r: sum over its columns of F[r, c]^2 (the white-noise
 //    amplification of that output; 1 for the integrator [I, 0, ...]);
 //  * DC gain: || sum_j F_j ||_2, the largest RMS amplification of a constant
-//    (static) input (1 for the integrator), by power iteration.
+//    (static) input (1 for the integrator): sqrt(||G||_1 ||G||_inf) when that
+//    upper bound is within the limit, else power iteration from a random start.
 struct FilterChecks {
   double lag = std::numeric_limits<double>::quiet_NaN();
   double pol_delay = std::numeric_limits<double>::quiet_NaN();
@@ -83,8 +84,10 @@ struct FilterChecks {
 // Largest noise gain over the rows, and the DC gain, of a row-major F. The
 // DC gain needs scratch: g (m_out*m_in), u (m_out) and v (m_in) doubles.
 double filter_noise_gain(const float* rowmajor, int m_out, int m_in, int order) noexcept;
-double filter_dc_gain(const float* rowmajor, int m_out, int m_in, int order, double* g, double* u,
-                      double* v) noexcept;
+// bound_ok: a caller's limit; once the upper bound sqrt(||G||_1 ||G||_inf) is
+// within it, that bound is returned without iterating.
+double filter_dc_gain(const float* rowmajor, int m_out, int m_in, int order, double* g, double* u, double* v,
+                      double bound_ok = 0) noexcept;
 double filter_dc_gain(const float* rowmajor, int m_out, int m_in, int order);  // allocates its scratch
 
 // CRC-32 (IEEE 802.3, reflected 0xEDB88320; equals zlib's crc32).
@@ -152,6 +155,8 @@ class FilterConsumer {
   FilterStatus poll(FilterMatrix& staging, std::uint64_t* generation) noexcept;
   // False once the header changed under us (latched).
   bool intact() noexcept;
+  // Treat what is published now as seen (a stale channel's filter is not used).
+  void skip_published() noexcept;
 
   std::uint64_t rejects() const noexcept { return rejects_; }
   std::uint64_t accepted() const noexcept { return accepted_; }
@@ -181,7 +186,7 @@ class FilterConsumer {
   char why_[160] = {};      // the last reject's reason
   std::vector<float> buf_;  // private copy, preallocated at open
   std::vector<double> g_, u_, v_;  // DC-gain scratch
-  std::uint64_t seen_ = 0;  // newest generation taken or rejected
+  std::uint64_t seen_ = 0;  // the published word last taken or rejected (0: none)
   std::uint64_t rejects_ = 0, accepted_ = 0;
 };
 

@@ -163,7 +163,7 @@ class Rtc {
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> cm_;
 
   // Per-frame buffers, allocated once.
-  std::vector<float> s_, s_good_, record_;  // WFS frame, last good one, [POL | command]
+  std::vector<float> s_, record_;            // WFS frame, [POL | command]
   std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL
   Eigen::VectorXf prediction_, command_, previous_;
   std::uint64_t last_wfs_ = 0;     // newest WFS stream frame number handled (what wait_next follows)

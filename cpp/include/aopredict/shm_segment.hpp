@@ -21,6 +21,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <stdexcept>
 #include <string>
 #include <utility>
@@ -52,9 +53,13 @@ class ShmMapping {
   // the writer lock and maps it read-write. Throws ShmError; removes it again
   // on failure.
   static ShmMapping create(const std::string& name, std::uint64_t size);
-  // Opens /name, checks owner, mode and size >= min_size, and maps all of
-  // it. Throws ShmError with the reason.
-  static ShmMapping open(const std::string& name, std::uint64_t min_size, Access access);
+  // Checks a header (min_size bytes, read with pread) against the segment
+  // size before anything is mapped; "" when acceptable, else why not.
+  using HeaderCheck = std::function<std::string(const void* header, std::uint64_t segment_size)>;
+  // Opens /name (O_NONBLOCK), checks owner, mode, size >= min_size and the
+  // header, and maps all of it. Throws ShmError with the reason.
+  static ShmMapping open(const std::string& name, std::uint64_t min_size, Access access,
+                         const HeaderCheck& check = nullptr);
   // Takes the writer lock (Access::writer mappings). Throws ShmBusyError if
   // another writer holds it: `holder_pid_offset` is where the header keeps
   // the writer's pid, for the message.
