@@ -336,7 +336,7 @@ def test_run_live_reads_the_ring_and_publishes_through_the_filter_channel(tmp_pa
     # What the daemon's side of the channel now holds is the last published filter.
     assert in_use is not None and in_use[0] == counts["generation"]
     np.testing.assert_allclose(in_use[1], Filter.load(files[-1]).matrix, rtol=1e-6, atol=1e-6)
-    assert f"filter in use: generation {counts['generation']}" in restart
+    assert f"filter on the channel: generation {counts['generation']}" in restart
 
 
 @pytest.mark.skipif(_core_with_shm() is None, reason="compiled core without read_range/shm_inspect")
@@ -712,3 +712,61 @@ def test_run_live_refuses_a_pol_delay_below_one_and_another_lag_than_the_daemons
     lines = []
     counts = run_live(loop, lag=2.0, duration_s=0.05, log=lines.append)
     assert counts["pol_delay"] == 2.0 and "pol_delay=2" in lines[0]
+
+
+# --- following the daemon: revert and heartbeat ---
+
+def test_trainer_follows_the_generation_the_daemon_applies(monkeypatch):
+    """Telemetry aux 0 while the trainer believes its generation 5 is in use (the daemon reverted
+    to the identity after trainer_max_age_s, or never adopted it): candidates are judged against
+    the integrator again. A 0 right after publishing (before the swap) is not taken for one."""
+    from aopredict.rtc import trainer as tr
+
+    m, order, lag = 3, 2, 2.0
+    t = LiveTrainer(m, order, lag)
+    published = Filter(np.full((m, m * order), 0.1), order, lag)
+    identity = Filter.identity(m, order, lag)
+    t.set_current(published)
+    now = [100.0]
+    monkeypatch.setattr(tr.time, "monotonic", lambda: now[0])
+    in_use = {"filter": published, "generation": 5, "since": now[0], "seen": False}
+    counts, lines = {}, []
+    tr._follow_daemon(0, in_use, identity, t, counts, lines.append)  # not swapped in yet
+    assert in_use["generation"] == 5 and t.current is published and not lines
+    tr._follow_daemon(5, in_use, identity, t, counts, lines.append)
+    assert in_use["seen"]
+    tr._follow_daemon(0, in_use, identity, t, counts, lines.append)  # reverted
+    assert t.current is identity and in_use["generation"] == 0 and counts["reverts_seen"] == 1
+    assert "judging against the integrator" in lines[0]
+    # A published filter the daemon never applies (it refused it): after 2 s, the same.
+    t.set_current(published)
+    in_use.update(filter=published, generation=6, since=now[0], seen=False)
+    now[0] += 2.5
+    tr._follow_daemon(0, in_use, identity, t, counts, lines.append)
+    assert t.current is identity and counts["reverts_seen"] == 2
+
+
+def test_heartbeat_republishes_the_filter_in_use():
+    """With the daemon's trainer_max_age_s set, the trainer publishes the filter in use again, so
+    that a trainer with nothing better to publish is not taken for a dead one."""
+    from aopredict.rtc import trainer as tr
+
+    class Publisher:
+        generation = 7
+
+        def publish(self, matrix, lag, pol_delay):
+            self.got = (np.array(matrix), lag, pol_delay)
+            self.generation += 1
+            return self.generation
+
+    m, order, lag = 3, 2, 2.0
+    t = LiveTrainer(m, order, lag)
+    f = Filter(np.full((m, m * order), 0.1), order, lag)
+    in_use = {"filter": f, "generation": 7, "since": 0.0, "seen": True}
+    counts = {"pol_delay": 1.5}
+    pub = Publisher()
+    rep = tr._Reporter(t, pub, counts, in_use, RunSplitter(), None, print)
+    rep.republish()
+    np.testing.assert_array_equal(pub.got[0], tr.published_matrix(f.matrix))
+    assert pub.got[1:] == (lag, 1.5)
+    assert in_use["generation"] == 8 and not in_use["seen"] and counts["republished"] == 1

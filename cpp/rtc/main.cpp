@@ -15,6 +15,7 @@
 #include <initializer_list>
 #include <map>
 #include <memory>
+#include <new>
 #include <stdexcept>
 #include <string>
 #include <thread>
@@ -200,6 +201,13 @@ int main(int argc, char** argv) {
     } catch (const aopredict::ShmBusyError& e) {  // a second daemon on this loop
       std::fprintf(stderr, "aopredict-rtc[%s]: refused: %s\n", cfg.loop.c_str(), e.what());
       return 3;
+    } catch (const aopredict::ShmFatalError& e) {  // e.g. /dev/shm full: retrying cannot help
+      std::fprintf(stderr, "aopredict-rtc[%s]: cannot start: %s\n", cfg.loop.c_str(), e.what());
+      return 2;
+    } catch (const std::bad_alloc&) {
+      std::fprintf(stderr, "aopredict-rtc[%s]: cannot start: out of memory for this configuration\n",
+                   cfg.loop.c_str());
+      return 2;
     } catch (const std::exception& e) {
       if (e.what() != last_error) std::fprintf(stderr, "aopredict-rtc[%s]: waiting: %s\n", cfg.loop.c_str(), e.what());
       last_error = e.what();

@@ -551,6 +551,7 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_channel_errors] = double(channel_errors());
   v[st_channel_reopens] = double(channel_reopens());
   v[st_status_errors] = double(status_errors());
+  v[st_trainer_max_age_s] = cfg_.trainer_max_age_s;
   if (status_.write(v, kStatusFields) != ShmStatus::ok) bump(status_errors_);
 }
 

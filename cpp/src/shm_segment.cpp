@@ -164,7 +164,7 @@ ShmMapping ShmMapping::create(const std::string& name, std::uint64_t size) {
   const auto fail = [&](const std::string& what, int err) {
     ::close(fd);
     ::shm_unlink(path.c_str());
-    throw ShmError(errno_text(what, name, err));
+    throw ShmFatalError(errno_text(what, name, err));
   };
   if (shm_group() >= 0 && fchown(fd, uid_t(-1), gid_t(shm_group())) != 0) fail("cannot set the group of", errno);
   // umask can only clear bits; fchmod pins the mode exactly.

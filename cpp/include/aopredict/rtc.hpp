@@ -69,7 +69,7 @@ enum StatusField : int {
   st_frames, st_missed, st_bad, st_generation, st_rejects, st_swaps, st_p50_us, st_p99_us, st_p999_us,
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
-  st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors,
+  st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors, st_trainer_max_age_s,
   kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
@@ -77,7 +77,7 @@ inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps", "p50_us", "p99_us", "p999_us",
     "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
     "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
-    "telemetry_errors", "channel_errors", "channel_reopens", "status_errors"};
+    "telemetry_errors", "channel_errors", "channel_reopens", "status_errors", "trainer_max_age_s"};
 
 // Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
 // filter state never drops into the slow denormal path.

@@ -35,6 +35,11 @@ struct ShmError : std::runtime_error {
 struct ShmBusyError : ShmError {
   using ShmError::ShmError;
 };
+// A segment could not be made (no space in /dev/shm, group not permitted, ...):
+// retrying will not help.
+struct ShmFatalError : ShmError {
+  using ShmError::ShmError;
+};
 
 // Group of the segments this process creates and accepts: -1 (default) for
 // owner-only 0600, else 0660 with group gid. Set once, before any segment.

@@ -21,7 +21,7 @@ Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
 3. The filter is refit with that λ on all training blocks (``b_{n-W} … b_{n-1}``, W =
    ``window_blocks``), and the last ``average`` such filters are averaged (§3.3).
 4. The average is published only if its coefficients are finite, its noise gain ΣF² (§2.4) is
-   at most ``noise_gain_max`` on every output, its DC gain ``||Σ_j F_j||_∞`` is at most
+   at most ``noise_gain_max`` on every output, its DC gain ``||Σ_j F_j||_2`` is at most
    ``dc_gain_max`` (the daemon's two checks, computed the same way on the float32 matrix that
    is published), and its residual on ``b_n`` is lower than that of the filter in use.
    Residuals come from the block's normal equations (:meth:`NormalEquations.residual_power`):
@@ -70,9 +70,9 @@ from .status import read_status
 #: filters have 3–15 while they already beat the integrator 5–8× (10 held the first one back
 #: for a minute), so the default is 50 (√50 ≈ 7× the noise RMS).
 NOISE_GAIN_MAX = 50.0
-#: Default largest DC gain ``||Σ_j F_j||_∞`` (the largest row sum of |Σ_j F_j|, F_j the
-#: m_out×m_in block of the j-th history frame): the steady-state gain of the filter on a constant
-#: input. The integrator has 1. The daemon refuses filters above its ``dc_gain_max`` (default 4):
+#: Default largest DC gain ``||Σ_j F_j||_2`` (the spectral norm of Σ_j F_j, F_j the
+#: m_out×m_in block of the j-th history frame): the largest RMS amplification of a constant
+#: (static) input. The integrator has 1. The daemon refuses filters above its ``dc_gain_max`` (default 4):
 #: the trainer's limit must be at most the daemon's.
 DC_GAIN_MAX = 4.0
 #: Default training window: the most recent seconds of telemetry summed for a solve.
@@ -115,7 +115,7 @@ class Decision:
     noise_gain : float or None
         Largest ΣF² over the candidate's output rows.
     dc_gain : float or None
-        The candidate's DC gain ``||Σ_j F_j||_∞`` (:func:`dc_gain`).
+        The candidate's DC gain ``||Σ_j F_j||_2`` (:func:`dc_gain`).
     filter : Filter or None
         The candidate (the average of the last ``average`` block filters), if one was solved.
     solve_s : float
@@ -165,7 +165,7 @@ class LiveTrainer:
     noise_gain_max : float
         Largest ΣF² allowed on any output (see :data:`NOISE_GAIN_MAX`).
     dc_gain_max : float
-        Largest DC gain ``||Σ_j F_j||_∞`` allowed (see :data:`DC_GAIN_MAX`).
+        Largest DC gain ``||Σ_j F_j||_2`` allowed (see :data:`DC_GAIN_MAX`).
     min_train_blocks : int
         Training blocks needed before the first solve (≥ 2: λ is tuned on the newest of them).
     current : Filter, optional
@@ -668,9 +668,10 @@ def _status_pol_delay(status: dict, loop: str) -> float:
     return float(value)
 
 
-def _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log) -> Filter:
-    """The filter the daemon applies, read from the channel; the identity if none was published
-    or the channel's filter was trained for another lag or POL delay (the daemon refuses it)."""
+def _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log) -> tuple[Filter, int]:
+    """The filter on the channel and its generation; the identity and 0 if none was published or
+    the channel's filter was trained for another lag or POL delay (the daemon refuses it). Whether
+    the daemon applies it is followed in the telemetry (its ``aux``, :func:`run_live`)."""
     identity = Filter.identity(m_out, order, lag, m_extra=m_in - m_out)
     try:
         consumer = core.FilterConsumer(loop, m_out, m_in, order, lag=lag, pol_delay=pol_delay)
@@ -682,11 +683,11 @@ def _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log) -> Filte
         if consumer is not None and getattr(consumer, "last_reject", ""):
             log(f"the published filter is not one the daemon takes ({consumer.last_reject}); "
                 f"judging against the integrator")
-        return Filter(identity.matrix, order, lag, pol_delay=pol_delay, loop=loop)
+        return Filter(identity.matrix, order, lag, pol_delay=pol_delay, loop=loop), 0
     generation, matrix = got
-    log(f"filter in use: generation {generation}")
+    log(f"filter on the channel: generation {generation}")
     return Filter(np.asarray(matrix, dtype=np.float64), order, lag, pol_delay=pol_delay,
-                  loop=loop)
+                  loop=loop), int(generation)
 
 
 def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
@@ -714,7 +715,7 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         Largest ΣF² of any output row of a published filter (the daemon refuses filters above
         its own ``noise_gain_max``, default 50: keep this at most that).
     dc_gain_max : float
-        Largest DC gain ``||Σ_j F_j||_∞`` of a published filter (likewise, the daemon's
+        Largest DC gain ``||Σ_j F_j||_2`` of a published filter (likewise, the daemon's
         ``dc_gain_max``, default 4).
     save_dir : path, optional
         Write each published filter to ``save_dir/filter_<generation>.fits``.
@@ -788,12 +789,16 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     if telemetry.n < m_in:
         raise RuntimeError(f"telemetry frames hold {telemetry.n} values, fewer than m_in={m_in}")
     publisher = core.FilterPublisher(loop, m_out, m_in, order, attach=True)
+    current, current_generation = _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log)
     trainer = LiveTrainer(m_in, order, lag, rate_hz=rate_hz, block_s=interval_s,
                           window_blocks=max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s))),
                           average=average, noise_gain_max=noise_gain_max,
                           dc_gain_max=dc_gain_max, pol_delay=pol_delay, loop=loop,
-                          current=_filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay,
-                                                 log))
+                          current=current)
+    # The daemon returns to the identity when no filter came for trainer_max_age_s: publish the
+    # filter in use again at a third of that, so that a trainer with nothing better is not silent.
+    max_age_s = float(status.get("trainer_max_age_s", 0.0) or 0.0)
+    heartbeat_s = max_age_s / 3 if max_age_s > 0 else None
     if save_dir is not None:
         os.makedirs(save_dir, exist_ok=True)
     log(f"live training on loop {loop!r}: m={m_in} order={order} lag={lag:g} frames, "
@@ -806,7 +811,12 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     counts = dict(blocks=0, published=0, refused=0, lost_frames=0, breaks=0,
                   invalid_frames=0, skipped_frames=0, generation=publisher.generation,
                   pol_delay=pol_delay)
-    in_use = {"filter": trainer.current}  # the last filter the channel accepted
+    # The last filter published, its generation, since when, and whether the daemon was seen
+    # applying it (the telemetry's aux is the generation in use).
+    in_use = {"filter": trainer.current, "generation": current_generation,
+              "since": time.monotonic(), "seen": False}
+    identity = Filter(Filter.identity(m_out, order, lag, m_extra=m_in - m_out).matrix, order, lag,
+                      pol_delay=pol_delay, loop=loop)
     # Each flagged frame is skipped with the frames whose lagged products reach it.
     splitter = RunSplitter(skip_after=order + math.ceil(lag))
     report = _Reporter(trainer, publisher, counts, in_use, splitter, save_dir, log)
@@ -839,10 +849,30 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         feed_telemetry(trainer, splitter, values, meta[:, META_TAG], flags, report)
         counts["invalid_frames"] = splitter.invalid_frames
         counts["skipped_frames"] = splitter.skipped_frames
+        _follow_daemon(int(meta[-1, META_AUX]), in_use, identity, trainer, counts, log)
+        if (heartbeat_s is not None and in_use["generation"] != 0
+                and time.monotonic() - in_use["since"] > heartbeat_s):
+            report.republish()
         time.sleep(poll_s)
     counts["breaks"] = trainer.n_breaks
     counts["generation"] = publisher.generation
     return counts
+
+
+def _follow_daemon(generation: int, in_use: dict, identity: Filter, trainer: LiveTrainer,
+                   counts: dict, log) -> None:
+    """Judge against what the daemon applies: when the telemetry says generation 0 while the
+    trainer believes a published filter is in use (the daemon reverted to the identity, or never
+    adopted the channel's filter), candidates are judged against the integrator again."""
+    if generation != 0 and generation == in_use["generation"]:
+        in_use["seen"] = True
+    elif (generation == 0 and in_use["generation"] != 0
+          and (in_use["seen"] or time.monotonic() - in_use["since"] > 2.0)):
+        log(f"the daemon applies generation 0, not {in_use['generation']} (reverted, or it did "
+            f"not adopt it): judging against the integrator")
+        trainer.set_current(identity)
+        in_use.update(filter=identity, generation=0, since=time.monotonic(), seen=False)
+        counts["reverts_seen"] = counts.get("reverts_seen", 0) + 1
 
 
 class _Reporter:
@@ -883,7 +913,7 @@ class _Reporter:
             trainer.set_current(self.in_use["filter"])
             self.log(f"block {decision.block}: publish failed: {exc}{self._skipped()}")
             return
-        self.in_use["filter"] = filt
+        self.in_use.update(filter=filt, generation=generation, since=time.monotonic(), seen=False)
         counts["published"] += 1
         counts["generation"] = generation
         self.log(f"generation={generation} lambda={decision.lam:.3g} "
@@ -893,6 +923,21 @@ class _Reporter:
         if self.save_dir is not None:
             filt.save(os.path.join(self.save_dir, f"filter_{generation:06d}.fits"),
                       overwrite=True)
+
+
+    def republish(self) -> None:
+        """Publish the filter in use again (a heartbeat for the daemon's trainer_max_age_s)."""
+        try:
+            generation = self.publisher.publish(published_matrix(self.in_use["filter"].matrix),
+                                                lag=self.trainer.lag,
+                                                pol_delay=self.counts["pol_delay"])
+        except (ValueError, RuntimeError) as exc:
+            self.log(f"heartbeat publish failed: {exc}")
+            self.in_use["since"] = time.monotonic()
+            return
+        self.in_use.update(generation=generation, since=time.monotonic(), seen=False)
+        self.counts["republished"] = self.counts.get("republished", 0) + 1
+        self.counts["generation"] = generation
 
 
 # --- command line ---
