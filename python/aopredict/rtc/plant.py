@@ -580,9 +580,9 @@ def main(args: argparse.Namespace) -> int:
                   f"{plant.drop_fraction:g}, atmosphere in "
                   f"{plant.atmosphere_s:.1f} s", flush=True)
         result = run(plant, stop=stop, quiet=args.quiet, unlink=args.unlink)
-    if not args.quiet:
-        print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
-                       for k, v in result.items()), flush=True)
+    # The final counters, even when quiet (late commands and overruns explain a bad run).
+    print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                   for k, v in result.items()), flush=True)
     return 0
 
 
