@@ -238,7 +238,9 @@ class PyFilterConsumer {
 py::dict inspect_segment(const std::string& name) {
   if (name.rfind("aopredict.", 0) != 0 || name.find('/') != std::string::npos)
     fail("not an aopredict segment name: '" + name + "'");
-  const int fd = ::shm_open(("/" + name).c_str(), O_RDONLY, 0);
+  // Read with pread into private snapshots (no mapping: another process may
+  // truncate or rewrite the segment meanwhile; O_NONBLOCK: it may be a FIFO).
+  const int fd = ::shm_open(("/" + name).c_str(), O_RDONLY | O_NONBLOCK | O_CLOEXEC, 0);
   if (fd < 0) fail("cannot open /" + name + ": " + std::strerror(errno));
   struct stat st {};
   if (fstat(fd, &st) != 0) {
@@ -253,46 +255,49 @@ py::dict inspect_segment(const std::string& name) {
   d["kind"] = "unknown";
   d["valid"] = false;
   d["error"] = "segment too small for a header";
-  if (std::uint64_t(st.st_size) < 128) {
-    ::close(fd);
-    return d;
-  }
-  void* base = mmap(nullptr, std::size_t(st.st_size), PROT_READ, MAP_SHARED, fd, 0);
-  ::close(fd);
-  if (base == MAP_FAILED) fail("cannot map /" + name + ": " + std::strerror(errno));
-  const std::uint64_t magic = *static_cast<const volatile std::uint64_t*>(base);
-  if (magic == aopredict::kShmMagic) {
-    const auto& h = *static_cast<const aopredict::ShmHeader*>(base);
+  alignas(64) unsigned char head[sizeof(aopredict::FilterHeader)] = {};
+  const ssize_t got = S_ISREG(st.st_mode) ? pread(fd, head, sizeof head, 0) : -1;
+  const auto size = std::uint64_t(st.st_size);
+  if (!S_ISREG(st.st_mode)) d["error"] = "not a regular file";
+  std::uint64_t magic = 0;
+  if (got >= 8) std::memcpy(&magic, head, 8);
+  if (got >= ssize_t(sizeof(aopredict::ShmHeader)) && magic == aopredict::kShmMagic) {
+    aopredict::ShmHeader h;
+    std::memcpy(static_cast<void*>(&h), head, sizeof h);
     d["kind"] = "stream";
-    d["error"] = aopredict::validate_header(h, std::uint64_t(st.st_size));
+    d["error"] = aopredict::validate_header(h, size);
     d["version"] = h.version, d["header_size"] = h.header_size, d["elem_type"] = h.elem_type;
     d["dtype"] = aopredict::elem_name(h.elem_type);
     d["n"] = h.n, d["slots"] = h.slots, d["writer_pid"] = h.writer_pid;
     d["slot_stride"] = h.slot_stride, d["payload_offset"] = h.payload_offset, d["total_size"] = h.total_size;
-    d["frame_counter"] = h.frame_counter.load(std::memory_order_acquire);
-  } else if (magic == aopredict::kFilterMagic) {
-    const auto& h = *static_cast<const aopredict::FilterHeader*>(base);
+    d["frame_counter"] = h.frame_counter.load(std::memory_order_relaxed);
+  } else if (got >= ssize_t(sizeof(aopredict::FilterHeader)) && magic == aopredict::kFilterMagic) {
+    aopredict::FilterHeader h;
+    std::memcpy(static_cast<void*>(&h), head, sizeof h);
     d["kind"] = "filter";
-    d["error"] = aopredict::validate_filter_header(h, std::uint64_t(st.st_size));
+    d["error"] = aopredict::validate_filter_header(h, size);
     d["version"] = h.version, d["header_size"] = h.header_size, d["elem_type"] = h.elem_type;
     d["dtype"] = aopredict::elem_name(h.elem_type);
     d["m_out"] = h.m_out, d["m_in"] = h.m_in, d["order"] = h.order, d["capacity"] = h.capacity;
     d["writer_pid"] = h.writer_pid, d["slot_stride"] = h.slot_stride, d["payload_offset"] = h.payload_offset;
     d["total_size"] = h.total_size;
-    const std::uint64_t p = h.published.load(std::memory_order_acquire);
+    const std::uint64_t p = h.published.load(std::memory_order_relaxed);
     d["generation"] = p >> 1, d["active_slot"] = unsigned(p & 1u);
     d["loop"] = std::string(h.loop, strnlen(h.loop, sizeof h.loop));
-    // What the published filter was trained for (a snapshot: not seqlock-checked).
-    if (d["error"].cast<std::string>().empty() && (p >> 1) != 0) {
-      const auto* slot = reinterpret_cast<const aopredict::FilterSlot*>(static_cast<const char*>(base) +
-                                                                        h.payload_offset + (p & 1u) * h.slot_stride);
-      d["lag"] = slot->lag, d["pol_delay"] = slot->pol_delay;
-    }
-  } else {
+    // What the published filter was trained for: the slot header at an offset
+    // from the validated snapshot (not seqlock-checked: for display).
+    aopredict::FilterSlot slot;
+    if (d["error"].cast<std::string>().empty() && (p >> 1) != 0 &&
+        pread(fd, static_cast<void*>(&slot), sizeof slot, off_t(h.payload_offset + (p & 1u) * h.slot_stride)) ==
+            ssize_t(sizeof slot))
+      d["lag"] = slot.lag, d["pol_delay"] = slot.pol_delay;
+  } else if (magic == aopredict::kShmMagic || magic == aopredict::kFilterMagic) {
+    d["kind"] = magic == aopredict::kShmMagic ? "stream" : "filter";  // the error stays "too small"
+  } else if (got >= 8) {
     d["error"] = "bad magic (not an aopredict segment, or still being created)";
   }
+  ::close(fd);
   d["valid"] = d["error"].cast<std::string>().empty();
-  munmap(base, std::size_t(st.st_size));
   return d;
 }
 

@@ -169,3 +169,20 @@ def test_float64_stream(loop, capsys):
     assert row(out, f"aopredict.{loop}.status").split()[1:5] == ["stream", "float64", "(18,)", "8"]
     rc, out, _ = run(capsys, "show", f"aopredict.{loop}.status")
     assert rc == 0 and "values   18 float64, 18 finite" in out and "0.333333" in out
+
+
+def test_inspect_reads_snapshots_and_never_blocks(loop):
+    """shm_inspect copies the header with pread (no mapping to fault on, no double fetch): a
+    filter channel shows its loop and what the published filter was trained for; a FIFO planted
+    under a segment name is reported, not waited on."""
+    pub = _core.FilterPublisher(loop, 2, 2, 1)
+    pub.publish(np.eye(2, dtype=np.float32), lag=2.5, pol_delay=1.5)
+    info = _core.shm_inspect(f"aopredict.{loop}.filter")
+    assert info["valid"] and info["loop"] == loop and (info["lag"], info["pol_delay"]) == (2.5, 1.5)
+    fifo = f"/dev/shm/aopredict.{loop}.fifo"
+    os.mkfifo(fifo, 0o600)
+    try:
+        info = _core.shm_inspect(f"aopredict.{loop}.fifo")  # would block for ever without O_NONBLOCK
+        assert not info["valid"] and "regular" in info["error"]
+    finally:
+        os.unlink(fifo)
