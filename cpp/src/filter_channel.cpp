@@ -83,13 +83,16 @@ ShmMapping open_validated(const std::string& loop, const std::string& name, int 
   return map;
 }
 
-bool same_layout(const FilterHeader& h, const FilterHeader& snap) noexcept {
+// True while the shared header still describes the channel of these dims,
+// validated at open (capacity <= kFilterMaxElems: no product below wraps).
+bool same_layout(const FilterHeader& h, std::uint32_t m_out, std::uint32_t m_in, std::uint32_t order) noexcept {
+  const std::uint32_t cap = m_out * m_in * order;
   return load_word(&h.magic) == kFilterMagic && load_word(&h.version) == kFilterVersion &&
-         load_word(&h.header_size) == sizeof(FilterHeader) && load_word(&h.m_out) == snap.m_out &&
-         load_word(&h.m_in) == snap.m_in && load_word(&h.order) == snap.order &&
-         load_word(&h.capacity) == snap.capacity && load_word(&h.slot_stride) == snap.slot_stride &&
-         load_word(&h.payload_offset) == snap.payload_offset && load_word(&h.total_size) == snap.total_size &&
-         load_word(&h.elem_type) == snap.elem_type;
+         load_word(&h.header_size) == sizeof(FilterHeader) &&
+         load_word(&h.elem_type) == std::uint32_t(ElemType::float32) && load_word(&h.m_out) == m_out &&
+         load_word(&h.m_in) == m_in && load_word(&h.order) == order && load_word(&h.capacity) == cap &&
+         load_word(&h.slot_stride) == slot_stride(cap) && load_word(&h.payload_offset) == round_up(sizeof(FilterHeader)) &&
+         load_word(&h.total_size) == filter_total_size(cap);
 }
 
 }  // namespace
@@ -261,7 +264,8 @@ FilterPublisher FilterPublisher::open(const std::string& loop, int m_out, int m_
   FilterHeader snap;
   ShmMapping map = open_validated(loop, name, m_out, m_in, order, ShmMapping::Access::writer, &snap);
   auto* h = static_cast<FilterHeader*>(map.base());
-  if (!same_layout(*h, snap)) throw ShmError("/" + name + ": header changed while being opened");
+  if (!same_layout(*h, snap.m_out, snap.m_in, snap.order))
+    throw ShmError("/" + name + ": header changed while being opened");
   map.lock_writer(offsetof(FilterHeader, writer_pid));
   h->writer_pid = std::int32_t(getpid());
   return FilterPublisher(std::move(map), cap, h->published.load(std::memory_order_acquire));
@@ -309,7 +313,7 @@ FilterConsumer::FilterConsumer(ShmMapping map, int m_out, int m_in, int order, c
     : map_(std::move(map)), hdr_(static_cast<const FilterHeader*>(map_.base())), m_out_(m_out), m_in_(m_in),
       order_(order), capacity_(std::uint32_t(std::size_t(m_out) * m_in * order)),
       slot_stride_(slot_stride(capacity_)), payload_offset_(round_up(sizeof(FilterHeader))),
-      total_size_(filter_total_size(capacity_)), checks_(checks), buf_(capacity_),
+      checks_(checks), buf_(capacity_),
       g_(std::size_t(m_out) * m_in), u_(std::size_t(m_out)), v_(std::size_t(m_in)) {}
 
 FilterConsumer FilterConsumer::open(const std::string& loop, int m_out, int m_in, int order,
@@ -327,17 +331,10 @@ FilterConsumer FilterConsumer::open(const std::string& loop, int m_out, int m_in
 void FilterConsumer::skip_published() noexcept { seen_ = hdr_->published.load(std::memory_order_acquire); }
 
 bool FilterConsumer::intact() noexcept {
-  if (corrupt_) return false;
-  const auto& h = *hdr_;
-  const bool same = !map_.faulted() && load_word(&h.magic) == kFilterMagic &&
-                    load_word(&h.version) == kFilterVersion && load_word(&h.header_size) == sizeof(FilterHeader) &&
-                    load_word(&h.elem_type) == std::uint32_t(ElemType::float32) &&
-                    load_word(&h.m_out) == std::uint32_t(m_out_) && load_word(&h.m_in) == std::uint32_t(m_in_) &&
-                    load_word(&h.order) == std::uint32_t(order_) && load_word(&h.capacity) == capacity_ &&
-                    load_word(&h.slot_stride) == slot_stride_ && load_word(&h.payload_offset) == payload_offset_ &&
-                    load_word(&h.total_size) == total_size_;
-  corrupt_ = !same;
-  return same;
+  if (!corrupt_)
+    corrupt_ = map_.faulted() ||
+               !same_layout(*hdr_, std::uint32_t(m_out_), std::uint32_t(m_in_), std::uint32_t(order_));
+  return !corrupt_;
 }
 
 const char* FilterConsumer::verify(std::uint64_t gen, std::uint64_t slot_gen, std::uint32_t count, std::uint32_t crc,

@@ -32,6 +32,13 @@ void require(bool ok, const std::string& what) {
 
 bool finite_all(const std::vector<float>& v) { return all_finite(v.data(), v.size()); }
 
+// The identity filter [I, 0, ..., 0] (n, order*n) row-major: the unity-gain integrator on POL.
+std::vector<float> identity_filter(std::size_t n, std::size_t order) {
+  std::vector<float> f(n * n * order, 0.f);
+  for (std::size_t i = 0; i < n; ++i) f[i * n * order + i] = 1.f;
+  return f;
+}
+
 RtcConfig checked(RtcConfig c) {
   require(c.n_wfs >= 1 && std::uint32_t(c.n_wfs) <= kShmMaxN, "n_wfs must be 1.." + std::to_string(kShmMaxN));
   if (c.n_act == 0) c.n_act = c.n_wfs;
@@ -59,10 +66,7 @@ RtcConfig checked(RtcConfig c) {
   require(c.stall_timeout_ms >= 1, "stall_timeout_ms must be >= 1");
   require(std::isfinite(c.trainer_max_age_s) && c.trainer_max_age_s >= 0, "trainer_max_age_s must be >= 0");
   require(c.noise_gain_max > 0 && c.dc_gain_max > 0, "noise_gain_max and dc_gain_max must be > 0");
-  if (c.filter.empty()) {  // identity: the unity-gain integrator on POL
-    c.filter.assign(n * n * std::size_t(c.order), 0.f);
-    for (std::size_t i = 0; i < n; ++i) c.filter[i * n * std::size_t(c.order) + i] = 1.f;
-  }
+  if (c.filter.empty()) c.filter = identity_filter(n, std::size_t(c.order));
   return c;
 }
 
@@ -114,10 +118,10 @@ struct Rtc::HelperState {
   std::vector<std::uint32_t> scratch;
   std::vector<Event> events;
   std::chrono::steady_clock::time_point next_status{}, next_check{}, next_verified_log{};
-  std::uint64_t verified = 0;
-  std::string channel_error, reject_reason;
+  std::chrono::steady_clock::time_point next_reject_log{};
+  std::uint64_t verified = 0, logged_rejects = 0;
+  std::string channel_error;
   std::pair<dev_t, ino_t> channel_id{0, 0};  // the channel segment last opened or refused
-  std::uint64_t status_logged = 0;
   bool logged_stall = false;
 };
 
@@ -160,11 +164,7 @@ Rtc::Rtc(Streams st)
   require(telemetry_ && telemetry_->n() == std::uint32_t(cfg_.n_wfs + cfg_.n_act),
           "the telemetry sink must take n_wfs + n_act values per frame");
   if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_wfs);
-  if (cfg_.trainer_max_age_s > 0) {
-    const auto n = std::size_t(cfg_.n_wfs), order = std::size_t(cfg_.order);
-    identity_.assign(n * n * order, 0.f);
-    for (std::size_t i = 0; i < n; ++i) identity_[i * n * order + i] = 1.f;
-  }
+  if (cfg_.trainer_max_age_s > 0) identity_ = identity_filter(std::size_t(cfg_.n_wfs), std::size_t(cfg_.order));
   // A channel that exists but is unusable (not ours, another shape or loop)
   // is refused, logged and re-checked every second; the loop runs without it.
   const std::string channel = shm_name(cfg_.loop, "filter");
@@ -199,35 +199,36 @@ void Rtc::reset_history() noexcept {
 
 // Before the POL of frame `index`: advance the command history over the
 // frames that never came (the DM held previous_), or reset it. Returns how
-// many missed frames the POL history must be filled with.
-void Rtc::account(std::uint64_t index, std::uint64_t* flags) noexcept {
+// many missed frames the POL history must be filled with (0 after a reset).
+std::uint64_t Rtc::account(std::uint64_t index, std::uint64_t* flags) noexcept {
   if (stalled_.load(std::memory_order_relaxed)) {  // resume after the safe state
     stalled_.store(false, std::memory_order_relaxed);
     reset_history();
     *flags |= frame_reset;
-    return;
+    return 0;
   }
   if (!have_frame_) {
     // The first frame: the POL state knows nothing of what the DM held before.
     if (frames_.load(std::memory_order_relaxed) == 0) *flags |= frame_reset;
-    return;
+    return 0;
   }
   if (index <= last_index_) {  // re-delivered, or the sensor's counter went back (restart)
     reset_history();
     *flags |= frame_stale | frame_reset;
-    return;
+    return 0;
   }
   const std::uint64_t k = index - last_index_ - 1;
-  if (k == 0) return;
+  if (k == 0) return 0;
   bump(missed_, k);
   bump(gaps_);
   *flags |= frame_gap;
   if (k > std::uint64_t(cfg_.order)) {  // the whole history window is inside the gap
     reset_history();
     *flags |= frame_reset;
-    return;
+    return 0;
   }
   for (std::uint64_t j = 0; j < k; ++j) pol_.hold(previous_.data(), std::size_t(cfg_.n_act));
+  return k;
 }
 
 void Rtc::on_timeout() noexcept {
@@ -279,8 +280,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   std::uint64_t flags = pending_flags_;
   pending_flags_ = 0;
   const std::uint64_t index = cfg_.frame_clock == RtcConfig::Clock::tag ? meta.tag : meta.frame;
-  account(index, &flags);
-  const std::uint64_t fill = (flags & frame_gap) && !(flags & frame_reset) ? index - last_index_ - 1 : 0;
+  const std::uint64_t fill = account(index, &flags);
 
   // 2. POL w(t) = s(t) + IM . u_applied(t), into the telemetry record.
   float* w = record_.data();
@@ -452,8 +452,14 @@ void Rtc::helper_work(HelperState& h) {
       ready_.store(true, std::memory_order_release);
     } else if (st == FilterStatus::rejected) {
       bump(rejects_);
-      std::fprintf(stderr, "aopredict-rtc[%s]: rejected filter: %s (%llu rejects in all)\n", cfg_.loop.c_str(),
-                   consumer_->last_reject(), (unsigned long long)rejects());
+      // Never silent, but at most ten lines a second (a publisher may flood the channel).
+      if (now >= h.next_reject_log) {
+        std::fprintf(stderr, "aopredict-rtc[%s]: rejected filter: %s (%llu rejects in all, +%llu)\n",
+                     cfg_.loop.c_str(), consumer_->last_reject(), (unsigned long long)rejects(),
+                     (unsigned long long)(rejects() - h.logged_rejects));
+        h.logged_rejects = rejects();
+        h.next_reject_log = now + std::chrono::milliseconds(100);
+      }
     } else if (st == FilterStatus::corrupt) {
       h.next_check = now;  // re-open at once
     }

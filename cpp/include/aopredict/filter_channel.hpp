@@ -180,7 +180,7 @@ class FilterConsumer {
   const FilterHeader* hdr_;
   int m_out_, m_in_, order_;
   std::uint32_t capacity_;
-  std::uint64_t slot_stride_, payload_offset_, total_size_;
+  std::uint64_t slot_stride_, payload_offset_;
   FilterChecks checks_;
   bool corrupt_ = false;
   char why_[160] = {};      // the last reject's reason

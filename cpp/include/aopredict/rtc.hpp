@@ -147,7 +147,7 @@ class Rtc {
   void publish_status(std::vector<std::uint32_t>& scratch);
   FilterChecks filter_checks() const noexcept;
   void on_timeout() noexcept;
-  void account(std::uint64_t index, std::uint64_t* flags) noexcept;
+  std::uint64_t account(std::uint64_t index, std::uint64_t* flags) noexcept;
   void reset_history() noexcept;
   static void bump(std::atomic<std::uint64_t>& c, std::uint64_t by = 1) noexcept {
     c.store(c.load(std::memory_order_relaxed) + by, std::memory_order_relaxed);
