@@ -369,8 +369,12 @@ A header changed after open makes reads raise RuntimeError (see `intact`).)")
   flags["clipped"] = std::uint64_t(aopredict::frame_clipped);
   flags["reset"] = std::uint64_t(aopredict::frame_reset);
   flags["stale"] = std::uint64_t(aopredict::frame_stale);
+  flags["unacked"] = std::uint64_t(aopredict::frame_unacked);
   mod.attr("FRAME_FLAGS") = flags;  // the validity word's bits (docs/rtc.md)
   mod.attr("FRAME_INVALID") = std::uint64_t(aopredict::kFrameInvalid);
+  mod.def("ack_word", &aopredict::ack_word, py::arg("newer_tag"), py::arg("older_tag"),
+          "A WFS frame's DM acknowledgement (its aux, read with dm_ack): the low 32 bits of the dm tag of the "
+          "command held for u(t-i), and in the high 32 bits that of u(t-i-1); 0 names the DM's zero.");
   mod.def("set_shm_group", &aopredict::set_shm_group, py::arg("gid"),
           "Segments created from now on get mode 0660 and group gid (-1: 0600), and open accepts no wider.");
   mod.def("shm_mode", &aopredict::shm_mode, "Mode of created segments, and the widest accepted at open.");

@@ -9,6 +9,7 @@ add_library(aopredict_core STATIC
   src/filter_channel.cpp
   src/npy.cpp
   src/frame_stream.cpp
+  src/command_history.cpp
   src/rtc.cpp
 )
 target_include_directories(aopredict_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

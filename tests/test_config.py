@@ -47,6 +47,7 @@ def test_defaults_are_passed_explicitly(tmp_path):
     assert float(flag(argv, "dc-gain-max")) == 4.0
     assert flag(argv, "adopt-filter") == "0"
     assert flag(argv, "frame-clock") == "stream"
+    assert flag(argv, "dm-ack") == "0" and flag(argv, "catch-up-frames") == "1"
     assert flag(argv, "group") == "-1"  # no group: the daemon's segments stay 0600
 
 
@@ -54,12 +55,12 @@ def test_each_new_key_maps_to_its_flag(tmp_path):
     name, gid = own_group()
     extra = (f'group = "{name}"\nstall_timeout_ms = 35\nstall_action = "zero"\n'
              'trainer_max_age_s = 2.5\nnoise_gain_max = 12.0\ndc_gain_max = 1.5\n'
-             'adopt_filter = true\nframe_clock = "tag"\n')
+             'adopt_filter = true\nframe_clock = "tag"\ndm_ack = true\ncatch_up_frames = 0\n')
     config = load_config(loop_file(tmp_path, extra))
     assert (config.group, config.gid, config.stall_timeout_ms, config.stall_action,
             config.trainer_max_age_s, config.noise_gain_max, config.dc_gain_max,
-            config.adopt_filter, config.frame_clock) == (
-        name, gid, 35, "zero", 2.5, 12.0, 1.5, True, "tag")
+            config.adopt_filter, config.frame_clock, config.dm_ack, config.catch_up_frames) == (
+        name, gid, 35, "zero", 2.5, 12.0, 1.5, True, "tag", True, 0)
     argv = daemon_command(config)
     assert flag(argv, "group") == str(gid)  # numeric, whatever the file says
     assert flag(argv, "stall-timeout-ms") == "35"
@@ -69,6 +70,7 @@ def test_each_new_key_maps_to_its_flag(tmp_path):
     assert float(flag(argv, "dc-gain-max")) == 1.5
     assert flag(argv, "adopt-filter") == "1"
     assert flag(argv, "frame-clock") == "tag"
+    assert flag(argv, "dm-ack") == "1" and flag(argv, "catch-up-frames") == "0"
     # A gid works as well as a name, and integers are accepted for the real-valued keys.
     config = load_config(loop_file(tmp_path, f"group = {gid}\ntrainer_max_age_s = 3\n"))
     argv = daemon_command(config)
@@ -94,6 +96,10 @@ def test_each_new_key_maps_to_its_flag(tmp_path):
     ("adopt_filter = 1", "loop.adopt_filter"),
     ('adopt_filter = "yes"', "loop.adopt_filter"),
     ('frame_clock = "wall"', "loop.frame_clock"),
+    ("dm_ack = 1", "loop.dm_ack"),
+    ("catch_up_frames = -1", "loop.catch_up_frames"),
+    ("catch_up_frames = 65", "loop.catch_up_frames"),
+    ("catch_up_frames = 1.0", "loop.catch_up_frames"),
     ("frame_clocks = 1", "frame_clocks"),  # unknown key, refused by name
 ])
 def test_bad_values_are_refused_by_key(tmp_path, line, key):

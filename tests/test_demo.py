@@ -40,5 +40,6 @@ def test_ctrl_c_stops_everything_and_leaves_nothing(loop, tmp_path):
     assert processes_naming(loop) == []
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert {"first_filter_s", "integrator_residual_nm", "predictive_residual_nm", "gain",
-            "frames", "missed_frames"} <= set(summary)
+            "frames", "missed_frames", "truth_frames", "spike_frames", "worst_frame_nm",
+            "caught_up_frames", "unacked_frames"} <= set(summary)
     assert summary["frames"] > 1000 and (tmp_path / "demo.png").exists()

@@ -161,7 +161,7 @@ def test_invalid_drop_fraction_refused(phase, bad):
         Plant(phases_nm=phase[:3], drop_fraction=bad)
 
 
-def test_pacer_uses_absolute_deadlines():
+def test_pacer_uses_absolute_deadlines_and_slips_after_a_stall():
     now = [10.0]
     slept = []
 
@@ -174,10 +174,18 @@ def test_pacer_uses_absolute_deadlines():
     # The overshoots do not accumulate: each deadline is t0 + t/rate.
     assert now[0] == pytest.approx(10.0 + 0.1 + 0.0002)
     assert max(lateness) == pytest.approx(0.0002)
-    now[0] += 0.005  # a 5 ms stall: the next frames start late, without sleeping
+    now[0] += 0.005  # a 5 ms stall: this frame starts late, without sleeping ...
     n = len(slept)
     assert pacer.wait(101) == pytest.approx(0.0052 - 0.001)
-    assert len(slept) == n
+    assert len(slept) == n and pacer.slipped_s == pytest.approx(0.0042)
+    # ... and the schedule slips: the next frame comes a full period later, not at once.
+    before = now[0]
+    assert pacer.wait(102) == pytest.approx(0.0002)
+    assert now[0] - before == pytest.approx(0.001 + 0.0002)
+    # Starting less than half a period late does not slip it.
+    now[0] += 0.0012
+    assert pacer.wait(103) == pytest.approx(0.0004)
+    assert pacer.slipped_s == pytest.approx(0.0042)
 
 
 # -- the shm glue, with an in-memory core ---------------------------------------------------
@@ -204,7 +212,7 @@ class FakeCore:
         class Writer:
             def write(self, values, tag=0, aux=0, source_ns=0):
                 seg.frame_counter += 1
-                seg.frames[seg.frame_counter] = (np.array(values, np.float32), tag)
+                seg.frames[seg.frame_counter] = (np.array(values, np.float32), tag, aux)
 
             frame_counter = property(lambda self: seg.frame_counter)
         return Writer()
@@ -281,8 +289,8 @@ def test_run_loop_with_fake_core_and_integrator_daemon(phase):
     commands = {}
     original = streams.publish
 
-    def publish_and_answer(t, wfs, residual):  # the "daemon" answers before the next frame
-        frame = original(t, wfs, residual)
+    def publish_and_answer(t, wfs, residual, held=(-1, -1)):  # answered before the next frame
+        frame = original(t, wfs, residual, held)
         k = frame - 1
         commands[k] = wfs + commands.get(k - 2, 0.0)  # POL integrator u = s + u(k − lag)
         fake.daemon_write(commands[k], tag=frame)
@@ -312,8 +320,8 @@ def test_run_with_drops_maps_every_answer_to_its_step(phase):
                   drop_fraction=0.1, seed=11)
     original = streams.publish
 
-    def publish_and_answer(t, wfs, residual):  # answers e = step + 1, known from the tag
-        frame = original(t, wfs, residual)
+    def publish_and_answer(t, wfs, residual, held=(-1, -1)):  # answers e = step + 1 (tag)
+        frame = original(t, wfs, residual, held)
         if frame is not None:
             assert wfs is not None and fake.segments["wfs"].frames[frame][1] == t
             fake.daemon_write(np.full(N, t + 1.0, np.float32), tag=frame)
@@ -340,6 +348,12 @@ def test_run_with_drops_maps_every_answer_to_its_step(phase):
         last = t + 1.0 if t in kept else last
         e.append(last)
     np.testing.assert_allclose(applied, [0.0, 0.0] + e, atol=1e-3)
+    # Each frame's DM acknowledgement names the frame whose answer (its step + 1) was applied.
+    for f in range(8, wfs.frame_counter + 1):
+        _, t, aux = wfs.frames[f]
+        newer = aux & 0xFFFFFFFF
+        assert applied[t] == pytest.approx(0.0 if newer == 0 else streams.step_of(newer) + 1.0,
+                                           abs=1e-3)
 
 
 def test_step_map_is_bounded():

@@ -39,8 +39,8 @@ class RecordingStreams(plant_mod.PlantStreams):
         super().__init__(*args, **kw)
         self.frame_of_step, self.residuals = [], []
 
-    def publish(self, t, wfs_nm, residual_nm):
-        frame = super().publish(t, wfs_nm, residual_nm)
+    def publish(self, t, wfs_nm, residual_nm, held_steps=(-1, -1)):
+        frame = super().publish(t, wfs_nm, residual_nm, held_steps)
         self.frame_of_step.append(0 if frame is None else frame)
         self.residuals.append(np.array(residual_nm, dtype=np.float32))
         return frame

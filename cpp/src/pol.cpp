@@ -32,7 +32,7 @@ float* PolReconstructor::command(int k) noexcept {
 }
 
 Status PolReconstructor::push(const float* residual, std::size_t n, const float* previous_command,
-                              std::size_t n_cmd, float* pol, std::size_t n_pol) noexcept {
+                              std::size_t n_cmd, float* pol, std::size_t n_pol, const float* applied) noexcept {
   if (!residual || !previous_command || !pol || n != std::size_t(m_) || n_pol != std::size_t(m_) ||
       n_cmd != std::size_t(n_act_))
     return Status::size_mismatch;
@@ -45,7 +45,9 @@ Status PolReconstructor::push(const float* residual, std::size_t n, const float*
   head_ = (head_ - 1 + depth_) % depth_;
   Vec(command(1), n_act_) = CVec(bad_cmd ? last : previous_command, n_act_);
 
-  if (f_ == 0.0f)
+  if (applied)
+    applied_ = CVec(applied, n_act_);
+  else if (f_ == 0.0f)
     applied_ = CVec(command(i_), n_act_);
   else
     applied_ = (1.0f - f_) * CVec(command(i_), n_act_) + f_ * CVec(command(i_ + 1), n_act_);

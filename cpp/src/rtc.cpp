@@ -39,6 +39,12 @@ std::vector<float> identity_filter(std::size_t n, std::size_t order) {
   return f;
 }
 
+constexpr double kMaxPolDelay = 1000;
+
+// Commands kept for the DM acknowledgement: those the exposure can name
+// (floor(pol_delay) + 2) plus a margin for a DM that holds an old one.
+int ack_depth(double pol_delay) { return 64 + 2 * (int(std::floor(pol_delay)) + 2); }
+
 RtcConfig checked(RtcConfig c) {
   require(c.n_wfs >= 1 && std::uint32_t(c.n_wfs) <= kShmMaxN, "n_wfs must be 1.." + std::to_string(kShmMaxN));
   if (c.n_act == 0) c.n_act = c.n_wfs;
@@ -51,7 +57,8 @@ RtcConfig checked(RtcConfig c) {
               filter_size <= kFilterMaxElems,
           "n_wfs * n_wfs * order exceeds the filter limit of " + std::to_string(kFilterMaxElems) + " values");
   require(std::isfinite(c.lag) && c.lag > 0, "lag must be > 0");
-  require(std::isfinite(c.pol_delay) && c.pol_delay >= 1, "pol_delay must be >= 1 frame");
+  require(std::isfinite(c.pol_delay) && c.pol_delay >= 1 && c.pol_delay <= kMaxPolDelay,
+          "pol_delay must be 1.." + std::to_string(int(kMaxPolDelay)) + " frames");
   require(std::isfinite(c.clip) && c.clip > 0, "command clip must be finite and > 0");
   const auto n = std::size_t(c.n_wfs), a = std::size_t(c.n_act);
   require(c.im.empty() || c.im.size() == n * a, "interaction matrix must be (n_wfs, n_act)");
@@ -66,6 +73,7 @@ RtcConfig checked(RtcConfig c) {
   require(c.stall_timeout_ms >= 1, "stall_timeout_ms must be >= 1");
   require(std::isfinite(c.trainer_max_age_s) && c.trainer_max_age_s >= 0, "trainer_max_age_s must be >= 0");
   require(c.noise_gain_max > 0 && c.dc_gain_max > 0, "noise_gain_max and dc_gain_max must be > 0");
+  require(c.catch_up_frames >= 0 && c.catch_up_frames <= 64, "catch_up_frames must be 0..64");
   if (c.filter.empty()) c.filter = identity_filter(n, std::size_t(c.order));
   return c;
 }
@@ -155,6 +163,9 @@ Rtc::Rtc(Streams st)
       prediction_(Eigen::VectorXf::Zero(cfg_.n_wfs)),
       command_(Eigen::VectorXf::Zero(cfg_.n_act)),
       previous_(Eigen::VectorXf::Zero(cfg_.n_act)),
+      sent_(cfg_.n_act, ack_depth(cfg_.pol_delay)),
+      acked_(Eigen::VectorXf::Zero(cfg_.n_act)),
+      zero_(Eigen::VectorXf::Zero(cfg_.n_act)),
       staging_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
       sample_t_(kSamples),
       sample_ns_(kSamples),
@@ -183,6 +194,7 @@ Rtc::Rtc(Streams st)
               {"DM stream errors", &dm_errors_}, {"telemetry stream errors", &telemetry_errors_},
               {"filter channel errors", &channel_errors_}, {"filter channel re-opened", &channel_reopens_},
               {"status stream errors", &status_errors_},
+              {"frames whose DM acknowledgement names no known command (POL from the delay model)", &unacked_},
               {"reverted to the identity filter (trainer silent)", &reverts_}};
   last_wfs_ = wfs_->frame_counter();  // start with the next frame, not the backlog
   start_ns_ = monotonic_ns();
@@ -231,6 +243,28 @@ std::uint64_t Rtc::account(std::uint64_t index, std::uint64_t* flags) noexcept {
   return k;
 }
 
+// The command a DM acknowledgement names: one sent (by its tag's low 32
+// bits), or, for tag 0 in the first frames, the DM's zero. Null if unknown.
+const float* Rtc::acked_command(std::uint32_t tag32) const noexcept {
+  if (tag32 != 0) return sent_.find(tag32);
+  const auto early = std::uint64_t(std::floor(cfg_.pol_delay)) + 2 + kAckZeroFrames;
+  return frames_.load(std::memory_order_relaxed) < early ? zero_.data() : nullptr;
+}
+
+// u_applied(t) from the WFS frame's acknowledgement (ack_word), weighted as
+// the delay model weighs u(t-i) and u(t-i-1); null if a command is unknown.
+const float* Rtc::acknowledged(std::uint64_t aux) noexcept {
+  const double f = cfg_.pol_delay - std::floor(cfg_.pol_delay);
+  const float* newer = acked_command(std::uint32_t(aux));
+  if (!newer) return nullptr;
+  using CVec = Eigen::Map<const Eigen::VectorXf>;
+  if (f == 0) return newer;
+  const float* older = acked_command(std::uint32_t(aux >> 32));
+  if (!older) return nullptr;
+  acked_.noalias() = float(1 - f) * CVec(newer, cfg_.n_act) + float(f) * CVec(older, cfg_.n_act);
+  return acked_.data();
+}
+
 void Rtc::on_timeout() noexcept {
   if (last_frame_ns_ == 0 || stalled_.load(std::memory_order_relaxed)) return;
   const std::uint64_t now = monotonic_ns();
@@ -243,12 +277,14 @@ void Rtc::on_timeout() noexcept {
     if (dm_->write(previous_.data(), a, last_wfs_, generation_.load(std::memory_order_relaxed), now,
                    frame_reset) != ShmStatus::ok)
       bump(dm_errors_);
+    sent_.record(last_wfs_, previous_.data());
   }
 }
 
 bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   const auto n = std::size_t(cfg_.n_wfs), a = std::size_t(cfg_.n_act);
   std::uint64_t counter = 0;
+  const bool waiting = wfs_->frame_counter() > last_wfs_;  // a frame came while we were busy
   const ShmStatus ws = wfs_->wait_next(last_wfs_, timeout, &counter, cfg_.wait);
   if (ws != ShmStatus::ok) {
     if (ws != ShmStatus::timeout) {  // an unusable stream answers at once: do not spin on it
@@ -260,9 +296,25 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
     on_timeout();
     return false;
   }
-  const std::uint64_t t_in = monotonic_ns();
+  std::uint64_t t_in = monotonic_ns();
   FrameMeta meta;
-  if (wfs_->read_latest(s_.data(), n, &meta) != ShmStatus::ok) {  // lapped or unusable: counted, skipped
+  // Late (frames unhandled before the newest): those within catch_up_frames of
+  // it first, in order, but at most catch_up_frames running, so that an
+  // overloaded loop cannot stay behind.
+  const std::uint64_t behind = counter > last_wfs_ + 1 ? counter - last_wfs_ - 1 : 0;
+  const auto room = std::uint64_t(cfg_.catch_up_frames - catch_up_run_);
+  const std::uint64_t next = counter - std::min(behind, room);
+  ShmStatus rs = next < counter ? wfs_->read_frame(next, s_.data(), n, &meta) : ShmStatus::no_frame;
+  if (rs == ShmStatus::ok) {
+    ++catch_up_run_;
+    bump(caught_up_);
+  } else {
+    catch_up_run_ = 0;
+    rs = wfs_->read_latest(s_.data(), n, &meta);
+  }
+  // A frame that was there before we waited is timed from its writing, not from our wake.
+  if (waiting && meta.time_ns != 0 && meta.time_ns < t_in) t_in = meta.time_ns;
+  if (rs != ShmStatus::ok) {  // lapped or unusable: counted, skipped
     bump(wfs_errors_);
     last_wfs_ = counter;
     on_timeout();  // no usable frame for stall_timeout_ms is a stall, whatever the counter does
@@ -285,7 +337,12 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   // 2. POL w(t) = s(t) + IM . u_applied(t), into the telemetry record.
   float* w = record_.data();
   if (good) {
-    pol_.push(s_.data(), n, previous_.data(), a, w, n);
+    const float* applied = nullptr;
+    if (cfg_.dm_ack && !(applied = acknowledged(meta.aux))) {
+      flags |= frame_unacked;
+      bump(unacked_);
+    }
+    pol_.push(s_.data(), n, previous_.data(), a, w, n, applied);
   } else {
     flags |= frame_replaced;
     pol_.hold(previous_.data(), a);
@@ -318,6 +375,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   // 6. DM stream.
   const std::uint64_t gen = generation_.load(std::memory_order_relaxed);
   if (dm_->write(command_.data(), a, meta.frame, gen, t_in, flags) != ShmStatus::ok) bump(dm_errors_);
+  sent_.record(meta.frame, command_.data());
   const std::uint64_t t_out = monotonic_ns();
   // 7. Telemetry [POL | command].
   std::memcpy(record_.data() + n, command_.data(), a * sizeof(float));
@@ -558,6 +616,9 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_channel_reopens] = double(channel_reopens());
   v[st_status_errors] = double(status_errors());
   v[st_trainer_max_age_s] = cfg_.trainer_max_age_s;
+  v[st_dm_ack] = cfg_.dm_ack ? 1 : 0;
+  v[st_unacked] = double(unacked());
+  v[st_caught_up] = double(caught_up());
   if (status_.write(v, kStatusFields) != ShmStatus::ok) bump(status_errors_);
 }
 

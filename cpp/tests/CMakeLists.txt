@@ -9,12 +9,13 @@ add_executable(test_shm_stream test_shm_stream.cpp)
 add_executable(test_filter_channel test_filter_channel.cpp)
 add_executable(test_rtc test_rtc.cpp)
 add_executable(test_rtc_faults test_rtc_faults.cpp)
+add_executable(test_rtc_late test_rtc_late.cpp)
 # Hostile other processes: headers rewritten, segments truncated, foreign owners.
 add_executable(test_shm_hostile test_shm_hostile.cpp)
 # The shared-memory suites carry the ctest label "shm": make ctest-tsan builds
 # only these and runs them under ThreadSanitizer (ctest -L shm).
 set(AOPREDICT_SHM_TESTS test_shm_stream test_filter_channel test_shm_hostile)
-foreach(t test_predictor test_pol test_shm_stream test_filter_channel test_rtc test_rtc_faults test_shm_hostile)
+foreach(t test_predictor test_pol test_shm_stream test_filter_channel test_rtc test_rtc_faults test_rtc_late test_shm_hostile)
   target_link_libraries(${t} PRIVATE aopredict_core GTest::gtest_main)
   target_compile_options(${t} PRIVATE ${AOPREDICT_TEST_FLAGS})
   if(t IN_LIST AOPREDICT_SHM_TESTS)

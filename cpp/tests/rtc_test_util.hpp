@@ -4,9 +4,15 @@
 // numbers and tags (what a stream adapter delivers, gaps included).
 #include <unistd.h>
 
+#include <gtest/gtest.h>
+
+#include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstdint>
+#include <memory>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "aopredict/frame_stream.hpp"
@@ -46,15 +52,28 @@ inline std::vector<float> identity_filter(int n, int order, float gain = 1.f) {
   return f;
 }
 
-// The newest delivered frame, with the frame number and tag given.
+// The delivered frames, with the frame number and tag given; the newest is
+// read_latest's, and the last 64 can be read by number.
 struct MemorySource final : FrameSource {
   std::uint32_t n_;
   std::vector<float> values;
   FrameMeta meta;
+  std::vector<std::pair<std::vector<float>, FrameMeta>> history;
   explicit MemorySource(std::uint32_t n) : n_(n), values(n, 0.f) {}
-  void deliver(const std::vector<float>& v, std::uint64_t frame, std::uint64_t tag) {
+  void deliver(const std::vector<float>& v, std::uint64_t frame, std::uint64_t tag, std::uint64_t aux = 0) {
     values = v;
-    meta.frame = frame, meta.tag = tag;
+    meta.frame = frame, meta.tag = tag, meta.aux = aux;
+    history.emplace_back(v, meta);  // a test source may allocate
+    if (history.size() > 64) history.erase(history.begin());
+  }
+  ShmStatus read_frame(std::uint64_t frame, float* out, std::size_t n, FrameMeta* m) noexcept override {
+    for (const auto& h : history)
+      if (h.second.frame == frame && n == n_) {
+        for (std::size_t i = 0; i < n; ++i) out[i] = h.first[i];
+        *m = h.second;
+        return ShmStatus::ok;
+      }
+    return ShmStatus::no_frame;
   }
   std::uint32_t n() const noexcept override { return n_; }
   std::uint64_t frame_counter() const noexcept override { return meta.frame; }
@@ -85,6 +104,134 @@ struct MemorySink final : FrameSink {
                   std::uint64_t flags) noexcept override {
     written.push_back({std::vector<float>(d, d + n), tag, flags});  // a test sink may allocate
     return ShmStatus::ok;
+  }
+};
+
+// The DM of a Bench: its true delay in frames, and what the daemon is told.
+struct DmModel {
+  double delay = 2.0;      // u_applied(t) = (1-f) e(t-i) + f e(t-i-1), i = floor(delay)
+  double pol_delay = 2.0;  // the daemon's pol_delay
+  bool ack = false;        // the daemon's dm_ack; the WFS frames always carry the acknowledgement
+  int catch_up_frames = 1;  // the daemon's catch_up_frames
+};
+
+// A bench around an Rtc on in-memory streams: phase phi(t) (smooth, known),
+// WFS s(t) = phi(t) - g u_applied(t) with IM = g I, e(k) the command
+// answering step k, or e(k-1) if step k was never answered (a lost frame) or
+// its answer came too late (the DM holds). Each WFS frame's aux is the DM
+// acknowledgement (ack_word) of what it held. POL must then equal phi exactly.
+struct Bench {
+  static constexpr int n = 6;
+  static constexpr float g = 0.7f;
+  RtcConfig cfg;
+  DmModel dm_model;
+  MemorySource* wfs;
+  MemorySink *dm, *tel;
+  std::unique_ptr<Rtc> rtc;
+  std::vector<std::vector<float>> e;  // e(k), per step
+  std::vector<std::uint64_t> e_tag;   // the dm tag of e(k) (0: the DM's zero)
+  std::uint64_t frame_no = 0;         // frames delivered (stream frame numbers)
+  int t = 0;                          // plant step
+
+  Bench(const std::string& loop, int order, RtcConfig::Clock clock, std::vector<float> filter = {},
+        DmModel model = {})
+      : cfg(base_config(loop, n, order)), dm_model(model) {
+    cfg.pol_delay = model.pol_delay;
+    cfg.dm_ack = model.ack;
+    cfg.catch_up_frames = model.catch_up_frames;
+    cfg.frame_clock = clock;
+    cfg.im.assign(n * n, 0.f);
+    for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = g;
+    cfg.filter = std::move(filter);
+    auto src = std::make_unique<MemorySource>(n);
+    auto d = std::make_unique<MemorySink>(n);
+    auto te = std::make_unique<MemorySink>(2 * n);
+    wfs = src.get(), dm = d.get(), tel = te.get();
+    rtc = std::make_unique<Rtc>(cfg, std::move(src), std::move(d), std::move(te));
+  }
+  static std::vector<float> phi(int step) {
+    std::vector<float> p(n);
+    for (int i = 0; i < n; ++i) p[std::size_t(i)] = 100.f * std::sin(0.05f * float(step) + float(i)) + 3.f * float(i);
+    return p;
+  }
+  const std::vector<float>& command(int k) const {
+    static const std::vector<float> zero(n, 0.f);
+    return k < 0 ? zero : e[std::size_t(k)];
+  }
+  std::uint64_t tag(int k) const { return k < 0 ? 0 : e_tag[std::size_t(k)]; }
+  // e(t) := values, sent with this dm tag (the step's outcome).
+  void record(const std::vector<float>& values, std::uint64_t dm_tag) {
+    e.push_back(values);
+    e_tag.push_back(dm_tag);
+  }
+  // Advance one step; deliver the WFS frame unless dropped. A late answer is
+  // written by the daemon but never applied.
+  // s(step), from the commands recorded so far.
+  std::vector<float> wfs_frame(int step) const {
+    const auto p = phi(step);
+    const int i0 = int(std::floor(dm_model.delay));
+    const float f = float(dm_model.delay - i0);
+    const auto &u0 = command(step - i0), &u1 = command(step - i0 - 1);
+    std::vector<float> s(n);
+    for (int i = 0; i < n; ++i) {
+      const float u = (1.f - f) * u0[std::size_t(i)] + f * u1[std::size_t(i)];
+      s[std::size_t(i)] = p[std::size_t(i)] - g * u;
+    }
+    return s;
+  }
+  void step(bool dropped = false, bool late = false) {
+    const auto s = wfs_frame(t);
+    const int i0 = int(std::floor(dm_model.delay));
+    const std::size_t before = dm->written.size();
+    if (!dropped) {
+      ++frame_no;
+      const bool tag_clock = cfg.frame_clock == RtcConfig::Clock::tag;
+      // Stream clock: a lost frame is a jump of the stream's frame number; tag
+      // clock: the stream numbers frames consecutively, the tag is the step.
+      wfs->deliver(s, tag_clock ? frame_no : std::uint64_t(t) + 1, std::uint64_t(t) + 1,
+                   ack_word(tag(t - i0), tag(t - i0 - 1)));
+      EXPECT_TRUE(rtc->step(std::chrono::nanoseconds(0)));
+    }
+    if (dm->written.size() > before && !late) record(dm->written.back().values, dm->written.back().tag);
+    else record(command(t - 1), tag(t - 1));
+    ++t;
+  }
+  // `frames` plant steps whose frames all arrive before the daemon wakes (it
+  // was late), then the daemon handles what it will; an answer to a step is
+  // applied if it came (in time while frames <= floor(delay)).
+  void step_late_wake(int frames = 2) {
+    const int i0 = int(std::floor(dm_model.delay));
+    if (frames > i0) ADD_FAILURE() << "the frames of a late wake must not depend on each other's answers";
+    std::vector<std::vector<float>> s;
+    for (int j = 0; j < frames; ++j) s.push_back(wfs_frame(t + j));
+    const std::size_t before = dm->written.size();
+    for (int j = 0; j < frames; ++j) {
+      ++frame_no;
+      wfs->deliver(s[std::size_t(j)], std::uint64_t(t + j) + 1, std::uint64_t(t + j) + 1,
+                   ack_word(tag(t + j - i0), tag(t + j - i0 - 1)));
+    }
+    while (rtc->step(std::chrono::nanoseconds(0))) {}
+    for (int j = 0; j < frames; ++j, ++t) {
+      const Written* answer = nullptr;
+      for (std::size_t w = before; w < dm->written.size(); ++w)
+        if (dm->written[w].tag == std::uint64_t(t) + 1) answer = &dm->written[w];
+      if (answer) record(answer->values, answer->tag);
+      else record(command(t - 1), tag(t - 1));
+    }
+  }
+  const Written& last_telemetry() const { return tel->written.back(); }
+  // The largest |POL - phi| of the last telemetry frame.
+  float pol_error(int step_index) const {
+    const auto p = phi(step_index);
+    const auto& w = last_telemetry().values;
+    float worst = 0.f;
+    for (int i = 0; i < n; ++i) worst = std::max(worst, std::abs(w[std::size_t(i)] - p[std::size_t(i)]));
+    return worst;
+  }
+  void expect_pol_is_phi(int step_index, const char* what) const {
+    const auto p = phi(step_index);
+    const auto& w = last_telemetry().values;
+    for (int i = 0; i < n; ++i) EXPECT_NEAR(w[std::size_t(i)], p[std::size_t(i)], 2e-3f) << what << ", element " << i;
   }
 };
 

@@ -258,16 +258,17 @@ TEST(NoAlloc, StreamCallsAllocateNothing) {
 
 // Rtc::step on shm streams through every path: normal frames, a gap filled,
 // a gap that resets, bad frames, clipped commands, a stall (safe state zero)
-// and its resume, a filter swap.
-TEST(NoAlloc, RtcStepAllocatesNothing) {
+// and its resume, a filter swap; with dm_ack, acknowledgements known and not.
+void rtc_step_allocates_nothing(bool dm_ack) {
   using namespace aopredict;
-  const std::string loop = "gnar" + std::to_string(getpid());
+  const std::string loop = "gnar" + std::to_string(getpid()) + (dm_ack ? "a" : "");
   for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(loop, s);
   constexpr int n = 20, order = 3;
   auto wfs = ShmWriter::create(loop, "wfs", n, 64);
   RtcConfig cfg;
   cfg.loop = loop, cfg.n_wfs = n, cfg.order = order, cfg.clip = 5.f;
   cfg.stall_timeout_ms = 1, cfg.stall_action = RtcConfig::StallAction::zero;
+  cfg.dm_ack = dm_ack, cfg.pol_delay = dm_ack ? 2.5 : 2.0;
   cfg.im.assign(std::size_t(n) * n, 0.f);
   for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = 0.5f;
   Rtc rtc(cfg);
@@ -281,12 +282,15 @@ TEST(NoAlloc, RtcStepAllocatesNothing) {
   frames[7][0] = 100.f;  // clipped
   long handled = 0;
   for (int round = 0; round < 3; ++round) {
-    pub.publish(filt.data(), filt.size(), 2.0, 2.0);
+    pub.publish(filt.data(), filt.size(), 2.0, cfg.pol_delay);
     rtc.helper_tick();  // verified and staged: swapped at the next frame
     const Counts c = count_in([&] {
       for (int t = 0; t < 300; ++t) {
         const int burst = t % 50 == 10 ? 2 : t % 50 == 30 ? order + 3 : 1;  // gaps of 1 and order + 2
-        for (int b = 0; b < burst; ++b) wfs.write(frames[std::size_t(t) % frames.size()].data(), n);
+        for (int b = 0; b < burst; ++b) {
+          const std::uint64_t f = wfs.frame_counter();  // frames f-1, f-2: answered unless in a gap
+          wfs.write(frames[std::size_t(t) % frames.size()].data(), n, f + 1, ack_word(f - 1, f - 2));
+        }
         handled += rtc.step(std::chrono::seconds(1));
       }
       // A stall: timeouts past stall_timeout_ms, then the resume.
@@ -307,7 +311,13 @@ TEST(NoAlloc, RtcStepAllocatesNothing) {
   EXPECT_EQ(rtc.stalls(), 3u);
   EXPECT_GT(rtc.bad(), 0u);
   EXPECT_GT(rtc.clipped(), 0u);
+  if (dm_ack) {
+    EXPECT_GT(rtc.unacked(), 0u);
+  }
   for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(loop, s);
 }
+
+TEST(NoAlloc, RtcStepAllocatesNothing) { rtc_step_allocates_nothing(false); }
+TEST(NoAlloc, RtcStepWithDmAckAllocatesNothing) { rtc_step_allocates_nothing(true); }
 
 }  // namespace

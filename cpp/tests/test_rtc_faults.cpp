@@ -33,72 +33,7 @@ using rtctest::Loop;
 using rtctest::MemorySink;
 using rtctest::MemorySource;
 
-namespace {
-
-// A bench around an Rtc on in-memory streams: phase phi(t) (smooth, known),
-// WFS s(t) = phi(t) - g u_applied(t) with IM = g I, u_applied(t) = e(t - 2),
-// e(k) the command answering step k, or e(k-1) if step k was never answered
-// (a lost frame: the DM holds). POL must then equal phi exactly.
-struct Bench {
-  static constexpr int n = 6;
-  static constexpr float g = 0.7f;
-  RtcConfig cfg;
-  MemorySource* wfs;
-  MemorySink *dm, *tel;
-  std::unique_ptr<Rtc> rtc;
-  std::vector<std::vector<float>> e;  // e(k), per step
-  std::uint64_t frame_no = 0;         // frames delivered (stream frame numbers)
-  int t = 0;                          // plant step
-
-  Bench(const std::string& loop, int order, RtcConfig::Clock clock, std::vector<float> filter = {})
-      : cfg(base_config(loop, n, order)) {
-    cfg.pol_delay = 2.0;
-    cfg.frame_clock = clock;
-    cfg.im.assign(n * n, 0.f);
-    for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = g;
-    cfg.filter = std::move(filter);
-    auto src = std::make_unique<MemorySource>(n);
-    auto d = std::make_unique<MemorySink>(n);
-    auto te = std::make_unique<MemorySink>(2 * n);
-    wfs = src.get(), dm = d.get(), tel = te.get();
-    rtc = std::make_unique<Rtc>(cfg, std::move(src), std::move(d), std::move(te));
-  }
-  static std::vector<float> phi(int step) {
-    std::vector<float> p(n);
-    for (int i = 0; i < n; ++i) p[std::size_t(i)] = 100.f * std::sin(0.05f * float(step) + float(i)) + 3.f * float(i);
-    return p;
-  }
-  const std::vector<float>& command(int k) const {
-    static const std::vector<float> zero(n, 0.f);
-    return k < 0 ? zero : e[std::size_t(k)];
-  }
-  // Advance one step; deliver the WFS frame unless dropped. Returns the POL written, if any.
-  void step(bool dropped = false) {
-    const auto p = phi(t);
-    const auto& u = command(t - 2);
-    std::vector<float> s(n);
-    for (int i = 0; i < n; ++i) s[std::size_t(i)] = p[std::size_t(i)] - g * u[std::size_t(i)];
-    const std::size_t before = dm->written.size();
-    if (!dropped) {
-      ++frame_no;
-      const bool tag_clock = cfg.frame_clock == RtcConfig::Clock::tag;
-      // Stream clock: a lost frame is a jump of the stream's frame number; tag
-      // clock: the stream numbers frames consecutively, the tag is the step.
-      wfs->deliver(s, tag_clock ? frame_no : std::uint64_t(t) + 1, std::uint64_t(t) + 1);
-      EXPECT_TRUE(rtc->step(0ns));
-    }
-    e.push_back(dm->written.size() > before ? dm->written.back().values : command(t - 1));
-    ++t;
-  }
-  const rtctest::Written& last_telemetry() const { return tel->written.back(); }
-  void expect_pol_is_phi(int step_index, const char* what) const {
-    const auto p = phi(step_index);
-    const auto& w = last_telemetry().values;
-    for (int i = 0; i < n; ++i) EXPECT_NEAR(w[std::size_t(i)], p[std::size_t(i)], 2e-3f) << what << ", element " << i;
-  }
-};
-
-}  // namespace
+using rtctest::Bench;
 
 class RtcGaps : public ::testing::TestWithParam<RtcConfig::Clock> {};
 
@@ -170,7 +105,7 @@ TEST(RtcValidity, ReplacedFrameIsFlagged) {
   std::vector<float> s(Bench::n, NAN);
   b.wfs->deliver(s, std::uint64_t(b.t) + 1, std::uint64_t(b.t) + 1);
   ASSERT_TRUE(b.rtc->step(0ns));
-  b.e.push_back(b.dm->written.back().values);
+  b.record(b.dm->written.back().values, b.dm->written.back().tag);
   ++b.t;
   EXPECT_TRUE(b.last_telemetry().flags & frame_replaced);
   for (float v : b.dm->written.back().values) EXPECT_TRUE(std::isfinite(v));
@@ -232,7 +167,7 @@ TEST_P(RtcStall, SafeStateThenResetOnResume) {
     EXPECT_EQ(b.dm->written.size(), dm_before);
   }
   // The bench ran on without WFS frames while the DM held its command.
-  for (int k = 0; k < 3; ++k) b.e.push_back(held), ++b.t;
+  for (int k = 0; k < 3; ++k) b.record(held, b.tag(b.t - 1)), ++b.t;
   b.step();
   EXPECT_FALSE(b.rtc->stalled());
   EXPECT_TRUE(b.last_telemetry().flags & frame_reset);
@@ -263,7 +198,7 @@ TEST(RtcStallBad, OnlyBadFramesReachTheSafeState) {
     const std::size_t before = b.dm->written.size();
     EXPECT_TRUE(b.rtc->step(0ns));
     if (b.rtc->stalled()) commands_after_stall += b.dm->written.size() - before;
-    b.e.push_back(b.dm->written.back().values);  // what the DM holds (zero once stalled)
+    b.record(b.dm->written.back().values, b.dm->written.back().tag);  // what the DM holds (zero once stalled)
     ++b.t;
     std::this_thread::sleep_for(1ms);
   }
@@ -271,7 +206,7 @@ TEST(RtcStallBad, OnlyBadFramesReachTheSafeState) {
   EXPECT_EQ(b.rtc->stalls(), 1u);
   EXPECT_EQ(commands_after_stall, 1u) << "one zero command, then none while the frames are bad";
   for (float v : b.dm->written.back().values) EXPECT_EQ(v, 0.f);
-  for (int k = 0; k < 3; ++k) b.e.push_back(std::vector<float>(Bench::n, 0.f)), ++b.t;
+  for (int k = 0; k < 3; ++k) b.record(std::vector<float>(Bench::n, 0.f), b.tag(b.t - 1)), ++b.t;
   b.step();
   EXPECT_FALSE(b.rtc->stalled());
   EXPECT_TRUE(b.last_telemetry().flags & frame_reset);

@@ -25,6 +25,9 @@ class FrameSource {
                               WaitMode mode) noexcept = 0;
   // Copy the newest frame (n values) and its metadata.
   virtual ShmStatus read_latest(float* out, std::size_t n, FrameMeta* meta) noexcept = 0;
+  // Copy frame number `frame` if the source still holds it (overwritten or
+  // no_frame otherwise; a source without history always says no_frame).
+  virtual ShmStatus read_frame(std::uint64_t, float*, std::size_t, FrameMeta*) noexcept { return ShmStatus::no_frame; }
   // Called after a second without frames: reconnect if the producer restarted.
   virtual void reconnect() noexcept {}
 };
@@ -53,6 +56,9 @@ class ShmFrameSource final : public FrameSource {
   }
   ShmStatus read_latest(float* out, std::size_t n, FrameMeta* meta) noexcept override {
     return reader_->read_latest(out, n, meta);
+  }
+  ShmStatus read_frame(std::uint64_t frame, float* out, std::size_t n, FrameMeta* meta) noexcept override {
+    return reader_->read_frame(frame, out, n, meta);
   }
   void reconnect() noexcept override;
 

@@ -22,8 +22,10 @@ class PolReconstructor {
   // Writes pol (n_pol == m). Wrong size / null: size_mismatch, no state change.
   // A non-finite command is replaced by the last stored one (the DM holds
   // it); a non-finite command or residual returns bad_frame (pol written).
+  // applied (n_act values, optional): the u_applied(t) the DM acknowledged,
+  // used instead of the delay model; the command history advances all the same.
   Status push(const float* residual, std::size_t n, const float* previous_command, std::size_t n_cmd,
-              float* pol, std::size_t n_pol) noexcept;
+              float* pol, std::size_t n_pol, const float* applied = nullptr) noexcept;
 
   // A frame passed without a WFS measurement while the DM held `command`
   // (n_cmd == n_act): the command history advances one step with it.

@@ -3,11 +3,14 @@
 //
 // Per WFS frame, on the real-time thread (no allocation, lock or syscall
 // other than the stream's wait, futex wakes and clock reads):
-//   wait for a WFS frame -> account for missed frames (the command history
+//   wait for a WFS frame (the newest, or an older unhandled one within
+//   catch_up_frames of it) -> account for missed frames (the command history
 //   advances with what the DM held; the POL history is filled by linear
 //   interpolation for gaps of up to `order` frames, reset beyond) -> POL
-//   reconstruction -> predict (F_0 . w(t) plus the prepared partial sum) ->
-//   command = CM . prediction, clipped -> DM stream -> telemetry [POL,
+//   reconstruction (u_applied from the DM's acknowledgement when dm_ack is
+//   on) -> predict (F_0 . w(t) plus the prepared partial sum) ->
+//   command = CM . prediction, clipped -> DM stream (and the command history
+//   a DM acknowledgement is read against) -> telemetry [POL,
 //   command] with the frame's validity flags -> swap in a verified filter, if
 //   one is ready -> prepare the partial sum for the next frame.
 // WFS silent for stall_timeout_ms: the safe state (hold the last command, or
@@ -27,6 +30,7 @@
 
 #include <Eigen/Core>
 
+#include "aopredict/command_history.hpp"
 #include "aopredict/filter_channel.hpp"
 #include "aopredict/filter_matrix.hpp"
 #include "aopredict/frame_stream.hpp"
@@ -62,7 +66,27 @@ struct RtcConfig {
   double noise_gain_max = 50;    // filter checks (FilterChecks)
   double dc_gain_max = 4;
   bool adopt_filter = false;  // use a filter published on the channel before the daemon started
+  // DM acknowledgement: each WFS frame's aux names the commands the DM held
+  // during its exposure (kAck*), and POL uses them instead of the delay model
+  // (docs/rtc.md, "DM acknowledgement").
+  bool dm_ack = false;
+  // Woken with frames older than the newest unhandled (the daemon was late):
+  // handle the last this many of them in order before the newest, instead of
+  // skipping them, and never more than this many in a row (0: always the
+  // newest). Their answers can still reach a DM whose delay has not run out
+  // (docs/rtc.md, "Frames handled late").
+  int catch_up_frames = 1;
 };
+
+// A WFS frame's aux with dm_ack: the low 32 bits of the dm-stream tag of the
+// command the DM held for u(t-i), and in the high 32 bits that of u(t-i-1)
+// (read only for a fractional pol_delay); i = floor(pol_delay). 0: the DM's
+// zero, no command yet (accepted only in the first kAckZeroFrames frames
+// after start plus the delay).
+inline constexpr std::uint64_t ack_word(std::uint64_t newer_tag, std::uint64_t older_tag) noexcept {
+  return (newer_tag & 0xffffffffu) | (older_tag << 32);
+}
+inline constexpr int kAckZeroFrames = 16;
 
 // Indices of the float64 values of the status stream.
 enum StatusField : int {
@@ -70,14 +94,15 @@ enum StatusField : int {
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
   st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors, st_trainer_max_age_s,
-  kStatusFields
+  st_dm_ack, st_unacked, st_caught_up, kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
 inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "frames", "missed_frames", "bad_frames", "generation", "rejects", "swaps", "p50_us", "p99_us", "p999_us",
     "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
     "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
-    "telemetry_errors", "channel_errors", "channel_reopens", "status_errors", "trainer_max_age_s"};
+    "telemetry_errors", "channel_errors", "channel_reopens", "status_errors", "trainer_max_age_s",
+    "dm_ack", "unacked", "caught_up"};
 
 // Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
 // filter state never drops into the slow denormal path.
@@ -126,6 +151,10 @@ class Rtc {
   std::uint64_t channel_errors() const noexcept { return channel_errors_.load(std::memory_order_relaxed); }
   std::uint64_t channel_reopens() const noexcept { return channel_reopens_.load(std::memory_order_relaxed); }
   std::uint64_t status_errors() const noexcept { return status_errors_.load(std::memory_order_relaxed); }
+  // Frames whose DM acknowledgement named no known command (dm_ack only).
+  std::uint64_t unacked() const noexcept { return unacked_.load(std::memory_order_relaxed); }
+  // Frames handled after a newer one had arrived (catch_up_frames).
+  std::uint64_t caught_up() const noexcept { return caught_up_.load(std::memory_order_relaxed); }
   const RtcConfig& config() const noexcept { return cfg_; }
   // Run the helper's work once on the calling thread (tests: poll the
   // channel, check its segment, publish status). Not while the helper runs.
@@ -149,6 +178,8 @@ class Rtc {
   void on_timeout() noexcept;
   std::uint64_t account(std::uint64_t index, std::uint64_t* flags) noexcept;
   void reset_history() noexcept;
+  const float* acknowledged(std::uint64_t aux) noexcept;
+  const float* acked_command(std::uint32_t tag32) const noexcept;
   static void bump(std::atomic<std::uint64_t>& c, std::uint64_t by = 1) noexcept {
     c.store(c.load(std::memory_order_relaxed) + by, std::memory_order_relaxed);
   }
@@ -166,9 +197,12 @@ class Rtc {
   std::vector<float> s_, record_;            // WFS frame, [POL | command]
   std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL
   Eigen::VectorXf prediction_, command_, previous_;
+  CommandHistory sent_;           // commands written to dm, by tag (dm_ack)
+  Eigen::VectorXf acked_, zero_;  // the acknowledged u_applied(t); the DM's zero
   std::uint64_t last_wfs_ = 0;     // newest WFS stream frame number handled (what wait_next follows)
   std::uint64_t last_index_ = 0;   // its number on the frame clock
   bool have_frame_ = false;        // a frame handled since start or reset
+  int catch_up_run_ = 0;           // older frames handled in a row (catch_up_frames)
   std::uint64_t last_frame_ns_ = 0;
   std::uint64_t pending_flags_ = 0;  // flags for the next frame (filter swapped)
   std::vector<float> identity_;      // the integrator, for a revert (empty if reverts are off)
@@ -191,6 +225,7 @@ class Rtc {
   std::atomic<bool> stalled_{false};
   std::atomic<std::uint64_t> rejects_{0}, accepted_{0}, reverts_{0}, channel_errors_{0}, channel_reopens_{0};
   std::atomic<std::uint64_t> status_errors_{0};  // helper thread only
+  std::atomic<std::uint64_t> unacked_{0}, caught_up_{0};
   std::atomic<std::uint64_t> accepted_ns_{0};  // when the filter in use was verified (0: not from the channel)
   std::uint64_t start_ns_ = 0;
   std::unique_ptr<HelperState> helper_state_;

@@ -23,6 +23,10 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     adopt_filter = false     # true: use a filter published before the daemon started
     frame_clock = "stream"   # count frames by WFS "stream" number, or by the plant's "tag"
                              # (sees frames the camera dropped)
+    dm_ack = false           # true: the WFS frame's aux names the commands the DM held
+                             # (docs/rtc.md, "DM acknowledgement"); POL uses them
+    catch_up_frames = 1      # woken late: handle up to this many frames before the newest
+                             # in order instead of skipping them (0: always the newest)
 
     [matrices]
     interaction = "im.fits"  # (n_wfs, n_act); default identity
@@ -59,7 +63,8 @@ from ..filter import Filter
 
 _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_clip", "wait",
               "cpu", "priority", "telemetry_slots", "group", "stall_timeout_ms", "stall_action",
-              "trainer_max_age_s", "noise_gain_max", "dc_gain_max", "adopt_filter", "frame_clock"}
+              "trainer_max_age_s", "noise_gain_max", "dc_gain_max", "adopt_filter", "frame_clock",
+              "dm_ack", "catch_up_frames"}
 _MATRIX_KEYS = {"interaction", "control", "filter"}
 
 
@@ -86,6 +91,8 @@ class LoopConfig:
     dc_gain_max: float = 4.0
     adopt_filter: bool = False
     frame_clock: str = "stream"
+    dm_ack: bool = False
+    catch_up_frames: int = 1
     interaction: Path | None = None
     control: Path | None = None
     filter: Path | None = None
@@ -103,8 +110,9 @@ class LoopConfig:
             raise ValueError(f"loop.command_clip must be finite and > 0, got {self.command_clip!r}")
         if not (math.isfinite(self.lag) and self.lag > 0):
             raise ValueError(f"loop.lag must be > 0, got {self.lag!r}")
-        if self.pol_delay is not None and not (math.isfinite(self.pol_delay) and self.pol_delay >= 1):
-            raise ValueError(f"loop.pol_delay must be >= 1 frame, got {self.pol_delay!r}")
+        if self.pol_delay is not None and not (math.isfinite(self.pol_delay)
+                                               and 1 <= self.pol_delay <= 1000):
+            raise ValueError(f"loop.pol_delay must be 1..1000 frames, got {self.pol_delay!r}")
         if self.wait not in ("futex", "spin"):
             raise ValueError(f'loop.wait must be "futex" or "spin", got {self.wait!r}')
         self._check_daemon_settings()
@@ -125,8 +133,12 @@ class LoopConfig:
             value = getattr(self, key)
             if not (_is_real(value) and value > 0):
                 raise ValueError(f"loop.{key} must be finite and > 0, got {value!r}")
-        if not isinstance(self.adopt_filter, bool):
-            raise ValueError(f"loop.adopt_filter must be true or false, got {self.adopt_filter!r}")
+        for key in ("adopt_filter", "dm_ack"):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"loop.{key} must be true or false, got {getattr(self, key)!r}")
+        if not _is_int(self.catch_up_frames) or not 0 <= self.catch_up_frames <= 64:
+            raise ValueError(f"loop.catch_up_frames must be an integer 0..64, "
+                             f"got {self.catch_up_frames!r}")
         if self.frame_clock not in ("stream", "tag"):
             raise ValueError(f'loop.frame_clock must be "stream" or "tag", '
                              f"got {self.frame_clock!r}")
@@ -332,6 +344,8 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
             "--dc-gain-max", repr(float(config.dc_gain_max)),
             "--adopt-filter", "1" if config.adopt_filter else "0",
             "--frame-clock", config.frame_clock,
+            "--dm-ack", "1" if config.dm_ack else "0",
+            "--catch-up-frames", str(config.catch_up_frames),
             "--group", str(-1 if config.gid is None else config.gid)]
     matrices = {
         "im": config.interaction and _fits_matrix(config.interaction, (n, a), "interaction matrix"),

@@ -143,7 +143,7 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
     # the trainer's solves must never delay a frame. The plant's tag is its step index, so
     # with frame_clock "tag" the daemon sees any frame the plant's camera dropped.
     config = LoopConfig(name=loop, n_wfs=n_wfs, command_clip=20000.0, order=12, lag=2.0,
-                        priority=50, frame_clock="tag")
+                        priority=50, frame_clock="tag", dm_ack=True)
     remove_loop(loop)
     logs = {name: open(out_dir / f"demo_{name}.log", "w") for name in ("plant", "rtc", "trainer")}
     procs: dict[str, subprocess.Popen] = {}
@@ -206,6 +206,7 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
     integrator = _level(t_s, rms, SETTLE_S, first_s if first_s is not None else end_s)
     predictive = (_level(t_s, rms, max(first_s, end_s - FINAL_S), end_s + 1)
                   if first_s is not None else float("nan"))
+    final = (t_s >= max(first_s, end_s - FINAL_S)) if first_s is not None else t_s < 0
     s = watch.last_status
     summary = {
         "first_filter_s": first_s,
@@ -214,6 +215,13 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
         "gain": integrator / predictive if first_s is not None else None,
         "frames": int(s["frames"]),
         "missed_frames": int(s["missed_frames"]),
+        "caught_up_frames": int(s["caught_up"]),
+        "unacked_frames": int(s["unacked"]),
+        # Every truth frame of the predictive window: how many are spikes (above twice
+        # its level), and the worst one.
+        "truth_frames": int(np.sum(final)),
+        "spike_frames": int(np.sum(rms[final] > 2 * predictive)) if np.any(final) else None,
+        "worst_frame_nm": float(rms[final].max()) if np.any(final) else None,
         "filter_generation": int(s["generation"]),
         "latency_p50_us": float(s["p50_us"]),
         "latency_p99_us": float(s["p99_us"]),
@@ -239,6 +247,7 @@ def main(args) -> int:
     summary = run(args.loop, args.duration_s, args.n_across, args.out, args.quiet)
     print(json.dumps({k: summary[k] for k in ("first_filter_s", "integrator_residual_nm",
                                               "predictive_residual_nm", "gain", "frames",
-                                              "missed_frames")}, indent=2))
+                                              "missed_frames", "spike_frames",
+                                              "worst_frame_nm")}, indent=2))
     print(f"wrote {Path(args.out) / 'demo.png'} and {Path(args.out) / 'demo.json'}")
     return 0

@@ -19,13 +19,19 @@ values in nm of optical path):
   daemon never answers step t, and the DM holds ``e(t−1)`` in its place (counted in
   ``dropped``, not in ``late_commands``). The ``wfs`` tag stays the step index t, so that a
   gap in the tags shows each drop (the daemon's ``frame_clock = "tag"``).
+- each ``wfs`` frame carries the DM acknowledgement in its ``aux`` (:func:`ack_word`): which
+  commands the DM held for ``e(t−i)`` and ``e(t−i−1)``, named by their ``dm`` tags (the WFS
+  frame numbers they answer; 0 before the first command). A daemon with ``dm_ack = true``
+  reconstructs POL from them, so a command that came late and was never applied does not
+  corrupt its POL (docs/rtc.md, "DM acknowledgement").
 
 Three layers, so that the logic is testable without a clock or shared memory:
 
 - :class:`Plant` — the physics: atmosphere, noise, DM delay, ``step(t)`` and statistics;
 - :class:`PlantStreams` — the shm glue: ``wfs``/``truth`` writers, the ``dm`` reader that
   polls, survives a missing or restarted daemon, and maps WFS frame numbers to steps;
-- :class:`Pacer` — absolute deadlines ``t0 + t / rate_hz``, sleeping (no busy spin).
+- :class:`Pacer` — absolute deadlines ``t0 + t / rate_hz``, sleeping (no busy spin); a stall
+  of the plant slips the schedule rather than bursting frames.
 
 :func:`run` ties them together; :func:`add_arguments` / :func:`main` are the command line.
 """
@@ -47,12 +53,21 @@ from .signals import stop_on_signals
 
 #: Slots of the plant's streams (docs/rtc.md).
 WFS_SLOTS = 64
-TRUTH_SLOTS = 64
+#: A second of frames at 1 kHz: a reader polling every 0.25 s (the demo) sees every step.
+TRUTH_SLOTS = 1024
 #: Frames of WFS noise drawn at a time.
 NOISE_BLOCK_FRAMES = 256
 #: WFS frames whose step the plant remembers (answers to older ones are ignored): far more
 #: than the 64 slots of ``dm``, so that any answer the daemon can still hold maps to its step.
 STEP_MAP_FRAMES = 4096
+
+
+def ack_word(newer_tag: int, older_tag: int) -> int:
+    """The DM acknowledgement of one WFS frame (its ``aux``), as the daemon reads it
+    (``ack_word`` in cpp/include/aopredict/rtc.hpp): the low 32 bits of the ``dm`` tag of the
+    command held for ``u(t−i)``, and in the high 32 bits that of ``u(t−i−1)``; 0 names the
+    DM's zero (no command yet)."""
+    return (int(newer_tag) & 0xFFFFFFFF) | ((int(older_tag) & 0xFFFFFFFF) << 32)
 
 
 class Plant:
@@ -106,6 +121,9 @@ class Plant:
         Frames started more than one period after their deadline (set by :func:`run`).
     applied_nm : ndarray (n_wfs,) float32
         ``u_applied`` of the last step, nm.
+    held_steps : tuple of int
+        The steps whose answers the DM held for ``e(t−i)`` and ``e(t−i−1)`` at the last step
+        (−1: none, the DM's zero): the DM acknowledgement, in steps.
     atmosphere_s : float
         Seconds spent generating the atmosphere.
     """
@@ -146,6 +164,8 @@ class Plant:
         # e(k) ring: e(t−i) and e(t−i−1) are needed at step t.
         self._depth = self._i + 2
         self._effective = np.zeros((self._depth, self.n_wfs), dtype=np.float32)
+        self._effective_step = np.full(self._depth, -1, dtype=np.int64)  # whose answer e(k) is
+        self.held_steps = (-1, -1)
         self._arrived: dict[int, np.ndarray] = {}
         self._resolved = -1  # highest k whose e(k) is fixed
         self._recent = np.zeros((max(1, int(round(self.rate_hz))), self.n_wfs),
@@ -174,20 +194,26 @@ class Plant:
     def _resolve(self, k: int) -> None:
         """Fix e(k): the command answering step k if it arrived, else hold e(k−1)."""
         previous = self._effective[(k - 1) % self._depth]
+        answer = k
         command = self._arrived.pop(k, None)
         was_dropped = k in self._dropped_steps
         self._dropped_steps.discard(k)
         if command is None:
             command = previous
+            answer = self._effective_step[(k - 1) % self._depth] if k > 0 else -1
             if not was_dropped:  # no frame, no answer: not the daemon's lateness
                 self.late_commands += 1
         self._effective[k % self._depth] = command
+        self._effective_step[k % self._depth] = answer
         self._resolved = k
         for stale in [s for s in self._arrived if s < k]:  # empty unless misuse
             del self._arrived[stale]
 
     def _effective_at(self, k: int) -> np.ndarray:
         return self._effective[k % self._depth] if k >= 0 else self._zeros()
+
+    def _held_step(self, k: int) -> int:
+        return int(self._effective_step[k % self._depth]) if k >= 0 else -1
 
     def _zeros(self) -> np.ndarray:
         return np.zeros(self.n_wfs, dtype=np.float32)
@@ -215,6 +241,7 @@ class Plant:
         if self._f:
             applied = (1 - self._f) * applied + self._f * self._effective_at(k - 1)
         self.applied_nm = np.array(applied, dtype=np.float32)
+        self.held_steps = (self._held_step(k), self._held_step(k - 1))
         residual = self.phases_nm[t] - self.applied_nm
         wfs = residual + self._next_noise()
         self._recent[t % len(self._recent)] = residual
@@ -297,7 +324,15 @@ def frozen_flow_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
 
 
 class Pacer:
-    """Absolute deadlines ``t0 + t / rate_hz`` on a monotonic clock, met by sleeping.
+    """Absolute deadlines ``t0 + t / rate_hz`` on a monotonic clock, met by sleeping; a stall
+    slips the schedule instead of bursting.
+
+    Small overshoots of the sleep do not accumulate (each deadline is absolute). A frame
+    that starts more than half a period late moves every later deadline by its lateness: a
+    camera cannot deliver frames faster than its rate, so after a stall of the plant the
+    next frame comes a full period later, not at once, and the daemon keeps a whole period
+    for each answer (a burst would make its commands late through no fault of its own).
+    The atmosphere is indexed by step, so a slip changes no value, only wall time.
 
     Parameters
     ----------
@@ -305,12 +340,18 @@ class Pacer:
         Frame rate in Hz.
     clock, sleep : callables
         ``time.perf_counter`` (CLOCK_MONOTONIC) and ``time.sleep``; injectable for tests.
+
+    Attributes
+    ----------
+    slipped_s : float
+        Total slip of the schedule, s.
     """
 
     def __init__(self, rate_hz: float, clock=time.perf_counter, sleep=time.sleep):
         self.period_s = 1.0 / float(rate_hz)
         self.clock, self.sleep = clock, sleep
         self.t0 = clock()
+        self.slipped_s = 0.0
 
     def deadline_s(self, t: int) -> float:
         """Clock time at which step ``t`` is due, s."""
@@ -323,7 +364,11 @@ class Pacer:
         if now < deadline:
             self.sleep(deadline - now)
             now = self.clock()
-        return max(0.0, now - deadline)
+        late = max(0.0, now - deadline)
+        if late > 0.5 * self.period_s:
+            self.t0 += late
+            self.slipped_s += late
+        return late
 
 
 def _core_module():
@@ -370,6 +415,7 @@ class PlantStreams:
         self.wfs = self.core.ShmWriter(loop, "wfs", self.n_wfs, WFS_SLOTS, attach=True)
         self.truth = self.core.ShmWriter(loop, "truth", self.n_wfs, TRUTH_SLOTS, attach=True)
         self._steps: dict[int, int] = {}  # wfs frame number -> step, the last STEP_MAP_FRAMES
+        self._frame_of: dict[int, int] = {}  # the reverse: step -> wfs frame number
         self._frames: collections.deque[int] = collections.deque()  # their keys, oldest first
         self._dm = None
         self._dm_inode = None
@@ -383,8 +429,13 @@ class PlantStreams:
     def dm_path(self) -> str:
         return f"/dev/shm/aopredict.{self.loop}.dm"
 
-    def publish(self, t: int, wfs_nm: np.ndarray | None, residual_nm: np.ndarray) -> int | None:
+    def publish(self, t: int, wfs_nm: np.ndarray | None, residual_nm: np.ndarray,
+                held_steps: tuple[int, int] = (-1, -1)) -> int | None:
         """Write step ``t``'s measurement (unless dropped: ``wfs_nm`` None) and true residual.
+
+        ``held_steps`` (:attr:`Plant.held_steps`) become the frame's DM acknowledgement
+        (:func:`ack_word` of the WFS frame numbers of those steps; a step of no known frame
+        gives 0, which the daemon treats as unknown after its first frames).
 
         Returns
         -------
@@ -393,12 +444,14 @@ class PlantStreams:
         """
         frame = None
         if wfs_nm is not None:
-            self.wfs.write(wfs_nm, tag=t)
+            newer, older = (self._frame_of.get(step, 0) for step in held_steps)
+            self.wfs.write(wfs_nm, tag=t, aux=ack_word(newer, older))
             frame = int(self.wfs.frame_counter)
             self._steps[frame] = t
+            self._frame_of[t] = frame
             self._frames.append(frame)
             if len(self._frames) > STEP_MAP_FRAMES:
-                del self._steps[self._frames.popleft()]
+                del self._frame_of[self._steps.pop(self._frames.popleft())]
         self.truth.write(residual_nm, tag=t)
         return frame
 
@@ -495,7 +548,8 @@ class PlantStreams:
 def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event | None = None,
         quiet: bool = False, unlink: bool = False, out=None) -> dict:
     """Drive ``plant`` in real time through the shm streams until its sequence ends or
-    ``stop`` is set; returns :meth:`Plant.stats` plus ``dm_opens`` and ``elapsed_s``.
+    ``stop`` is set; returns :meth:`Plant.stats` plus ``dm_opens``, ``elapsed_s`` and
+    ``slipped_s`` (how far stalls of the plant moved its schedule, :class:`Pacer`).
 
     Each frame: wait for the deadline, take the new ``dm`` commands, step, write ``wfs``
     (unless the frame is dropped) and ``truth``. A status line per second unless ``quiet``.
@@ -510,6 +564,7 @@ def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event
     period = 1.0 / plant.rate_hz
     per_second = max(1, int(round(plant.rate_hz)))
     pacer = Pacer(plant.rate_hz)
+    started = pacer.t0
     work_s = 0.0
     try:
         for t in range(plant.frames, plant.n_frames):
@@ -522,7 +577,7 @@ def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event
             for step, command in streams.poll(start):
                 plant.deliver(step, command)
             residual, wfs = plant.step(t)
-            streams.publish(t, wfs, residual)
+            streams.publish(t, wfs, residual, plant.held_steps)
             work_s += time.perf_counter() - start
             if not quiet and (t + 1) % per_second == 0:
                 log(status_line(plant, streams, work_s / per_second))
@@ -531,7 +586,8 @@ def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event
         if unlink:
             streams.unlink()
     result = plant.stats()
-    result.update(dm_opens=streams.dm_opens, elapsed_s=time.perf_counter() - pacer.t0)
+    result.update(dm_opens=streams.dm_opens, elapsed_s=time.perf_counter() - started,
+                  slipped_s=pacer.slipped_s)
     return result
 
 
