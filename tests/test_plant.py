@@ -361,7 +361,7 @@ def test_step_map_is_bounded():
     streams = fake_streams(fake)
     for t in range(plant_mod.STEP_MAP_FRAMES + 10):
         streams.publish(t, np.zeros(4), np.zeros(4))
-    assert len(streams._steps) == plant_mod.STEP_MAP_FRAMES
+    assert len(streams._steps) == len(streams._frame_of) == plant_mod.STEP_MAP_FRAMES
     assert streams.step_of(10) is None and streams.step_of(11) == 10
     assert streams.step_of(plant_mod.STEP_MAP_FRAMES + 10) == plant_mod.STEP_MAP_FRAMES + 9
 

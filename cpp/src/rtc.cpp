@@ -164,6 +164,7 @@ Rtc::Rtc(Streams st)
       command_(Eigen::VectorXf::Zero(cfg_.n_act)),
       previous_(Eigen::VectorXf::Zero(cfg_.n_act)),
       sent_(cfg_.n_act, ack_depth(cfg_.pol_delay)),
+      catch_up_limit_(std::min(cfg_.catch_up_frames, int(std::floor(cfg_.pol_delay)) - 1)),
       acked_(Eigen::VectorXf::Zero(cfg_.n_act)),
       zero_(Eigen::VectorXf::Zero(cfg_.n_act)),
       staging_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
@@ -246,9 +247,9 @@ std::uint64_t Rtc::account(std::uint64_t index, std::uint64_t* flags) noexcept {
 // The command a DM acknowledgement names: one sent (by its tag's low 32
 // bits), or, for tag 0 in the first frames, the DM's zero. Null if unknown.
 const float* Rtc::acked_command(std::uint32_t tag32) const noexcept {
-  if (tag32 != 0) return sent_.find(tag32);
   const auto early = std::uint64_t(std::floor(cfg_.pol_delay)) + 2 + kAckZeroFrames;
-  return frames_.load(std::memory_order_relaxed) < early ? zero_.data() : nullptr;
+  if (tag32 == 0 && frames_.load(std::memory_order_relaxed) < early) return zero_.data();
+  return sent_.find(tag32);  // 0 later: a tag whose low 32 bits are 0, or unknown
 }
 
 // u_applied(t) from the WFS frame's acknowledgement (ack_word), weighted as
@@ -296,13 +297,13 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
     on_timeout();
     return false;
   }
-  std::uint64_t t_in = monotonic_ns();
+  const std::uint64_t t_wake = monotonic_ns();
   FrameMeta meta;
   // Late (frames unhandled before the newest): those within catch_up_frames of
   // it first, in order, but at most catch_up_frames running, so that an
   // overloaded loop cannot stay behind.
   const std::uint64_t behind = counter > last_wfs_ + 1 ? counter - last_wfs_ - 1 : 0;
-  const auto room = std::uint64_t(cfg_.catch_up_frames - catch_up_run_);
+  const auto room = std::uint64_t(catch_up_limit_ - catch_up_run_);
   const std::uint64_t next = counter - std::min(behind, room);
   ShmStatus rs = next < counter ? wfs_->read_frame(next, s_.data(), n, &meta) : ShmStatus::no_frame;
   if (rs == ShmStatus::ok) {
@@ -312,8 +313,12 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
     catch_up_run_ = 0;
     rs = wfs_->read_latest(s_.data(), n, &meta);
   }
-  // A frame that was there before we waited is timed from its writing, not from our wake.
-  if (waiting && meta.time_ns != 0 && meta.time_ns < t_in) t_in = meta.time_ns;
+  // A frame that was there before we waited is timed from its writing, not from our wake
+  // (latency and source_ns only, and only a plausible stamp: the slot is not ours).
+  std::uint64_t t_in = t_wake;
+  if (waiting && meta.time_ns != 0 && meta.time_ns < t_wake &&
+      t_wake - meta.time_ns <= ms_to_ns(cfg_.stall_timeout_ms))
+    t_in = meta.time_ns;
   if (rs != ShmStatus::ok) {  // lapped or unusable: counted, skipped
     bump(wfs_errors_);
     last_wfs_ = counter;
@@ -388,7 +393,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   frames_.store(f + 1, std::memory_order_release);
   have_frame_ = true;
   last_index_ = index;
-  if (good) last_frame_ns_ = t_in;
+  if (good) last_frame_ns_ = t_wake;
   // Frame boundary: swap in a verified filter.
   if (ready_.load(std::memory_order_acquire)) {
     predictor_.swap_filter(staging_);

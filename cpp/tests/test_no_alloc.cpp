@@ -311,8 +311,9 @@ void rtc_step_allocates_nothing(bool dm_ack) {
   EXPECT_EQ(rtc.stalls(), 3u);
   EXPECT_GT(rtc.bad(), 0u);
   EXPECT_GT(rtc.clipped(), 0u);
-  if (dm_ack) {
+  if (dm_ack) {  // both paths ran: known acknowledgements (the blend) and unknown ones
     EXPECT_GT(rtc.unacked(), 0u);
+    EXPECT_LT(rtc.unacked(), std::uint64_t(handled) / 2);
   }
   for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(loop, s);
 }

@@ -136,6 +136,22 @@ TEST(Pol, DelayOneUsesPreviousCommand) {
   EXPECT_EQ(out, (std::vector<float>{21, 32}));  // 0.5*u2 + 0.5*u1
 }
 
+// An acknowledged u_applied replaces the delay model for that frame (IM
+// applied to it), and the command history still advances: the next frame
+// without one uses the delay model as if nothing had happened.
+TEST(Pol, AcknowledgedCommandReplacesTheDelayModel) {
+  std::vector<float> IM{2, 0, 0, 3};  // (2, 2)
+  PolReconstructor p(2, 1.0, IM.data(), 2), model(2, 1.0, IM.data(), 2);
+  std::vector<float> s{1, 2}, u1{10, 20}, u2{30, 40}, acked{5, 7}, out(2), out_model(2);
+  p.push(s.data(), 2, u1.data(), 2, out.data(), 2, acked.data());
+  EXPECT_EQ(out, (std::vector<float>{1 + 2 * 5, 2 + 3 * 7}));
+  model.push(s.data(), 2, u1.data(), 2, out_model.data(), 2);
+  p.push(s.data(), 2, u2.data(), 2, out.data(), 2);
+  model.push(s.data(), 2, u2.data(), 2, out_model.data(), 2);
+  EXPECT_EQ(out, out_model);
+  EXPECT_EQ(out, (std::vector<float>{1 + 2 * 30, 2 + 3 * 40}));
+}
+
 TEST(Pol, ResetZerosCommands) {
   const int m = 4;
   std::mt19937 rng(5);

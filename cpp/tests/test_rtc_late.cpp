@@ -10,8 +10,10 @@
 #include <chrono>
 #include <cstdint>
 #include <random>
+#include <stdexcept>
 #include <vector>
 
+#include "aopredict/command_history.hpp"
 #include "aopredict/rtc.hpp"
 #include "rtc_test_util.hpp"
 
@@ -95,11 +97,16 @@ TEST(RtcDmAckUnknown, IsFlaggedCountedAndFallsBack) {
     b.wfs->deliver(std::vector<float>(Bench::n, 1.f), b.frame_no + 1, std::uint64_t(b.t) + 1, aux);
     ++b.frame_no;
     ASSERT_TRUE(b.rtc->step(0ns));
+    b.record(b.dm->written.back().values, b.dm->written.back().tag);  // applied, in time
+    ++b.t;
     EXPECT_TRUE(b.last_telemetry().flags & frame_unacked) << aux;
     EXPECT_TRUE(frame_unacked & kFrameInvalid);
     for (float v : b.last_telemetry().values) EXPECT_TRUE(std::isfinite(v));
   }
   EXPECT_EQ(b.tel->written.size(), before + 2);
+  EXPECT_EQ(b.rtc->unacked(), 2u);
+  // The next frame names commands the daemon sent: exact again, whatever came between.
+  for (int k = 0; k < 3; ++k) b.step(), b.expect_pol_is_phi(b.t - 1, "after unknown acknowledgements");
   EXPECT_EQ(b.rtc->unacked(), 2u);
 }
 
@@ -175,7 +182,7 @@ TEST(RtcCatchUp, OnlyTheFramesWithinTheLimitAreCaughtUp) {
 TEST(RtcCatchUp, NeverMoreThanTheLimitInARow) {
   Loop loop("catchuprun");
   for (int limit : {1, 2}) {
-    Bench b(loop.name, 4, RtcConfig::Clock::stream, {}, DmModel{2.0, 2.0, false, limit});
+    Bench b(loop.name, 4, RtcConfig::Clock::stream, {}, DmModel{3.0, 3.0, false, limit});  // limit <= floor(3) - 1
     const std::vector<float> s(Bench::n, 1.f);
     std::uint64_t frame = 0;
     const auto put = [&] {
@@ -197,4 +204,74 @@ TEST(RtcCatchUp, NeverMoreThanTheLimitInARow) {
     EXPECT_EQ(b.rtc->caught_up(), std::uint64_t(limit));
     EXPECT_EQ(b.rtc->missed(), 1u);
   }
+}
+
+// pol_delay below 2: an older frame's answer is fixed before the daemon can
+// send it, so no frame is caught up, whatever catch_up_frames says.
+TEST(RtcCatchUp, NoneBelowTwoFramesOfDelay) {
+  Loop loop("catchup15");
+  Bench b(loop.name, 4, RtcConfig::Clock::stream, {}, DmModel{2.0, 1.5, false, 4});
+  for (int k = 0; k < 6; ++k) b.step();
+  const std::size_t before = b.dm->written.size();
+  b.step_late_wake();
+  EXPECT_EQ(b.dm->written.size(), before + 1);
+  EXPECT_EQ(b.rtc->caught_up(), 0u);
+  EXPECT_EQ(b.rtc->missed(), 1u);
+}
+
+// A frame that waited is timed from its writing, but a stamp that is not
+// plausible (another process rewrote it) is ignored: latencies stay sane,
+// and the stall clock follows the daemon's own time.
+TEST(RtcCatchUp, ImplausibleFrameStampIsIgnored) {
+  Loop loop("stamp");
+  Bench b(loop.name, 4, RtcConfig::Clock::stream, {}, DmModel{2.0, 2.0, false, 1});
+  for (int k = 0; k < 6; ++k) b.step();
+  b.wfs->deliver(b.wfs_frame(b.t), std::uint64_t(b.t) + 1, std::uint64_t(b.t) + 1);
+  b.wfs->meta.time_ns = 1;  // the slot's stamp rewritten: 1 ns after boot
+  ASSERT_TRUE(b.rtc->step(0ns));
+  EXPECT_GT(b.dm->written.back().values.size(), 0u);
+  b.rtc->helper_tick();  // status: the latency of that frame is the daemon's own
+  auto status = ShmReader::open(loop.name, "status", kStatusFields);
+  double v[kStatusFields];
+  FrameMeta meta;
+  ASSERT_EQ(status.read_latest(v, kStatusFields, &meta), ShmStatus::ok);
+  EXPECT_LT(v[st_max_us], 1e5);
+  // A NaN frame right after it is a bad frame, not a stall.
+  b.wfs->deliver(std::vector<float>(Bench::n, NAN), std::uint64_t(b.t) + 2, std::uint64_t(b.t) + 2);
+  ASSERT_TRUE(b.rtc->step(0ns));
+  EXPECT_FALSE(b.rtc->stalled());
+  EXPECT_EQ(b.rtc->bad(), 1u);
+}
+
+// The acknowledgement carries 32 bits of a 64-bit tag: the newest command
+// with those bits is found, across the 2^32 wrap, and nothing older than the
+// history.
+TEST(CommandHistory, FindsByTheLow32BitsAcrossTheWrap) {
+  CommandHistory h(2, 4);
+  const std::uint64_t base = (std::uint64_t(1) << 32) - 2;
+  for (std::uint64_t k = 0; k < 6; ++k) {
+    const float v[2] = {float(k), -float(k)};
+    h.record(base + k, v);
+  }
+  for (std::uint64_t k = 2; k < 6; ++k) {
+    const float* u = h.find(std::uint32_t(base + k));
+    ASSERT_NE(u, nullptr) << k;
+    EXPECT_EQ(u[0], float(k));
+  }
+  EXPECT_EQ(h.find(std::uint32_t(base)), nullptr);  // older than the 4 kept
+  EXPECT_NE(h.find(0u), nullptr);                  // tag 2^32: low bits 0
+  const float z[2] = {9, 9};
+  h.record(base + 5, z);  // the same tag as the newest: replaced, nothing pushed out
+  EXPECT_EQ(h.find(std::uint32_t(base + 5))[0], 9.f);
+  EXPECT_NE(h.find(std::uint32_t(base + 2)), nullptr);
+  EXPECT_THROW(CommandHistory(0, 4), std::invalid_argument);
+}
+
+// dm_ack with the sensor's own frame clock (what the demo runs).
+TEST(RtcDmAckTagClock, PolStaysExactWhenCommandsComeLate) {
+  Loop loop("acktag");
+  Bench b(loop.name, 4, RtcConfig::Clock::tag, {}, DmModel{2.0, 2.0, true});
+  EXPECT_LT(run_with_late_commands(b, 9), 2e-3f);
+  EXPECT_EQ(b.rtc->unacked(), 0u);
+  EXPECT_GT(b.rtc->missed(), 0u);
 }

@@ -73,20 +73,20 @@ struct RtcConfig {
   // Woken with frames older than the newest unhandled (the daemon was late):
   // handle the last this many of them in order before the newest, instead of
   // skipping them, and never more than this many in a row (0: always the
-  // newest). Their answers can still reach a DM whose delay has not run out
-  // (docs/rtc.md, "Frames handled late").
+  // newest). Capped at floor(pol_delay) - 1: older answers cannot reach the
+  // DM in time (docs/rtc.md, "Frames handled late").
   int catch_up_frames = 1;
 };
 
 // A WFS frame's aux with dm_ack: the low 32 bits of the dm-stream tag of the
 // command the DM held for u(t-i), and in the high 32 bits that of u(t-i-1)
 // (read only for a fractional pol_delay); i = floor(pol_delay). 0: the DM's
-// zero, no command yet (accepted only in the first kAckZeroFrames frames
-// after start plus the delay).
+// zero, no command yet (accepted only in the first floor(pol_delay) + 2 +
+// kAckZeroFrames frames after start).
 inline constexpr std::uint64_t ack_word(std::uint64_t newer_tag, std::uint64_t older_tag) noexcept {
   return (newer_tag & 0xffffffffu) | (older_tag << 32);
 }
-inline constexpr int kAckZeroFrames = 16;
+inline constexpr int kAckZeroFrames = 2;
 
 // Indices of the float64 values of the status stream.
 enum StatusField : int {
@@ -198,6 +198,7 @@ class Rtc {
   std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL
   Eigen::VectorXf prediction_, command_, previous_;
   CommandHistory sent_;           // commands written to dm, by tag (dm_ack)
+  int catch_up_limit_;            // catch_up_frames, at most floor(pol_delay) - 1
   Eigen::VectorXf acked_, zero_;  // the acknowledged u_applied(t); the DM's zero
   std::uint64_t last_wfs_ = 0;     // newest WFS stream frame number handled (what wait_next follows)
   std::uint64_t last_index_ = 0;   // its number on the frame clock

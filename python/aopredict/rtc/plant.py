@@ -118,7 +118,8 @@ class Plant:
     discarded_commands : int
         Commands that arrived after they were due, or answer no step of this run.
     overruns : int
-        Frames started more than one period after their deadline (set by :func:`run`).
+        Frames started more than half a period after their deadline, each of which slipped
+        the schedule (set by :func:`run`; :class:`Pacer`).
     applied_nm : ndarray (n_wfs,) float32
         ``u_applied`` of the last step, nm.
     held_steps : tuple of int
@@ -571,7 +572,7 @@ def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event
             if stop.is_set():
                 break
             late_s = pacer.wait(t)
-            if late_s > period:
+            if late_s > 0.5 * period:  # the schedule slipped (Pacer)
                 plant.overruns += 1
             start = time.perf_counter()
             for step, command in streams.poll(start):
@@ -580,7 +581,7 @@ def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event
             streams.publish(t, wfs, residual, plant.held_steps)
             work_s += time.perf_counter() - start
             if not quiet and (t + 1) % per_second == 0:
-                log(status_line(plant, streams, work_s / per_second))
+                log(status_line(plant, streams, work_s / per_second, pacer.slipped_s))
                 work_s = 0.0
     finally:
         if unlink:
@@ -591,12 +592,15 @@ def run(plant: Plant, streams: PlantStreams | None = None, stop: threading.Event
     return result
 
 
-def status_line(plant: Plant, streams: PlantStreams, work_s: float) -> str:
-    """One line: time, counters, residual of the last second, dm state, work per frame."""
+def status_line(plant: Plant, streams: PlantStreams, work_s: float,
+                slipped_s: float = 0.0) -> str:
+    """One line: time, counters, schedule slip, residual of the last second, dm state, work
+    per frame."""
     s = plant.stats()
     dm = f"dm pid {streams.dm_pid}" if streams.dm_pid else "dm absent"
     return (f"t={plant.frames / plant.rate_hz:7.1f} s  frames {s['frames']}  "
-            f"late {s['late_commands']}  dropped {s['dropped']}  overruns {s['overruns']}  "
+            f"late {s['late_commands']}  dropped {s['dropped']}  overruns {s['overruns']} "
+            f"(slipped {slipped_s * 1e3:.0f} ms)  "
             f"residual {s['residual_rms_nm']:8.2f} nm  {dm}  work {work_s * 1e6:5.0f} µs/frame")
 
 
