@@ -4,6 +4,7 @@ Usage: python benchmarks/bench_rtc.py [--out BENCHMARKS.md] [--repeats 3] [--fra
                                       [--png docs/figures/rtc_latency.png] [--quick]
                                       [--soak] [--soak-s 600]
                                       [--baseline PYTHON --baseline-commit C --pairs 3]
+                                      [--new-settings JSON]
 
 --baseline: the interpreter of another install of aopredict (e.g. a venv of an earlier commit);
 the same latency benchmark then runs alternately with it and with this one, ``--pairs`` times,
@@ -32,35 +33,40 @@ SOAK_HEADING = "## Soak"
 BASELINE_HEADING = "## RTC against a baseline"
 # One latency benchmark in a given interpreter, printed as JSON (the API of bench_rtc is the
 # same in the baseline).
+# sys.argv[3], when given: daemon settings (JSON), for an install that knows them.
 _ONE_RUN = ("import json, sys; from aopredict.rtc import bench; "
+            "kw = {'settings': json.loads(sys.argv[3])} if len(sys.argv) > 3 else {}; "
             "r = bench.bench_rtc(frames=int(sys.argv[1]), repeats=int(sys.argv[2]), futex=False, "
-            "control_order=None); print(json.dumps({k: r[k] for k in "
+            "control_order=None, **kw); print(json.dumps({k: r[k] for k in "
             "('p50_us', 'p99_us', 'p999_us', 'max_rate_hz', 'missed_frames', 'frames')}))")
 BASELINE_FIGURES = (("p50", "p50_us", "µs"), ("p99", "p99_us", "µs"), ("p99.9", "p999_us", "µs"),
                     ("maximum rate", "max_rate_hz", "Hz"))
 
 
-def run_one(python: str, frames: int, repeats: int) -> dict:
+def run_one(python: str, frames: int, repeats: int, settings: dict | None = None) -> dict:
     """The latency figures of one ``bench_rtc`` run in interpreter ``python``."""
-    out = subprocess.run([python, "-c", _ONE_RUN, str(frames), str(repeats)], check=True,
-                         capture_output=True, text=True).stdout
+    extra = [json.dumps(settings)] if settings else []
+    out = subprocess.run([python, "-c", _ONE_RUN, str(frames), str(repeats), *extra],
+                         check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
-def against_baseline(baseline: str, pairs: int, frames: int, repeats: int) -> list[tuple[dict, dict]]:
-    """(baseline, new) figures of ``pairs`` alternating runs, baseline first in each pair."""
+def against_baseline(baseline: str, pairs: int, frames: int, repeats: int,
+                     settings: dict | None = None) -> list[tuple[dict, dict]]:
+    """(baseline, new) figures of ``pairs`` alternating runs, baseline first in each pair;
+    ``settings``: daemon settings of the new runs only."""
     import sys
     results = []
     for i in range(pairs):
         old = run_one(baseline, frames, repeats)
-        new = run_one(sys.executable, frames, repeats)
+        new = run_one(sys.executable, frames, repeats, settings)
         print(f"pair {i + 1}/{pairs}: baseline {old}\n            new      {new}", flush=True)
         results.append((old, new))
     return results
 
 
 def baseline_section(results, commit: str, baseline_commit: str, frames: int, repeats: int,
-                     machine: str, note: str = "") -> str:
+                     machine: str, note: str = "", settings: dict | None = None) -> str:
     def stats(values):
         v = sorted(values)
         return v[0], v[len(v) // 2], v[-1]
@@ -73,7 +79,8 @@ def baseline_section(results, commit: str, baseline_commit: str, frames: int, re
         f"{repeats} × {frames} frames at 1 kHz, then the closed-loop maximum rate), run "
         f"alternately by the baseline install and by this one, {len(results)} pairs, on the same "
         "machine in one session; each figure is pooled within a run. Ratio = new / baseline of "
-        "the same pair (for the rate, above 1 is better; for latencies, below 1).",
+        "the same pair (for the rate, above 1 is better; for latencies, below 1)."
+        + (f" Daemon settings of the new runs: `{json.dumps(settings)}`." if settings else ""),
         "",
         *([note, ""] if note else []),
         "| figure | baseline min / median / max | new min / median / max | ratio min / median / max | unit |",
@@ -239,16 +246,18 @@ def main() -> None:
                     help="interpreter of a baseline install: compare against it (only that section)")
     ap.add_argument("--baseline-commit", default="baseline", help="the baseline's commit, for the text")
     ap.add_argument("--pairs", type=int, default=3, help="alternating baseline/new runs")
+    ap.add_argument("--new-settings", type=json.loads, default=None, metavar="JSON",
+                    help='daemon settings of the new runs, e.g. \'{"catch_up_frames": 0}\'')
     args = ap.parse_args()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     sections = []
     if args.baseline:
         frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
-        res = against_baseline(args.baseline, args.pairs, frames, repeats)
+        res = against_baseline(args.baseline, args.pairs, frames, repeats, args.new_settings)
         sections.append((BASELINE_HEADING, baseline_section(res, commit, args.baseline_commit, frames,
                                                             repeats, _machine(bench.machine()),
-                                                            args.note)))
+                                                            args.note, args.new_settings)))
     elif not args.soak_only:
         frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
         r = bench.bench_rtc(frames=frames, repeats=repeats, png=args.png)

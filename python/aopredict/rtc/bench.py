@@ -110,11 +110,11 @@ class Daemon:
     """``aopredict-rtc`` in a subprocess (stderr to a temporary file); stop() sends SIGTERM."""
 
     def __init__(self, loop: str, n_wfs: int, order: int, wait: str = "spin",
-                 cpu: int | None = None):
+                 cpu: int | None = None, settings: dict | None = None):
         self.loop = loop
         self.log = tempfile.TemporaryFile(mode="w+")
         config = LoopConfig(name=loop, n_wfs=n_wfs, order=order, command_clip=1e6, wait=wait,
-                            cpu=-1 if cpu is None else cpu)
+                            cpu=-1 if cpu is None else cpu, **(settings or {}))
         cmd = daemon_command(config)  # no matrices: nothing is written
         self.cmd = cmd
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self.log,
@@ -245,15 +245,17 @@ def measure_rate(loop: str, n_wfs: int, frames: int, rate_hz: float, repeats: in
     return res
 
 
-def _session(n_wfs: int, order: int, wait: str, cpus: tuple, work) -> tuple[dict, dict]:
-    """Start a daemon on a fresh loop, warm it up, run ``work(loop)``, stop it, clean up.
+def _session(n_wfs: int, order: int, wait: str, cpus: tuple, work,
+             settings: dict | None = None) -> tuple[dict, dict]:
+    """Start a daemon on a fresh loop (``settings``: more LoopConfig keys), warm it up, run
+    ``work(loop)``, stop it, clean up.
 
     Returns (work's result, daemon info: exit code, final status)."""
     emu_cpu, rtc_cpu = cpus
     loop = unique_loop()
     daemon = None
     try:
-        daemon = Daemon(loop, n_wfs, order, wait=wait, cpu=rtc_cpu)
+        daemon = Daemon(loop, n_wfs, order, wait=wait, cpu=rtc_cpu, settings=settings)
         # The emulator creates the WFS stream; the daemon starts on it.
         emulate(loop, n_wfs, WARMUP_FRAMES, 1000.0, emu_cpu)  # warm-up, not counted
         daemon.check_alive()
@@ -274,7 +276,7 @@ def _session(n_wfs: int, order: int, wait: str, cpus: tuple, work) -> tuple[dict
 def bench_rtc(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
               rate_hz: float = 1000.0, repeats: int = 3, wait: str = "spin",
               futex: bool = True, cpus: tuple | None = None, png: str | None = None,
-              control_order: int | None = 1) -> dict:
+              control_order: int | None = 1, settings: dict | None = None) -> dict:
     """Latency (``repeats`` × ``frames`` at ``rate_hz``) and maximum rate of the daemon.
 
     ``wait``: the daemon's wait mode for the headline figures; with ``futex`` the daemon is
@@ -283,7 +285,8 @@ def bench_rtc(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
     to prepare) at ``rate_hz`` and at the maximum rate, in the same benchmark (None: skipped);
     it separates the harness and the machine from the cost of the order.
     ``cpus``: (emulator CPU, daemon CPU), default :func:`cpu_layout`. ``png``: write the
-    latency histogram there. Returns the JSON object of ``aopredict bench rtc --json``.
+    latency histogram there. ``settings``: more :class:`LoopConfig` keys for the daemon (e.g.
+    ``{"catch_up_frames": 0}``). Returns the JSON object of ``aopredict bench rtc --json``.
     """
     cpus = cpu_layout() if cpus is None else cpus
     t_start = time.monotonic()
@@ -296,7 +299,7 @@ def bench_rtc(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
                **percentiles(_answered_us(lat))}
         return at_rate, top
 
-    (at_rate, top), info = _session(n_wfs, order, wait, cpus, main_work)
+    (at_rate, top), info = _session(n_wfs, order, wait, cpus, main_work, settings)
     lat_us = at_rate.pop("_latencies_us")
     futex_res = None
     futex_lat = None
