@@ -333,7 +333,8 @@ def rechecksum(data: bytes) -> bytes | None:
 
 FITS_KEYS = ["SIMPLE", "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "NAXIS3", "EXTEND", "BSCALE", "BZERO",
              "AOPFMT", "AOPORDER", "AOPLAG", "AOPMIN", "AOPMOUT", "AOPREG", "AOPRANK", "AOPNTRN",
-             "AOPPOLD", "AOPLOOP", "CHECKSUM", "DATASUM", "XTENSION", "END", "COMMENT", "HISTORY", ""]
+             "AOPPOLD", "AOPLOOP", "AOPMETH", "AOPINW", "CHECKSUM", "DATASUM", "XTENSION", "END", "COMMENT",
+             "HISTORY", ""]
 FITS_VALUES = ["T", "F", "0", "1", "-1", "2", "3", "-64", "-32", "8", "16", "64", "1.5", "-1.5", "1E400",
                "-1E400", "NAN", "INF", "1D0", "2.0", "'abc'", "''", "'1'", "99999999999999999999",
                "-99999999999999999999", "1.0E-300", "(1, 2)", "(1.0, 2.0)", "", "1 2", "'", "2147483648",

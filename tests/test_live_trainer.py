@@ -104,11 +104,19 @@ def test_first_solve_tunes_on_the_block_before_the_newest_and_refits_on_all_trai
     [d] = [d for d in feed(trainer, w) if d.filter is not None]  # block 3
     c = trainer.context
     fit_part, tune_part = neq_of(w[:2000], m, order, lag), neq_of(w[2000 - c : 3000], m, order, lag)
-    lam = search_lambda(lambda x: np.sum(tune_part.residual_power(solve(fit_part, x, None))))[0]
+    best = None
+    for prior in ("zero", "integrator"):  # each prior's λ, then the better of the two
+        lam, seen = search_lambda(lambda x: np.sum(tune_part.residual_power(
+            solve(fit_part, x, None, prior=prior))))
+        score = seen[round(np.log10(lam), 6)]
+        if best is None or score < best[0]:
+            best = (score, lam, prior)
+    _, lam, prior = best
     assert 1e-12 < lam < 100.0  # an interior choice: the held-out residual decides
     assert d.lam == pytest.approx(lam, rel=1e-6)
-    expected = fit_normal_equations(neq_of(w[:3000], m, order, lag), lam)
-    np.testing.assert_allclose(d.filter.matrix, expected.matrix, rtol=0, atol=1e-9)
+    expected = solve(neq_of(w[:3000], m, order, lag), lam, None, prior=prior)
+    np.testing.assert_allclose(d.filter.matrix, expected, rtol=0, atol=1e-9)
+    assert d.filter.method == ("tikhonov-integrator" if prior == "integrator" else "tikhonov")
 
 
 @pytest.mark.parametrize("lag", [2.0, 1.5])

@@ -43,6 +43,8 @@ _CARDS = [
 _OPTIONAL_CARDS = [
     ("AOPPOLD", "pol_delay", "POL command-to-WFS delay [frames]"),
     ("AOPLOOP", "loop", "loop the filter was trained for"),
+    ("AOPMETH", "method", "how the filter was chosen (Filter.METHODS)"),
+    ("AOPINW", "input_weight", "penalty weight of the extra sensors"),
 ]
 
 
@@ -92,6 +94,25 @@ def _loop_name(value):
     return value
 
 
+def _method(value):
+    """`value` as one of Filter.METHODS, None for None, or FilterError."""
+    if value is None:
+        return None
+    if value not in Filter.METHODS:
+        raise FilterError(f"method must be one of {Filter.METHODS}, got {value!r}")
+    return value
+
+
+def _input_weight(value):
+    """`value` as a finite float > 0, None for None, or FilterError."""
+    if value is None:
+        return None
+    value = _real(value, "input_weight")
+    if value <= 0:
+        raise FilterError(f"input_weight must be > 0, got {value}")
+    return value
+
+
 class Filter:
     """A linear auto-regressive predictive filter.
 
@@ -117,6 +138,15 @@ class Filter:
     loop : str or None
         Name of the loop the filter was trained for (1-64 characters of
         [A-Za-z0-9_-]); None if unknown.
+    method : str or None
+        How training chose the filter, one of `METHODS`; None if unknown:
+        ``"tikhonov"`` (penalty toward zero, §2.4), ``"tikhonov-integrator"``
+        (penalty toward the integrator ``[I, 0, …, 0]``), ``"truncated-svd"``
+        (a rank, §2.3), ``"least-squares"`` (λ = 0), ``"identity"`` (no
+        trained filter beat the integrator on held-out data).
+    input_weight : float or None
+        Penalty weight of the extra sensors relative to their own power
+        (sensor fusion, §3.5), > 0; None without extra sensors or if unknown.
 
     Raises
     ------
@@ -124,17 +154,22 @@ class Filter:
         If the matrix or an attribute is invalid or inconsistent.
     """
 
+    #: The values of `method`.
+    METHODS = ("tikhonov", "tikhonov-integrator", "truncated-svd", "least-squares", "identity")
+
     __slots__ = ("_matrix", "_order", "_lag", "_regularization", "_rank",
-                 "_n_train", "_pol_delay", "_loop")
+                 "_n_train", "_pol_delay", "_loop", "_method", "_input_weight")
 
     def __init__(self, matrix, order, lag, *, regularization=0.0, rank=None,
-                 n_train=0, pol_delay=None, loop=None):
+                 n_train=0, pol_delay=None, loop=None, method=None, input_weight=None):
         order = _integer(order, "order", 1)
         lag = _real(lag, "lag")
         regularization = _real(regularization, "regularization")
         n_train = _integer(n_train, "n_train", 0)
         pol_delay = _pol_delay(pol_delay)
         loop = _loop_name(loop)
+        method = _method(method)
+        input_weight = _input_weight(input_weight)
         try:
             if np.iscomplexobj(matrix):
                 raise TypeError
@@ -170,6 +205,8 @@ class Filter:
         self._n_train = n_train
         self._pol_delay = pol_delay
         self._loop = loop
+        self._method = method
+        self._input_weight = input_weight
 
     # --- attributes (read-only: a Filter never changes once built) ---
 
@@ -229,6 +266,16 @@ class Filter:
         return self._loop
 
     @property
+    def method(self):
+        """How training chose the filter (one of `METHODS`), or None."""
+        return self._method
+
+    @property
+    def input_weight(self):
+        """Penalty weight of the extra sensors used in training, or None."""
+        return self._input_weight
+
+    @property
     def noise_gain(self):
         """Noise propagation per output, ΣF² over each row, shape ``(m_out,)``.
 
@@ -250,7 +297,8 @@ class Filter:
                 f"order={self._order}, lag={self._lag!r}, "
                 f"regularization={self._regularization!r}, "
                 f"rank={self._rank!r}, n_train={self._n_train}, "
-                f"pol_delay={self._pol_delay!r}, loop={self._loop!r})")
+                f"pol_delay={self._pol_delay!r}, loop={self._loop!r}, "
+                f"method={self._method!r}, input_weight={self._input_weight!r})")
 
     # --- prediction ---
 
@@ -316,7 +364,7 @@ class Filter:
         order = _integer(order, "order", 1)
         matrix = np.zeros((m, order * m_in))
         matrix[:, :m] = np.eye(m)
-        return cls(matrix, order, lag)
+        return cls(matrix, order, lag, method="identity")
 
     # --- files ---
 
@@ -324,7 +372,8 @@ class Filter:
         """Write the filter to a FITS file.
 
         The primary HDU holds the matrix (float64) and one header card per
-        attribute (``pol_delay`` and ``loop`` only when known), and carries
+        attribute (``pol_delay``, ``loop``, ``method`` and ``input_weight``
+        only when known), and carries
         CHECKSUM and DATASUM cards.
 
         Parameters
@@ -338,7 +387,8 @@ class Filter:
                   "m_out": self.m_out, "regularization": self._regularization,
                   "rank": -1 if self._rank is None else self._rank,
                   "n_train": self._n_train}
-        values.update(pol_delay=self._pol_delay, loop=self._loop)
+        values.update(pol_delay=self._pol_delay, loop=self._loop, method=self._method,
+                      input_weight=self._input_weight)
         cards = _CARDS + [c for c in _OPTIONAL_CARDS if values[c[1]] is not None]
         header = fits.Header()
         for key, attr, comment in cards:
@@ -382,7 +432,8 @@ class Filter:
             If the file is not a valid filter file: not FITS, truncated, a
             missing or failed checksum, a missing card, an unknown format
             version, dimensions that disagree with the data, or NaN/Inf, or
-            an optional card (AOPPOLD, AOPLOOP) of the wrong type or value.
+            an optional card (AOPPOLD, AOPLOOP, AOPMETH, AOPINW) of the wrong
+            type or value.
         """
         path = os.fspath(path)
         try:
@@ -425,7 +476,7 @@ class Filter:
             cards[key] = value
         for key, attr, _ in _OPTIONAL_CARDS:
             value = header.get(key)
-            want = float if attr == "pol_delay" else str
+            want = float if attr in ("pol_delay", "input_weight") else str
             if value is not None and (isinstance(value, bool) or not isinstance(
                     value, (int, float) if want is float else str)):
                 raise FilterError(f"expected {key} to be {want.__name__}, "
@@ -458,7 +509,8 @@ class Filter:
                    regularization=cards["AOPREG"],
                    rank=None if rank == -1 else rank,
                    n_train=cards["AOPNTRN"], pol_delay=cards["AOPPOLD"],
-                   loop=cards["AOPLOOP"])
+                   loop=cards["AOPLOOP"], method=cards["AOPMETH"],
+                   input_weight=cards["AOPINW"])
 
 
 # --- filter averaging (§3.3) ---
@@ -516,8 +568,9 @@ def average(filters, weights=None):
     -------
     Filter
         Matrix and regularization are the weighted means. Over the filters
-        with a positive weight: n_train is the sum, and rank, pol_delay and
-        loop are their common value (None unless all are equal).
+        with a positive weight: n_train is the sum, and rank, pol_delay,
+        loop, method and input_weight are their common value (None unless
+        all are equal).
 
     Raises
     ------
@@ -553,7 +606,8 @@ def average(filters, weights=None):
     return Filter(matrix, filters[0].order, filters[0].lag,
                   regularization=sum(w * f.regularization for w, f in used),
                   rank=common("rank"), n_train=sum(f.n_train for _, f in used),
-                  pol_delay=common("pol_delay"), loop=common("loop"))
+                  pol_delay=common("pol_delay"), loop=common("loop"),
+                  method=common("method"), input_weight=common("input_weight"))
 
 
 def blend(current, new, gain):

@@ -61,6 +61,10 @@ class NormalEquations:
     n_telemetry : int
         Values of each input frame that are telemetry (the first ones); the rest are other
         sensors (sensor fusion).
+    outputs : ndarray (m_out,) of int, optional
+        Which telemetry value each predicted value is (its input index); None: the first
+        ``m_out`` in order. :meth:`select_outputs` keeps track, so that a prior toward the
+        integrator (predicted value k from input k) stays right on a subset.
     """
 
     gram: np.ndarray
@@ -70,6 +74,12 @@ class NormalEquations:
     order: int
     lag: float
     n_telemetry: int
+    outputs: np.ndarray | None = None
+
+    @property
+    def output_index(self) -> np.ndarray:
+        """The input index of each predicted value (see ``outputs``)."""
+        return np.arange(self.m_out) if self.outputs is None else self.outputs
 
     @property
     def m_out(self) -> int:
@@ -97,7 +107,7 @@ class NormalEquations:
     def __add__(self, other: "NormalEquations") -> "NormalEquations":
         if (other.order, other.lag, other.gram.shape, other.m_out, other.n_telemetry) != (
             self.order, self.lag, self.gram.shape, self.m_out, self.n_telemetry
-        ):
+        ) or not np.array_equal(self.output_index, other.output_index):
             raise ValueError("cannot add normal equations of different order, lag or shape")
         return NormalEquations(
             self.gram + other.gram,
@@ -107,12 +117,14 @@ class NormalEquations:
             self.order,
             self.lag,
             self.n_telemetry,
+            self.outputs,
         )
 
     def select_outputs(self, outputs) -> "NormalEquations":
         """The same problem restricted to some predicted values (shares ``gram``)."""
         return NormalEquations(self.gram, self.cross[:, outputs], self.target_power[outputs],
-                               self.n_rows, self.order, self.lag, self.n_telemetry)
+                               self.n_rows, self.order, self.lag, self.n_telemetry,
+                               self.output_index[outputs])
 
     def residual_power(self, matrix: np.ndarray) -> np.ndarray:
         """``Σ_t (F h(t) - P(t))²`` per predicted value, from the normal equations alone."""

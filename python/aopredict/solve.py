@@ -7,19 +7,37 @@ import scipy.linalg
 from .gram import NormalEquations
 
 
-def tikhonov(neq: NormalEquations, regularization: float, input_weight: float = 1.0) -> np.ndarray:
-    """Filter matrix ``F = Pᵀ D (DᵀD + λ·diag(w))⁻¹`` through a Cholesky factorisation.
+#: What a Tikhonov penalty pulls the filter toward: zero (the paper's §2.4), or the
+#: integrator ``[I, 0, …, 0]`` (predict the newest measurement), which the data must then
+#: beat coefficient by coefficient (Filter.identity).
+PRIORS = ("zero", "integrator")
 
+
+def tikhonov(neq: NormalEquations, regularization: float, input_weight: float = 1.0,
+             prior: str = "zero") -> np.ndarray:
+    """Filter matrix minimising ``‖P − D Fᵀ‖² + λ ‖(F − F₀) diag(w)^½‖²``, by Cholesky.
+
+    That is ``Fᵀ = (DᵀD + λ·diag(w))⁻¹ (DᵀP + λ·diag(w) F₀ᵀ)``, with ``F₀ = 0`` for
+    ``prior="zero"`` and the integrator ``[I, 0, …, 0]`` for ``prior="integrator"``.
     ``regularization`` is λ relative to the mean diagonal of ``DᵀD`` (:meth:`penalty` gives
-    ``w``: other sensors are weighted by their own power times ``input_weight``). With λ = 0
-    and a singular ``DᵀD`` this falls back to the minimum-norm (pseudo-inverse) solution.
+    ``w``: other sensors are weighted by their own power times ``input_weight``). As λ grows
+    the filter tends to ``F₀``: to predicting nothing, or to the integrator. With λ = 0 and
+    a singular ``DᵀD`` this falls back to the minimum-norm (pseudo-inverse) solution.
     """
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
     q = neq.gram.shape[0]
     a = neq.gram.copy()
-    a.flat[:: q + 1] += regularization * neq.penalty(input_weight)
+    weights = regularization * neq.penalty(input_weight)
+    a.flat[:: q + 1] += weights
+    rhs = neq.cross
+    if prior == "integrator" and regularization > 0:
+        rhs = rhs.copy()
+        k = neq.output_index  # F₀ᵀ[k(j), j] = 1: predicted value j from its input at delay 0
+        rhs[k, np.arange(neq.m_out)] += weights[k]
     try:
         factor = scipy.linalg.cho_factor(a, overwrite_a=True, check_finite=False)
-        return scipy.linalg.cho_solve(factor, neq.cross, check_finite=False).T
+        return scipy.linalg.cho_solve(factor, rhs, check_finite=False).T
     except np.linalg.LinAlgError:
         if regularization > 0:
             raise
@@ -45,11 +63,15 @@ def truncated(neq: NormalEquations, rank: int | None, regularization: float) -> 
 
 
 def solve(neq: NormalEquations, regularization: float, rank: int | None,
-          input_weight: float = 1.0) -> np.ndarray:
+          input_weight: float = 1.0, prior: str = "zero") -> np.ndarray:
     """Filter matrix for one λ and rank: Cholesky when untruncated, eigen-decomposition else.
 
-    With a rank, λ is a scalar relative to the mean diagonal (``input_weight`` unused).
+    With a rank, λ is a scalar relative to the mean diagonal (``input_weight`` unused) and
+    the prior must be zero (truncation shrinks toward zero by construction).
     """
     if rank is None:
-        return tikhonov(neq, regularization, input_weight)
+        return tikhonov(neq, regularization, input_weight, prior)
+    if prior != "zero":
+        raise ValueError(f"a truncated SVD (rank) shrinks toward zero: prior must be 'zero', "
+                         f"got {prior!r}")
     return truncated(neq, rank, regularization)

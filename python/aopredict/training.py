@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 
 import numpy as np
 import scipy.linalg
 
 from .filter import Filter, average
 from .gram import NormalEquations, data_matrix, normal_equations, penalty_weights, row_range
-from .solve import solve
+from .solve import PRIORS, solve
 from .telemetry import join_inputs
 from .tuning import search_lambda
 
@@ -31,6 +32,7 @@ def fit(
     lag: float,
     inputs=None,
     regularization="auto",
+    prior: str = "auto",
     rank: int | None = None,
     blocks: int | None = None,
     solver: str = "gram",
@@ -50,9 +52,18 @@ def fit(
     regularization : "auto" or float
         Tikhonov λ relative to the mean diagonal of ``DᵀD``; ``0`` for plain least squares.
         Coefficients of other sensors (``inputs``) are weighted by each sensor's own mean
-        power instead, so λ does not depend on their units. ``"auto"`` picks λ on the most
-        recent 20% of the rows (then, with inputs, the weight of the sensors' penalty), and
-        refits on all of them.
+        power instead, so λ does not depend on their units. ``"auto"`` fits on the oldest
+        80% of the rows and scores on the most recent 20%: for each prior it picks λ (then,
+        with inputs, the weight of the sensors' penalty), keeps the prior and λ that score
+        best, and refits on all the rows. The integrator (:meth:`Filter.identity`) is scored
+        on the same rows: when no fitted filter beats it, ``fit`` returns the identity
+        filter (``method="identity"``) with a ``UserWarning`` saying why.
+    prior : "auto", "zero" or "integrator"
+        What the Tikhonov penalty pulls the filter toward (:func:`aopredict.solve.tikhonov`):
+        zero (the paper's §2.4), or the integrator ``[I, 0, …, 0]``, so that with little or
+        noisy data the filter stays near the integrator instead of near "predict nothing".
+        ``"auto"``: both are tried with ``regularization="auto"``, zero with a given λ. A
+        rank needs ``"zero"`` (or ``"auto"``).
     rank : int, optional
         Keep only the ``rank`` largest singular values of D (truncated SVD, §2.3).
     blocks : int, optional
@@ -64,6 +75,8 @@ def fit(
     Returns
     -------
     Filter
+        With ``method`` (one of :attr:`Filter.METHODS`), ``regularization``, ``rank`` and,
+        with inputs, ``input_weight`` as chosen.
     """
     order = _positive_int(order, "order")
     lag = _lag(lag)
@@ -77,6 +90,13 @@ def fit(
     auto = _is_auto(regularization)
     if not auto:
         regularization = _nonnegative(regularization, "regularization")
+    if prior != "auto" and prior not in PRIORS:
+        raise ValueError(f'prior must be "auto" or one of {PRIORS}, got {prior!r}')
+    if rank is not None and prior == "integrator":
+        raise ValueError("a truncated SVD (rank) shrinks toward zero: prior must be "
+                         "'zero' or 'auto' with a rank")
+    priors = ("zero",) if rank is not None or (prior == "auto" and not auto) else (
+        PRIORS if prior == "auto" else (prior,))
     if solver not in ("gram", "svd"):
         raise ValueError(f'solver must be "gram" or "svd", got {solver!r}')
     n_blocks = 1 if blocks is None else _positive_int(blocks, "blocks")
@@ -92,24 +112,55 @@ def fit(
         )
 
     problem = _Problem(w, m_out, order, lag, solver, rank)
-    input_weight = 1.0
+    input_weight, chosen = 1.0, priors[0]
+    fusion = m_in > m_out and rank is None
     if auto:
         split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
-        regularization, input_weight = problem.tune(start, split, stop, n_blocks)
-    matrix = problem.fit_blocks(start, stop, n_blocks, regularization, input_weight)
+        candidates = problem.tune(start, split, stop, n_blocks, priors)
+        _, regularization, input_weight, chosen = min(candidates, key=lambda c: c[0])
+        # The choice against the integrator, on the same held-out rows, over every output.
+        score, integrator = problem.holdout(start, split, stop, n_blocks, regularization,
+                                            input_weight, chosen)
+        if not score < integrator:
+            warnings.warn(
+                f"fit: no trained filter beats the integrator on the held-out "
+                f"{stop - split} most recent rows (best: prior {chosen!r}, λ = "
+                f"{regularization:.3g}, residual {_ratio(score, integrator)} of the "
+                f"integrator's); returning the identity filter", UserWarning, stacklevel=2)
+            identity = Filter.identity(m_out, order, lag, m_extra=m_in - m_out)
+            return Filter(identity.matrix, order, lag, n_train=stop - start, method="identity")
+    matrix = problem.fit_blocks(start, stop, n_blocks, regularization, input_weight, chosen)
     return Filter(
-        matrix, order, lag, regularization=regularization, rank=rank, n_train=stop - start
+        matrix, order, lag, regularization=regularization, rank=rank, n_train=stop - start,
+        method=_method_name(regularization, rank, chosen),
+        input_weight=input_weight if fusion else None,
     )
 
 
+def _method_name(regularization: float, rank: int | None, prior: str) -> str:
+    """Filter.method for a solution of one kind."""
+    if rank is not None:
+        return "truncated-svd"
+    if regularization == 0:
+        return "least-squares"
+    return "tikhonov-integrator" if prior == "integrator" else "tikhonov"
+
+
+def _ratio(score: float, reference: float) -> str:
+    return f"{score / reference:.3g}×" if reference > 0 else f"{score:.3g} (vs 0)"
+
+
 def fit_normal_equations(
-    neq: NormalEquations, regularization: float, rank: int | None = None
+    neq: NormalEquations, regularization: float, rank: int | None = None,
+    prior: str = "zero",
 ) -> Filter:
-    """Filter from accumulated normal equations (the live trainer's path)."""
-    matrix = solve(neq, _nonnegative(regularization, "regularization"), rank)
+    """Filter from accumulated normal equations (Tikhonov toward ``prior``, as
+    :func:`aopredict.solve.tikhonov`; a rank needs ``prior="zero"``)."""
+    regularization = _nonnegative(regularization, "regularization")
+    matrix = solve(neq, regularization, rank, prior=prior)
     return Filter(
         matrix, neq.order, neq.lag, regularization=regularization, rank=rank,
-        n_train=neq.n_rows,
+        n_train=neq.n_rows, method=_method_name(regularization, rank, prior),
     )
 
 
@@ -137,8 +188,9 @@ class _Problem:
         edges = np.linspace(start, stop, n_blocks + 1).round().astype(int)
         return list(zip(edges[:-1], edges[1:]))
 
-    def fit_blocks(self, start, stop, n_blocks, regularization, input_weight=1.0) -> np.ndarray:
-        mats = [self.fit_rows(a, b, regularization, input_weight)
+    def fit_blocks(self, start, stop, n_blocks, regularization, input_weight=1.0,
+                   prior="zero") -> np.ndarray:
+        mats = [self.fit_rows(a, b, regularization, input_weight, prior)
                 for a, b in self.bounds(start, stop, n_blocks)]
         if len(mats) == 1:
             return mats[0]
@@ -146,47 +198,72 @@ class _Problem:
         parts = [Filter(m, self.order, self.lag) for m in mats]
         return average(parts, weights).matrix
 
-    def fit_rows(self, start, stop, regularization, input_weight=1.0) -> np.ndarray:
+    def fit_rows(self, start, stop, regularization, input_weight=1.0, prior="zero") -> np.ndarray:
         if self.solver == "svd":
             weight = input_weight if self.rank is None else None
             return _SvdFit(self.w, self.m_out, self.order, self.lag, start, stop,
-                           weight).matrix(regularization, self.rank)
-        return solve(self.normal_equations(start, stop), regularization, self.rank, input_weight)
+                           weight).matrix(regularization, self.rank, prior)
+        return solve(self.normal_equations(start, stop), regularization, self.rank, input_weight,
+                     prior)
 
-    def tune(self, start, split, stop, n_blocks) -> tuple[float, float]:
-        """λ, then the weight of the other sensors' penalty (when there are any), that
-        minimise the residual on rows [split, stop) of filters fit before split."""
+    def tune(self, start, split, stop, n_blocks, priors=("zero",)):
+        """For each prior, λ, then the weight of the other sensors' penalty (when there are
+        any), that minimise the residual on rows [split, stop) of filters fit before split.
+
+        Returns ``[(residual, λ, input_weight, prior), …]``, every residual summed over the
+        same rows and predicted values (a subset of them, :func:`_tuning_outputs`)."""
         parts = self.bounds(start, split, n_blocks)
         weights = np.array([b - a for a, b in parts], dtype=float) / (split - start)
         outputs = _tuning_outputs(self.m_out)
+        m_in = self.w.shape[1]
 
         if self.solver == "svd":
             d_val, p_val = data_matrix(self.w, self.m_out, self.order, self.lag, split, stop)
             fits = {}
 
-            def residual(lam, input_weight=1.0):
+            def residual(lam, input_weight=1.0, prior="zero"):
                 if input_weight not in fits:
                     weight = input_weight if self.rank is None else None
                     fits[input_weight] = [_SvdFit(self.w, self.m_out, self.order, self.lag, a, b,
                                                   weight) for a, b in parts]
-                f = sum(wt * ft.matrix(lam, self.rank)
+                f = sum(wt * ft.matrix(lam, self.rank, prior)
                         for wt, ft in zip(weights, fits[input_weight]))
                 return float(np.sum((d_val @ f.T - p_val)[:, outputs] ** 2))
         else:
             neqs = [self.normal_equations(a, b).select_outputs(outputs) for a, b in parts]
             val = self.normal_equations(split, stop).select_outputs(outputs)
 
-            def residual(lam, input_weight=1.0):
-                f = sum(wt * solve(n, lam, self.rank, input_weight)
+            def residual(lam, input_weight=1.0, prior="zero"):
+                f = sum(wt * solve(n, lam, self.rank, input_weight, prior)
                         for wt, n in zip(weights, neqs))
                 return float(np.sum(val.residual_power(f)))
-        lam = search_lambda(residual)[0]
-        if self.rank is not None or self.w.shape[1] == self.m_out:
-            return lam, 1.0
-        # Other sensors: how strongly to regularise them relative to the telemetry.
-        weight = search_lambda(lambda wt: residual(lam, wt), start=0.0,
-                               domain=INPUT_WEIGHT_RANGE)[0]
-        return lam, weight
+        candidates = []
+        for prior in priors:
+            lam, seen = search_lambda(lambda x: residual(x, 1.0, prior))
+            weight, score = 1.0, seen[round(math.log10(lam), 6)]
+            if self.rank is None and m_in > self.m_out:
+                # Other sensors: how strongly to regularise them relative to the telemetry.
+                weight, seen = search_lambda(lambda wt: residual(lam, wt, prior), start=0.0,
+                                             domain=INPUT_WEIGHT_RANGE)
+                score = seen[round(math.log10(weight), 6)]
+            candidates.append((score, lam, weight, prior))
+        return candidates
+
+    def holdout(self, start, split, stop, n_blocks, regularization, input_weight, prior):
+        """Residuals on rows [split, stop), summed over every predicted value, of the filter
+        fit before split with these settings and of the integrator (:meth:`Filter.identity`).
+
+        The settings were chosen on these rows (on a subset of the outputs), so the first
+        is slightly optimistic: a tie goes to the integrator."""
+        f = self.fit_blocks(start, split, n_blocks, regularization, input_weight, prior)
+        identity = Filter.identity(self.m_out, self.order, self.lag,
+                                   m_extra=self.w.shape[1] - self.m_out).matrix
+        if self.solver == "svd":
+            d_val, p_val = data_matrix(self.w, self.m_out, self.order, self.lag, split, stop)
+            return (float(np.sum((d_val @ f.T - p_val) ** 2)),
+                    float(np.sum((d_val @ identity.T - p_val) ** 2)))
+        val = self.normal_equations(split, stop)
+        return float(np.sum(val.residual_power(f))), float(np.sum(val.residual_power(identity)))
 
 
 class _SvdFit:
@@ -211,14 +288,24 @@ class _SvdFit:
                                               lapack_driver="gesdd")
         self.utp = u.T @ p
 
-    def matrix(self, regularization: float, rank: int | None) -> np.ndarray:
+    def matrix(self, regularization: float, rank: int | None, prior: str = "zero") -> np.ndarray:
+        """The solution for one λ, rank and prior (as :func:`aopredict.solve.tikhonov`: toward
+        the integrator F₀, the ridge acts on ``F − F₀``, i.e. on the targets ``P − D F₀ᵀ``)."""
         s = self.s
         keep = s > s[0] * max(self.vt.shape) * np.finfo(float).eps
         if rank is not None:
             keep[rank:] = False
         gain = np.zeros_like(s)
         gain[keep] = s[keep] / (s[keep] ** 2 + regularization * self.telemetry_power)
-        return ((self.vt.T * gain) @ self.utp).T / self.scale
+        if prior == "zero" or regularization == 0:
+            return ((self.vt.T * gain) @ self.utp).T / self.scale
+        if rank is not None:
+            raise ValueError("a truncated SVD (rank) shrinks toward zero: prior must be 'zero'")
+        m_out = self.utp.shape[1]
+        f0s = np.zeros((m_out, self.vt.shape[1]))  # F₀ in the scaled columns
+        f0s[:, :m_out] = np.diag(self.scale[:m_out])
+        utp = self.utp - s[:, None] * (self.vt @ f0s.T)  # Uᵀ(P − D_s F₀ₛᵀ), as D_s = U S Vᵀ
+        return (f0s + ((self.vt.T * gain) @ utp).T) / self.scale
 
 
 def _tuning_outputs(m_out: int) -> np.ndarray:

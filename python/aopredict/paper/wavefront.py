@@ -99,8 +99,8 @@ def run(out_dir: Path, quick: bool = False) -> tuple[list[Result], dict]:
                rms["predictive"], "5.03", "nm", "§5.1.3"),
         Result("wavefront_gain", "integrator / predictive residual",
                rms["integrator"] / rms["predictive"], "7.0", "×", "§5.1.3"),
-        Result("wavefront_regularization", "automatic Tikhonov λ (relative)",
-               sim["filter"].regularization, "—", "", "§2.4"),
+        Result("wavefront_regularization", f"automatic Tikhonov λ (relative), method "
+               f"{sim['filter'].method}", sim["filter"].regularization, "—", "", "§2.4"),
         Result("wavefront_fit_s", "training time (60 s × 404 values)" if not quick
                else "training time (quick)", sim["timing_s"]["fit"], "—", "s", "§5.1.1"),
     ]

@@ -15,15 +15,18 @@ Two layers:
 Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
 
 1. ``b_n`` is the held-out check set: no filter judged on it has seen it.
-2. λ (Tikhonov, relative to the mean diagonal of ``DᵀD``) is chosen by
+2. The prior (Tikhonov toward zero or toward the integrator, :mod:`aopredict.solve`) and λ
+   (relative to the mean diagonal of ``DᵀD``) are chosen by
    :func:`aopredict.tuning.search_lambda` on the residual over ``b_{n-1}`` of filters fit on
    the training blocks before it (the ``regularization="auto"`` of :func:`aopredict.fit`).
-3. The filter is refit with that λ on all training blocks (``b_{n-W} … b_{n-1}``, W =
+3. The filter is refit with them on all training blocks (``b_{n-W} … b_{n-1}``, W =
    ``window_blocks``), and the last ``average`` such filters are averaged (§3.3).
 4. The average is published only if its coefficients are finite, its noise gain ΣF² (§2.4) is
    at most ``noise_gain_max`` on every output, its DC gain ``||Σ_j F_j||_2`` is at most
    ``dc_gain_max`` (the daemon's two checks, computed the same way on the float32 matrix that
-   is published), and its residual on ``b_n`` is lower than that of the filter in use.
+   is published), and its residual on ``b_n`` is lower than that of the integrator (the
+   identity) and than that of the filter in use: no filter that loses to the integrator on
+   held-out data is ever published.
    Residuals come from the block's normal equations (:meth:`NormalEquations.residual_power`):
    exact, without a prediction pass over the frames.
 
@@ -56,7 +59,7 @@ import numpy as np
 
 from ..filter import Filter, average as average_filters
 from ..gram import NormalEquations, normal_equations, row_range
-from ..solve import solve
+from ..solve import PRIORS, solve
 from ..training import _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
 from .config import add_group_argument, apply_group
@@ -225,7 +228,9 @@ class LiveTrainer:
         if current is not None:
             self.set_current(current)
         self._outputs = _tuning_outputs(self.m)
-        self._log_lam = LOG_LAMBDA_START  # the λ search starts at the last block's choice
+        self._identity = Filter.identity(self.m, self.order, self.lag).matrix
+        # Each prior's λ search starts at its choice on the last block.
+        self._log_lam = dict.fromkeys(PRIORS, LOG_LAMBDA_START)
         # The current block: a buffer for the run being received, and the closed runs.
         self._buf = np.empty((self.context + self.block_frames, self.m))
         self._fill = 0  # frames in _buf (carried frames included)
@@ -366,40 +371,49 @@ class LiveTrainer:
         t0 = time.perf_counter()
         check, tune = self._blocks[-1].neq, self._blocks[-2].neq
         try:
-            lam = self._tune(tune)
-            matrix = solve(self._sum, lam, None)
+            lam, prior = self._tune(tune)
+            matrix = solve(self._sum, lam, None, prior=prior)
         except np.linalg.LinAlgError as exc:
             return Decision(index, False, f"solve failed: {exc}",
                             solve_s=time.perf_counter() - t0)
         if not np.isfinite(matrix).all():
             return Decision(index, False, "refused: the solved filter holds NaN or Inf", lam=lam,
                             solve_s=time.perf_counter() - t0)
-        self._filters.append(self._make(matrix, regularization=lam, n_train=self._sum.n_rows))
+        method = "tikhonov-integrator" if prior == "integrator" else "tikhonov"
+        self._filters.append(self._make(matrix, regularization=lam, n_train=self._sum.n_rows,
+                                        method=method))
         candidate = average_filters(self._filters)
         return self._judge(index, candidate, check, lam, t0)
 
-    def _tune(self, tune: NormalEquations) -> float:
-        """λ minimising the residual on the tuning block of a fit on the blocks before it.
+    def _tune(self, tune: NormalEquations) -> tuple[float, str]:
+        """The prior (toward zero or toward the integrator, :mod:`aopredict.solve`) and λ
+        minimising the residual on the tuning block of a fit on the blocks before it.
 
-        The search starts at the previous block's λ: when λ is steady (the usual case) it ends
-        after two or three evaluations instead of five or six.
+        Each prior's search starts at its λ of the previous block: when λ is steady (the usual
+        case) it ends after two or three evaluations instead of five or six.
         """
         outputs = self._outputs
         earlier = _difference(self._sum, tune).select_outputs(outputs)
         target = tune.select_outputs(outputs)
+        best = None
+        for prior in PRIORS:
+            def residual(lam: float) -> float:
+                return float(np.sum(target.residual_power(solve(earlier, lam, None,
+                                                                prior=prior))))
 
-        def residual(lam: float) -> float:
-            return float(np.sum(target.residual_power(solve(earlier, lam, None))))
-
-        lam = search_lambda(residual, start=self._log_lam)[0]
-        self._log_lam = math.log10(lam)
-        return lam
+            lam, seen = search_lambda(residual, start=self._log_lam[prior])
+            self._log_lam[prior] = math.log10(lam)
+            score = seen[round(math.log10(lam), 6)]
+            if best is None or score < best[0]:
+                best = (score, lam, prior)
+        return best[1], best[2]
 
     def _judge(self, index, candidate: Filter, check: NormalEquations, lam, t0) -> Decision:
         """The checks: noise gain and DC gain (the daemon's, on the float32 matrix that would
         be published), then the held-out residual against the filter in use."""
         rms_new = _rms(check, candidate.matrix)
         rms_old = _rms(check, self._current.matrix)
+        rms_integrator = _rms(check, self._identity)
         published = published_matrix(candidate.matrix).astype(np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
             gain = float(np.max(np.sum(published * published, axis=1)))
@@ -413,6 +427,20 @@ class LiveTrainer:
                       f"{self.noise_gain_max:.3g}")
         elif not dc <= self.dc_gain_max:
             reason = (f"refused: DC gain {dc:.3g} above the limit {self.dc_gain_max:.3g}")
+        elif not rms_new < rms_integrator:
+            if rms_old > rms_integrator:  # the filter in use loses to it too: back to it
+                identity = self._make(self._identity, method="identity")
+                self._current = identity
+                return Decision(index, True, f"published the integrator: the candidate "
+                                             f"({rms_new:.4g}) and the filter in use "
+                                             f"({rms_old:.4g}) lose to it ({rms_integrator:.4g} "
+                                             f"RMS) on the newest block",
+                                **{**result, "filter": identity,
+                                   "residual_rms": rms_integrator, "noise_gain": 1.0,
+                                   "dc_gain": 1.0},
+                                solve_s=time.perf_counter() - t0)
+            reason = (f"refused: not better than the integrator on the newest block "
+                      f"({rms_new:.4g} vs {rms_integrator:.4g} RMS)")
         elif not rms_new < rms_old:
             reason = (f"refused: not better than the filter in use on the newest block "
                       f"({rms_new:.4g} vs {rms_old:.4g} RMS)")
