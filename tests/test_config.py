@@ -48,6 +48,7 @@ def test_defaults_are_passed_explicitly(tmp_path):
     assert flag(argv, "adopt-filter") == "0"
     assert flag(argv, "frame-clock") == "stream"
     assert flag(argv, "dm-ack") == "0" and flag(argv, "catch-up-frames") == "1"
+    assert float(flag(argv, "dm-stroke")) == 0.0
     assert flag(argv, "group") == "-1"  # no group: the daemon's segments stay 0600
 
 
@@ -100,6 +101,8 @@ def test_each_new_key_maps_to_its_flag(tmp_path):
     ("catch_up_frames = -1", "loop.catch_up_frames"),
     ("catch_up_frames = 65", "loop.catch_up_frames"),
     ("catch_up_frames = 1.0", "loop.catch_up_frames"),
+    ("dm_stroke = -1.0", "loop.dm_stroke"),
+    ("dm_stroke = inf", "loop.dm_stroke"),
     ("frame_clocks = 1", "frame_clocks"),  # unknown key, refused by name
 ])
 def test_bad_values_are_refused_by_key(tmp_path, line, key):

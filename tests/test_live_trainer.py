@@ -367,12 +367,13 @@ def test_main_reports_a_missing_loop_and_fails(capsys):
 
 # --- telemetry flags: frames not to be learned from ---
 
-REPLACED, GAP, SWAP, CLIPPED, RESET, STALE, UNACKED = (
-    FRAME_FLAGS[k] for k in ("replaced", "gap", "swap", "clipped", "reset", "stale", "unacked"))
+REPLACED, GAP, SWAP, CLIPPED, RESET, STALE, UNACKED, SATURATED = (
+    FRAME_FLAGS[k] for k in ("replaced", "gap", "swap", "clipped", "reset", "stale", "unacked",
+                             "saturated"))
 
 
 def test_frame_flag_constants_match_the_core():
-    assert FRAME_INVALID == REPLACED | GAP | RESET | STALE | UNACKED == 115
+    assert FRAME_INVALID == REPLACED | GAP | RESET | STALE | UNACKED | SATURATED == 243
     assert (SWAP, CLIPPED) == (4, 8) and META_FLAGS == 5 and META_TAG == 3
     from aopredict import _core
     assert dict(_core.FRAME_FLAGS) == FRAME_FLAGS and _core.FRAME_INVALID == FRAME_INVALID

@@ -84,6 +84,27 @@ def test_fractional_lag_interpolates(phase):
     np.testing.assert_allclose(applied[:2, 0], [0.0, 0.5], atol=1e-3)
 
 
+@pytest.mark.parametrize("lag", [2.0, 1.5])
+def test_stroke_limits_what_the_dm_applies(phase, lag):
+    """Each command is limited to ±stroke_nm before the delay blend: a DM that saturates."""
+    stroke = 40.0
+    plant = Plant(phases_nm=phase[:50, :4], lag=lag, noise_nm=0.0, stroke_nm=stroke)
+    i, f = int(np.floor(lag)), lag - np.floor(lag)
+    commands = [np.array([100.0, -100.0, 10.0, -39.0], np.float32) * (1 + 0.01 * t)
+                for t in range(50)]
+    for t in range(50):
+        residual, _ = plant.step(t)
+        plant.deliver(t, commands[t])
+
+        def e(k):
+            return np.zeros(4) if k < 0 else np.clip(commands[k], -stroke, stroke)
+        np.testing.assert_allclose(plant.applied_nm, (1 - f) * e(t - i) + f * e(t - i - 1),
+                                   rtol=1e-6)
+        np.testing.assert_allclose(residual, phase[t, :4] - plant.applied_nm, rtol=1e-6)
+    with pytest.raises(ValueError, match="stroke_nm"):
+        Plant(phases_nm=phase[:3], stroke_nm=0.0)
+
+
 def test_late_commands_are_held_and_counted(phase):
     plant = Plant(phases_nm=phase[:20], lag=2, noise_nm=0.0)
     answered = {0, 1, 2, 5, 9}  # the daemon misses steps 3, 4, 6, 7, 8

@@ -37,7 +37,7 @@ const char* kUsage =
     "                     [--group GID] [--frame-clock stream|tag] [--stall-timeout-ms N]\n"
     "                     [--stall-action hold|zero] [--trainer-max-age-s S] [--noise-gain-max X]\n"
     "                     [--dc-gain-max X] [--adopt-filter 0|1] [--dm-ack 0|1]\n"
-    "                     [--catch-up-frames N]\n"
+    "                     [--catch-up-frames N] [--dm-stroke S]\n"
     "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
     "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
@@ -140,7 +140,7 @@ int main(int argc, char** argv) {
                                 "priority", "filter", "im", "cm", "wfs-stream", "telemetry-slots",
                                 "filter-poll-us", "duration-s", "group", "frame-clock", "stall-timeout-ms",
                                 "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
-                                "adopt-filter", "dm-ack", "catch-up-frames"};
+                                "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke"};
   for (const auto& kv : a) {
     bool ok = false;
     for (const char* k : known) ok = ok || kv.first == k;
@@ -157,6 +157,7 @@ int main(int argc, char** argv) {
   cfg.lag = number(a, "lag", 2.0);
   cfg.pol_delay = number(a, "pol-delay", cfg.lag);
   cfg.clip = float(number(a, "clip", 0));
+  cfg.dm_stroke = float(number(a, "dm-stroke", 0));
   cfg.telemetry_slots = std::uint32_t(integer(a, "telemetry-slots", 8192, 2, long(aopredict::kShmMaxSlots)));
   cfg.filter_poll_us = int(integer(a, "filter-poll-us", 1000, 0, 1000000));
   if (a.count("wfs-stream")) cfg.wfs_stream = a["wfs-stream"];

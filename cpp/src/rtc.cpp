@@ -60,6 +60,7 @@ RtcConfig checked(RtcConfig c) {
   require(std::isfinite(c.pol_delay) && c.pol_delay >= 1 && c.pol_delay <= kMaxPolDelay,
           "pol_delay must be 1.." + std::to_string(int(kMaxPolDelay)) + " frames");
   require(std::isfinite(c.clip) && c.clip > 0, "command clip must be finite and > 0");
+  require(std::isfinite(c.dm_stroke) && c.dm_stroke >= 0, "dm_stroke must be finite and >= 0 (0: the clip)");
   const auto n = std::size_t(c.n_wfs), a = std::size_t(c.n_act);
   require(c.im.empty() || c.im.size() == n * a, "interaction matrix must be (n_wfs, n_act)");
   require(c.cm.empty() || c.cm.size() == a * n, "control matrix must be (n_act, n_wfs)");
@@ -365,17 +366,23 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   // 5. Command, clipped; a non-finite value holds the previous command.
   if (cm_.size() == 0) command_ = prediction_;
   else command_.noalias() = cm_ * prediction_;
-  bool clipped = false;
+  // At the DM's stroke too: POL then uses what the DM applies, and nothing winds up.
+  bool clipped = false, saturated = false;
+  const float stroke = cfg_.dm_stroke > 0 ? cfg_.dm_stroke : INFINITY;
   for (std::size_t i = 0; i < a; ++i) {
     float v = command_[Eigen::Index(i)];
     if (!std::isfinite(v)) v = previous_[Eigen::Index(i)], clipped = true;
-    if (v > cfg_.clip) v = cfg_.clip, clipped = true;
-    if (v < -cfg_.clip) v = -cfg_.clip, clipped = true;
+    if (std::abs(v) > cfg_.clip) v = std::copysign(cfg_.clip, v), clipped = true;
+    if (std::abs(v) > stroke) v = std::copysign(stroke, v), saturated = true;
     command_[Eigen::Index(i)] = v;
   }
   if (clipped) {
     bump(clipped_);
     flags |= frame_clipped;
+  }
+  if (saturated) {
+    bump(saturated_);
+    flags |= frame_saturated;
   }
   // 6. DM stream.
   const std::uint64_t gen = generation_.load(std::memory_order_relaxed);
@@ -624,6 +631,7 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_dm_ack] = cfg_.dm_ack ? 1 : 0;
   v[st_unacked] = double(unacked());
   v[st_caught_up] = double(caught_up());
+  v[st_saturated] = double(saturated());
   if (status_.write(v, kStatusFields) != ShmStatus::ok) bump(status_errors_);
 }
 

@@ -113,12 +113,15 @@ struct DmModel {
   double pol_delay = 2.0;  // the daemon's pol_delay
   bool ack = false;        // the daemon's dm_ack; the WFS frames always carry the acknowledgement
   int catch_up_frames = 1;  // the daemon's catch_up_frames
+  float stroke = 0.f;       // |command| the DM applies at most (0: no limit)
+  float dm_stroke = 0.f;    // the daemon's dm_stroke
 };
 
 // A bench around an Rtc on in-memory streams: phase phi(t) (smooth, known),
 // WFS s(t) = phi(t) - g u_applied(t) with IM = g I, e(k) the command
 // answering step k, or e(k-1) if step k was never answered (a lost frame) or
-// its answer came too late (the DM holds). Each WFS frame's aux is the DM
+// its answer came too late (the DM holds), each limited to the DM's stroke
+// if it has one. Each WFS frame's aux is the DM
 // acknowledgement (ack_word) of what it held. POL must then equal phi exactly.
 struct Bench {
   static constexpr int n = 6;
@@ -139,6 +142,7 @@ struct Bench {
     cfg.pol_delay = model.pol_delay;
     cfg.dm_ack = model.ack;
     cfg.catch_up_frames = model.catch_up_frames;
+    cfg.dm_stroke = model.dm_stroke;
     cfg.frame_clock = clock;
     cfg.im.assign(n * n, 0.f);
     for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = g;
@@ -173,8 +177,10 @@ struct Bench {
     const float f = float(dm_model.delay - i0);
     const auto &u0 = command(step - i0), &u1 = command(step - i0 - 1);
     std::vector<float> s(n);
+    const float lim = dm_model.stroke > 0 ? dm_model.stroke : INFINITY;
+    const auto applied = [lim](float v) { return std::max(-lim, std::min(lim, v)); };
     for (int i = 0; i < n; ++i) {
-      const float u = (1.f - f) * u0[std::size_t(i)] + f * u1[std::size_t(i)];
+      const float u = (1.f - f) * applied(u0[std::size_t(i)]) + f * applied(u1[std::size_t(i)]);
       s[std::size_t(i)] = p[std::size_t(i)] - g * u;
     }
     return s;

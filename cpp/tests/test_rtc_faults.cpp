@@ -34,6 +34,7 @@ using rtctest::MemorySink;
 using rtctest::MemorySource;
 
 using rtctest::Bench;
+using rtctest::DmModel;
 
 class RtcGaps : public ::testing::TestWithParam<RtcConfig::Clock> {};
 
@@ -537,4 +538,34 @@ TEST(RtcConfigChecks, HugeSizesAreRefused) {
     const std::string why = testutil::error_of([&] { Rtc rtc(cfg, nullptr, nullptr, nullptr); });
     EXPECT_NE(why.find("rtc config"), std::string::npos) << n << " " << order << ": " << why;
   }
+}
+
+// The DM saturates at a stroke below the daemon's clip. Told the stroke, the
+// daemon limits its commands there: POL is exact on every frame, saturated
+// frames are flagged (not to be learned from), nothing exceeds the stroke.
+// Not told, POL takes the commands for applied and the integrator winds up.
+TEST(RtcSaturation, KnownStrokeNoWindup) {
+  Loop loop("stroke"), loop_unknown("strokeunknown");
+  constexpr float stroke = 60.f;  // the phase reaches 115
+  Bench b(loop.name, 3, RtcConfig::Clock::stream, {}, DmModel{2.0, 2.0, false, 1, stroke, stroke});
+  for (int k = 0; k < 200; ++k) {
+    b.step();
+    b.expect_pol_is_phi(b.t - 1, "stroke known");
+    for (float v : b.dm->written.back().values) ASSERT_LE(std::abs(v), stroke);
+  }
+  EXPECT_GT(b.rtc->saturated(), 20u);
+  std::uint64_t flagged = 0;
+  for (const auto& w : b.tel->written) flagged += (w.flags & frame_saturated) != 0;
+  EXPECT_EQ(flagged, b.rtc->saturated());
+  EXPECT_TRUE(frame_saturated & kFrameInvalid);
+  EXPECT_EQ(b.rtc->clipped(), 0u);  // the safety clip was never reached
+
+  Bench u(loop_unknown.name, 3, RtcConfig::Clock::stream, {}, DmModel{2.0, 2.0, false, 1, stroke, 0.f});
+  float worst = 0.f;
+  for (int k = 0; k < 200; ++k) {
+    u.step();
+    for (float v : u.dm->written.back().values) worst = std::max(worst, std::abs(v));
+  }
+  EXPECT_GT(worst, 180.f) << "without the stroke, POL overstates the phase and the commands run away";
+  EXPECT_EQ(u.rtc->saturated(), 0u);
 }

@@ -48,6 +48,10 @@ struct RtcConfig {
   double lag = 2.0;        // prediction lag of the filters, frames (recorded in status)
   double pol_delay = 2.0;  // frames between a command and its effect on the WFS (>= 1)
   float clip = 0.f;        // |command| limit per actuator, > 0
+  // |command| the DM can apply per actuator (its stroke; 0: clip). Commands are
+  // limited to min(clip, dm_stroke), so POL uses what the DM applies and
+  // nothing winds up; a command limited at the stroke flags its frame saturated.
+  float dm_stroke = 0.f;
   WaitMode wait = WaitMode::futex;
   std::vector<float> im;      // (n_wfs, n_act) row-major; empty: identity
   std::vector<float> cm;      // (n_act, n_wfs) row-major; empty: identity
@@ -94,7 +98,7 @@ enum StatusField : int {
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
   st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors, st_trainer_max_age_s,
-  st_dm_ack, st_unacked, st_caught_up, kStatusFields
+  st_dm_ack, st_unacked, st_caught_up, st_saturated, kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
 inline constexpr const char* kStatusFieldNames[kStatusFields] = {
@@ -102,7 +106,7 @@ inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
     "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
     "telemetry_errors", "channel_errors", "channel_reopens", "status_errors", "trainer_max_age_s",
-    "dm_ack", "unacked", "caught_up"};
+    "dm_ack", "unacked", "caught_up", "saturated"};
 
 // Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
 // filter state never drops into the slow denormal path.
@@ -136,6 +140,8 @@ class Rtc {
   std::uint64_t bad() const noexcept { return bad_.load(std::memory_order_relaxed); }
   std::uint64_t swaps() const noexcept { return swaps_.load(std::memory_order_relaxed); }
   std::uint64_t clipped() const noexcept { return clipped_.load(std::memory_order_relaxed); }
+  // Frames whose command was limited at the DM's stroke (dm_stroke).
+  std::uint64_t saturated() const noexcept { return saturated_.load(std::memory_order_relaxed); }
   std::uint64_t generation() const noexcept { return generation_.load(std::memory_order_relaxed); }
   std::uint64_t gaps() const noexcept { return gaps_.load(std::memory_order_relaxed); }
   std::uint64_t resets() const noexcept { return resets_.load(std::memory_order_relaxed); }
@@ -226,7 +232,7 @@ class Rtc {
   std::atomic<bool> stalled_{false};
   std::atomic<std::uint64_t> rejects_{0}, accepted_{0}, reverts_{0}, channel_errors_{0}, channel_reopens_{0};
   std::atomic<std::uint64_t> status_errors_{0};  // helper thread only
-  std::atomic<std::uint64_t> unacked_{0}, caught_up_{0};
+  std::atomic<std::uint64_t> unacked_{0}, caught_up_{0}, saturated_{0};
   std::atomic<std::uint64_t> accepted_ns_{0};  // when the filter in use was verified (0: not from the channel)
   std::uint64_t start_ns_ = 0;
   std::unique_ptr<HelperState> helper_state_;

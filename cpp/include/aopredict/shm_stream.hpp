@@ -66,10 +66,12 @@ enum FrameFlag : std::uint64_t {
   frame_reset = 1u << 4,     // history and POL state reset (long gap, stall or resume)
   frame_stale = 1u << 5,     // WFS frame older than the newest (re-delivered) or clock jumped back
   frame_unacked = 1u << 6,   // dm_ack on, but the WFS frame names no command the daemon knows
+  frame_saturated = 1u << 7, // command limited at the DM's stroke (dm_stroke)
 };
 // Frames whose POL must not be learned from (the trainer also skips the
 // order + lag frames after each).
-constexpr std::uint64_t kFrameInvalid = frame_replaced | frame_gap | frame_reset | frame_stale | frame_unacked;
+constexpr std::uint64_t kFrameInvalid =
+    frame_replaced | frame_gap | frame_reset | frame_stale | frame_unacked | frame_saturated;
 
 // What travels with each frame besides its values (meaning per stream: docs/rtc.md).
 struct FrameMeta {

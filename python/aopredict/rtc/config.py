@@ -11,6 +11,8 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     lag = 2.0                # prediction lag, frames
     pol_delay = 2.0          # command-to-WFS delay of the POL reconstruction, frames
     command_clip = 5000.0    # |command| limit per actuator, command units (nm here)
+    dm_stroke = 0.0          # |command| the DM can apply (its stroke; 0: command_clip): POL
+                             # uses what it applies; frames at the stroke are flagged saturated
     wait = "futex"           # or "spin" (owns a core, lowest latency)
     cpu = 1                  # pin the real-time thread (-1: no pinning)
     priority = 0             # SCHED_FIFO priority (0: normal scheduling)
@@ -64,7 +66,7 @@ from ..filter import Filter
 _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_clip", "wait",
               "cpu", "priority", "telemetry_slots", "group", "stall_timeout_ms", "stall_action",
               "trainer_max_age_s", "noise_gain_max", "dc_gain_max", "adopt_filter", "frame_clock",
-              "dm_ack", "catch_up_frames"}
+              "dm_ack", "catch_up_frames", "dm_stroke"}
 _MATRIX_KEYS = {"interaction", "control", "filter"}
 
 
@@ -93,6 +95,7 @@ class LoopConfig:
     frame_clock: str = "stream"
     dm_ack: bool = False
     catch_up_frames: int = 1
+    dm_stroke: float = 0.0
     interaction: Path | None = None
     control: Path | None = None
     filter: Path | None = None
@@ -136,6 +139,9 @@ class LoopConfig:
         for key in ("adopt_filter", "dm_ack"):
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"loop.{key} must be true or false, got {getattr(self, key)!r}")
+        if not (_is_real(self.dm_stroke) and self.dm_stroke >= 0):
+            raise ValueError(f"loop.dm_stroke must be finite and >= 0 (0: command_clip), "
+                             f"got {self.dm_stroke!r}")
         if not _is_int(self.catch_up_frames) or not 0 <= self.catch_up_frames <= 64:
             raise ValueError(f"loop.catch_up_frames must be an integer 0..64, "
                              f"got {self.catch_up_frames!r}")
@@ -346,6 +352,7 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
             "--frame-clock", config.frame_clock,
             "--dm-ack", "1" if config.dm_ack else "0",
             "--catch-up-frames", str(config.catch_up_frames),
+            "--dm-stroke", repr(float(config.dm_stroke)),
             "--group", str(-1 if config.gid is None else config.gid)]
     matrices = {
         "im": config.interaction and _fits_matrix(config.interaction, (n, a), "interaction matrix"),

@@ -9,7 +9,7 @@ Conventions (DESIGN.md, zonal §5 case: interaction and control matrices are the
 values in nm of optical path):
 
 - ``r(t) = φ(t) − u_applied(t)``, ``s(t) = r(t) + n(t)`` with white noise ``n`` of
-  ``noise_nm`` RMS;
+  ``noise_nm`` RMS; each command is limited to ``±stroke_nm`` when the DM has a stroke;
 - ``u_applied(t) = (1−f)·e(t−i) + f·e(t−i−1)``, ``i = floor(lag)``, ``f = lag − i``,
   where ``e(k)`` is the command the daemon computed at step k (its answer to the WFS frame of step
   k), or, when that answer has not arrived by the time it is due, the previous ``e(k−1)``
@@ -103,6 +103,9 @@ class Plant:
         An open-loop phase to play instead of the atmosphere (tests); used as given.
     drop_fraction : float
         Probability, in [0, 1), that a step's WFS frame is lost (independently per step).
+    stroke_nm : float, optional
+        The DM's stroke: each actuator applies at most ±``stroke_nm`` of its command (it
+        saturates); None: no limit.
 
     Attributes
     ----------
@@ -132,7 +135,8 @@ class Plant:
     def __init__(self, loop: str = "plant", n_across: int = 12, rate_hz: float = 1000.0,
                  lag: float = 2.0, noise_nm: float = 1.51, input_rms_nm: float | None = 2000.0,
                  r0_m: float = 0.2, seed: int = 1, duration_s: float = 60.0,
-                 phases_nm: np.ndarray | None = None, drop_fraction: float = 0.0):
+                 phases_nm: np.ndarray | None = None, drop_fraction: float = 0.0,
+                 stroke_nm: float | None = None):
         if not (np.isfinite(lag) and lag >= 1):
             raise ValueError(f"lag must be ≥ 1 frame, got {lag}")
         if isinstance(drop_fraction, bool) or not (
@@ -140,6 +144,9 @@ class Plant:
                 and 0 <= drop_fraction < 1):
             raise ValueError(f"drop_fraction must be a number in [0, 1), got {drop_fraction!r}")
         self.drop_fraction = float(drop_fraction)
+        if stroke_nm is not None and not (np.isfinite(stroke_nm) and stroke_nm > 0):
+            raise ValueError(f"stroke_nm must be finite and > 0 (or None), got {stroke_nm!r}")
+        self.stroke_nm = None if stroke_nm is None else float(stroke_nm)
         if not (rate_hz > 0 and noise_nm >= 0):
             raise ValueError(f"need rate_hz > 0 and noise_nm >= 0, got {rate_hz}, {noise_nm}")
         self.loop, self.rate_hz, self.lag = loop, float(rate_hz), float(lag)
@@ -213,6 +220,12 @@ class Plant:
     def _effective_at(self, k: int) -> np.ndarray:
         return self._effective[k % self._depth] if k >= 0 else self._zeros()
 
+    def _stroke(self, command: np.ndarray) -> np.ndarray:
+        """What the DM applies of ``command``: limited to its stroke."""
+        if self.stroke_nm is None:
+            return command
+        return np.clip(command, -self.stroke_nm, self.stroke_nm)
+
     def _held_step(self, k: int) -> int:
         return int(self._effective_step[k % self._depth]) if k >= 0 else -1
 
@@ -238,9 +251,9 @@ class Plant:
         k = t - self._i
         if k >= 0:
             self._resolve(k)
-        applied = self._effective_at(k)
+        applied = self._stroke(self._effective_at(k))
         if self._f:
-            applied = (1 - self._f) * applied + self._f * self._effective_at(k - 1)
+            applied = (1 - self._f) * applied + self._f * self._stroke(self._effective_at(k - 1))
         self.applied_nm = np.array(applied, dtype=np.float32)
         self.held_steps = (self._held_step(k), self._held_step(k - 1))
         residual = self.phases_nm[t] - self.applied_nm
@@ -620,6 +633,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--r0-m", type=float, default=0.2, help="Fried parameter at 0.5 µm")
     parser.add_argument("--drop-fraction", type=float, default=0.0,
                         help="fraction of WFS frames the camera loses, in [0, 1) (default 0)")
+    parser.add_argument("--stroke-nm", type=float, default=None,
+                        help="the DM's stroke: it applies at most ± this per actuator (default: "
+                             "no limit)")
     parser.add_argument("--quiet", action="store_true", help="no status lines")
     parser.add_argument("--unlink", action="store_true",
                         help="remove the plant's wfs and truth segments at exit")
@@ -633,7 +649,7 @@ def main(args: argparse.Namespace) -> int:
         plant = Plant(loop=args.loop, n_across=args.n_across, rate_hz=args.rate_hz,
                       lag=args.lag, noise_nm=args.noise_nm, input_rms_nm=args.input_rms_nm,
                       r0_m=args.r0_m, seed=args.seed, duration_s=args.duration_s,
-                      drop_fraction=args.drop_fraction)
+                      drop_fraction=args.drop_fraction, stroke_nm=args.stroke_nm)
         if not args.quiet:
             print(f"plant {args.loop}: {plant.n_wfs} elements, {plant.n_frames} frames at "
                   f"{plant.rate_hz:g} Hz, lag {plant.lag:g}, drop fraction "

@@ -90,10 +90,10 @@ try:  # the daemon's frame-validity bits (docs/rtc.md)
     from .._core import FRAME_FLAGS, FRAME_INVALID
 except ImportError:  # a core without them: the same values
     FRAME_FLAGS = {"replaced": 1, "gap": 2, "swap": 4, "clipped": 8, "reset": 16, "stale": 32,
-                   "unacked": 64}
-    FRAME_INVALID = 1 | 2 | 16 | 32 | 64
+                   "unacked": 64, "saturated": 128}
+    FRAME_INVALID = 1 | 2 | 16 | 32 | 64 | 128
 FRAME_FLAGS = {str(k): int(v) for k, v in dict(FRAME_FLAGS).items()}
-#: Flags of frames whose POL must not be learned from (replaced | gap | reset | stale | unacked).
+#: Flags of frames not to be learned from (replaced | gap | reset | stale | unacked | saturated).
 FRAME_INVALID = int(FRAME_INVALID)
 
 
