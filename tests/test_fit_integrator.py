@@ -118,6 +118,22 @@ def test_eight_seconds_of_training_beat_the_integrator(short_case):
     assert score < 0.6 * integrator, (score, integrator, auto)
 
 
+def test_fifteen_seconds_at_full_size_are_no_worse_than_the_integrator():
+    """The issue's case: the §5 pupil (404 elements), order 12, lag 2, 15 s of training, the
+    next 10 s scored. Before issue 9 "auto" (toward zero only) gave 59–61 nm against the
+    integrator's 46 nm. About 30 s on the 2-core VM."""
+    plant = Plant(n_across=24, duration_s=25.0, seed=1)
+    truth = plant.phases_nm.astype(np.float64)
+    pol = truth + plant.noise(truth.shape)
+    n_train = 15000
+    integrator = held_out_rms(ao.Filter.identity(pol.shape[1], ORDER, LAG), pol, truth, n_train)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        auto = ao.fit(pol[:n_train], order=ORDER, lag=LAG)
+    score = held_out_rms(auto, pol, truth, n_train)
+    assert score <= integrator, (score, integrator, auto)
+
+
 def test_identity_returned_with_a_warning_when_nothing_beats_it():
     """Random walks, far too little data for 60 inputs and toward zero only: every fitted
     filter loses to the integrator on the held-out rows."""
