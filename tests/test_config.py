@@ -49,6 +49,7 @@ def test_defaults_are_passed_explicitly(tmp_path):
     assert flag(argv, "frame-clock") == "stream"
     assert flag(argv, "dm-ack") == "0" and flag(argv, "catch-up-frames") == "1"
     assert float(flag(argv, "dm-stroke")) == 0.0
+    assert float(flag(argv, "watchdog-factor")) == 0.0 and flag(argv, "watchdog-frames") == "50"
     assert flag(argv, "group") == "-1"  # no group: the daemon's segments stay 0600
 
 
@@ -103,6 +104,8 @@ def test_each_new_key_maps_to_its_flag(tmp_path):
     ("catch_up_frames = 1.0", "loop.catch_up_frames"),
     ("dm_stroke = -1.0", "loop.dm_stroke"),
     ("dm_stroke = inf", "loop.dm_stroke"),
+    ("watchdog_factor = -2.0", "loop.watchdog_factor"),
+    ("watchdog_frames = 0", "loop.watchdog_frames"),
     ("frame_clocks = 1", "frame_clocks"),  # unknown key, refused by name
 ])
 def test_bad_values_are_refused_by_key(tmp_path, line, key):

@@ -37,7 +37,8 @@ const char* kUsage =
     "                     [--group GID] [--frame-clock stream|tag] [--stall-timeout-ms N]\n"
     "                     [--stall-action hold|zero] [--trainer-max-age-s S] [--noise-gain-max X]\n"
     "                     [--dc-gain-max X] [--adopt-filter 0|1] [--dm-ack 0|1]\n"
-    "                     [--catch-up-frames N] [--dm-stroke S]\n"
+    "                     [--catch-up-frames N] [--dm-stroke S] [--watchdog-factor X]\n"
+    "                     [--watchdog-frames N]\n"
     "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
     "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
@@ -140,7 +141,8 @@ int main(int argc, char** argv) {
                                 "priority", "filter", "im", "cm", "wfs-stream", "telemetry-slots",
                                 "filter-poll-us", "duration-s", "group", "frame-clock", "stall-timeout-ms",
                                 "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
-                                "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke"};
+                                "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke",
+                                "watchdog-factor", "watchdog-frames"};
   for (const auto& kv : a) {
     bool ok = false;
     for (const char* k : known) ok = ok || kv.first == k;
@@ -175,6 +177,8 @@ int main(int argc, char** argv) {
   cfg.adopt_filter = integer(a, "adopt-filter", 0, 0, 1) == 1;
   cfg.dm_ack = integer(a, "dm-ack", 0, 0, 1) == 1;
   cfg.catch_up_frames = int(integer(a, "catch-up-frames", 1, 0, 64));
+  cfg.watchdog_factor = number(a, "watchdog-factor", 0);
+  cfg.watchdog_frames = int(integer(a, "watchdog-frames", 50, 1, 100000));
   aopredict::set_shm_group(integer(a, "group", -1, -1, 0x7fffffffL));
   const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
   try {

@@ -75,6 +75,8 @@ RtcConfig checked(RtcConfig c) {
   require(std::isfinite(c.trainer_max_age_s) && c.trainer_max_age_s >= 0, "trainer_max_age_s must be >= 0");
   require(c.noise_gain_max > 0 && c.dc_gain_max > 0, "noise_gain_max and dc_gain_max must be > 0");
   require(c.catch_up_frames >= 0 && c.catch_up_frames <= 64, "catch_up_frames must be 0..64");
+  require(std::isfinite(c.watchdog_factor) && c.watchdog_factor >= 0, "watchdog_factor must be >= 0 (0: off)");
+  require(c.watchdog_frames >= 1 && c.watchdog_frames <= 100000, "watchdog_frames must be 1..100000");
   if (c.filter.empty()) c.filter = identity_filter(n, std::size_t(c.order));
   return c;
 }
@@ -177,7 +179,8 @@ Rtc::Rtc(Streams st)
   require(telemetry_ && telemetry_->n() == std::uint32_t(cfg_.n_wfs + cfg_.n_act),
           "the telemetry sink must take n_wfs + n_act values per frame");
   if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_wfs);
-  if (cfg_.trainer_max_age_s > 0) identity_ = identity_filter(std::size_t(cfg_.n_wfs), std::size_t(cfg_.order));
+  if (cfg_.trainer_max_age_s > 0 || cfg_.watchdog_factor > 0)
+    identity_ = identity_filter(std::size_t(cfg_.n_wfs), std::size_t(cfg_.order));
   // A channel that exists but is unusable (not ours, another shape or loop)
   // is refused, logged and re-checked every second; the loop runs without it.
   const std::string channel = shm_name(cfg_.loop, "filter");
@@ -197,6 +200,7 @@ Rtc::Rtc(Streams st)
               {"filter channel errors", &channel_errors_}, {"filter channel re-opened", &channel_reopens_},
               {"status stream errors", &status_errors_},
               {"frames whose DM acknowledgement names no known command (POL from the delay model)", &unacked_},
+              {"reverted to the identity filter (watchdog: the WFS residual grew)", &watchdog_reverts_},
               {"reverted to the identity filter (trainer silent)", &reverts_}};
   last_wfs_ = wfs_->frame_counter();  // start with the next frame, not the backlog
   start_ns_ = monotonic_ns();
@@ -265,6 +269,25 @@ const float* Rtc::acknowledged(std::uint64_t aux) noexcept {
   if (!older) return nullptr;
   acked_.noalias() = float(1 - f) * CVec(newer, cfg_.n_act) + float(f) * CVec(older, cfg_.n_act);
   return acked_.data();
+}
+
+// The watchdog's averages of the WFS residual power: fast over ~watchdog_frames,
+// slow over 20 times as many (frozen while the fast one is above the limit).
+// Armed once the slow one has settled, while a trained filter is in use.
+void Rtc::watch_residual() noexcept {
+  double p = 0;
+  for (float v : s_) p += double(v) * double(v);
+  p /= double(s_.size());
+  const double a_fast = 1.0 / cfg_.watchdog_frames, a_slow = a_fast / 20;
+  wd_fast_ += a_fast * (p - wd_fast_);
+  const bool armed = ++wd_frames_ > std::uint64_t(3 * 20 * cfg_.watchdog_frames);
+  const double limit = cfg_.watchdog_factor * cfg_.watchdog_factor;
+  if (armed && wd_fast_ > limit * wd_slow_) {
+    if (generation_.load(std::memory_order_relaxed) != 0 && !wd_fire_.load(std::memory_order_relaxed))
+      wd_fire_.store(true, std::memory_order_release);
+    return;
+  }
+  wd_slow_ += (wd_frames_ == 1 ? 1.0 : a_slow) * (p - wd_slow_);
 }
 
 void Rtc::on_timeout() noexcept {
@@ -340,6 +363,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   const std::uint64_t index = cfg_.frame_clock == RtcConfig::Clock::tag ? meta.tag : meta.frame;
   const std::uint64_t fill = account(index, &flags);
 
+  if (good && cfg_.watchdog_factor > 0) watch_residual();
   // 2. POL w(t) = s(t) + IM . u_applied(t), into the telemetry record.
   float* w = record_.data();
   if (good) {
@@ -407,6 +431,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
     generation_.store(staging_generation_, std::memory_order_relaxed);
     bump(swaps_);
     pending_flags_ |= frame_swap;
+    wd_fast_ = std::min(wd_fast_, wd_slow_);  // a new filter starts from the recent level
     ready_.store(false, std::memory_order_release);
   }
   // 8. Partial sum for the next frame.
@@ -534,6 +559,18 @@ void Rtc::helper_work(HelperState& h) {
       h.next_check = now;  // re-open at once
     }
   }
+  // The watchdog saw the residual grow: back to the integrator.
+  // (A request made while the identity was staged finds generation 0: dropped.)
+  if (wd_fire_.load(std::memory_order_acquire) && !ready_.load(std::memory_order_acquire)) {
+    wd_fire_.store(false, std::memory_order_relaxed);
+    if (generation_.load(std::memory_order_relaxed) != 0) {
+      staging_.assign(identity_.data());
+      staging_generation_ = 0;
+      accepted_ns_.store(0, std::memory_order_relaxed);
+      bump(watchdog_reverts_);
+      ready_.store(true, std::memory_order_release);
+    }
+  }
   // The trainer fell silent: back to the integrator.
   if (cfg_.trainer_max_age_s > 0 && !ready_.load(std::memory_order_acquire) &&
       generation_.load(std::memory_order_relaxed) != 0) {
@@ -632,6 +669,7 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_unacked] = double(unacked());
   v[st_caught_up] = double(caught_up());
   v[st_saturated] = double(saturated());
+  v[st_watchdog_reverts] = double(watchdog_reverts());
   if (status_.write(v, kStatusFields) != ShmStatus::ok) bump(status_errors_);
 }
 

@@ -115,6 +115,8 @@ struct DmModel {
   int catch_up_frames = 1;  // the daemon's catch_up_frames
   float stroke = 0.f;       // |command| the DM applies at most (0: no limit)
   float dm_stroke = 0.f;    // the daemon's dm_stroke
+  float gain = 1.f;         // the DM's true response relative to the daemon's IM
+  double watchdog_factor = 0;  // the daemon's watchdog_factor
 };
 
 // A bench around an Rtc on in-memory streams: phase phi(t) (smooth, known),
@@ -143,6 +145,7 @@ struct Bench {
     cfg.dm_ack = model.ack;
     cfg.catch_up_frames = model.catch_up_frames;
     cfg.dm_stroke = model.dm_stroke;
+    cfg.watchdog_factor = model.watchdog_factor;
     cfg.frame_clock = clock;
     cfg.im.assign(n * n, 0.f);
     for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = g;
@@ -181,7 +184,7 @@ struct Bench {
     const auto applied = [lim](float v) { return std::max(-lim, std::min(lim, v)); };
     for (int i = 0; i < n; ++i) {
       const float u = (1.f - f) * applied(u0[std::size_t(i)]) + f * applied(u1[std::size_t(i)]);
-      s[std::size_t(i)] = p[std::size_t(i)] - g * u;
+      s[std::size_t(i)] = p[std::size_t(i)] - g * dm_model.gain * u;
     }
     return s;
   }

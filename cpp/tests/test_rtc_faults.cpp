@@ -569,3 +569,47 @@ TEST(RtcSaturation, KnownStrokeNoWindup) {
   EXPECT_GT(worst, 180.f) << "without the stroke, POL overstates the phase and the commands run away";
   EXPECT_EQ(u.rtc->saturated(), 0u);
 }
+
+// The watchdog. The DM is half as strong as the IM says: the integrator is
+// stable, 3 I diverges (POL feeds back (1 - 0.5) 0.7 x 3 = 1.05 every two
+// frames). 3500 frames on the integrator, then 3 I from the filter channel:
+// the watchdog returns to the identity within a few hundred frames and the
+// residual stays bounded; without it the residual grows without bound.
+TEST(RtcWatchdog, DivergingFilterRevertsToTheIdentity) {
+  struct Case {
+    const char* name;
+    double factor;
+    float gain;  // of the filter published: 1 (a stable trained filter) or 3 (diverges)
+  };
+  for (const Case c : {Case{"wdstable", 3.0, 1.f}, Case{"wdon", 3.0, 3.f}, Case{"wdoff", 0.0, 3.f}}) {
+    Loop loop(c.name);
+    DmModel weak{2.0, 2.0, false, 1, 0.f, 0.f, 0.5f, c.factor};
+    Bench b(loop.name, 2, RtcConfig::Clock::stream, {}, weak);
+    auto pub = FilterPublisher::open(loop.name, Bench::n, Bench::n, 2);
+    for (int k = 0; k < 3500; ++k) b.step();
+    auto f = identity_filter(Bench::n, 2, c.gain);
+    pub.publish(f.data(), f.size(), 2.0, 2.0);
+    b.rtc->helper_tick();
+    float worst = 0.f;
+    int reverted_at = -1;
+    for (int k = 0; k < 1500; ++k) {
+      b.step();
+      if (k % 5 == 0) b.rtc->helper_tick();  // the helper thread's polls
+      if (reverted_at < 0 && b.rtc->watchdog_reverts() > 0) reverted_at = k;
+      for (float v : b.wfs_frame(b.t)) worst = std::max(worst, std::abs(v));
+    }
+    if (c.gain == 1.f) {  // a filter that does not diverge is left alone
+      EXPECT_EQ(b.rtc->watchdog_reverts(), 0u) << c.name;
+      EXPECT_EQ(b.rtc->generation(), 1u);
+    } else if (c.factor > 0) {
+      EXPECT_EQ(b.rtc->watchdog_reverts(), 1u);
+      EXPECT_GT(reverted_at, 0);
+      EXPECT_LT(reverted_at, 400);
+      EXPECT_EQ(b.rtc->generation(), 0u);  // the identity
+      EXPECT_LT(worst, 3000.f) << "bounded after the revert";
+    } else {
+      EXPECT_EQ(b.rtc->watchdog_reverts(), 0u);
+      EXPECT_GT(worst, 1e6f) << "without the watchdog the loop diverges";
+    }
+  }
+}

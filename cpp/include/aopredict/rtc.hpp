@@ -52,6 +52,11 @@ struct RtcConfig {
   // limited to min(clip, dm_stroke), so POL uses what the DM applies and
   // nothing winds up; a command limited at the stroke flags its frame saturated.
   float dm_stroke = 0.f;
+  // Watchdog (> 0: on): when the WFS residual RMS over about watchdog_frames
+  // frames exceeds watchdog_factor times its level over the last ~20 times as
+  // many, the loop returns to the identity filter (docs/rtc.md, "Watchdog").
+  double watchdog_factor = 0;
+  int watchdog_frames = 50;
   WaitMode wait = WaitMode::futex;
   std::vector<float> im;      // (n_wfs, n_act) row-major; empty: identity
   std::vector<float> cm;      // (n_act, n_wfs) row-major; empty: identity
@@ -98,7 +103,7 @@ enum StatusField : int {
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
   st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors, st_trainer_max_age_s,
-  st_dm_ack, st_unacked, st_caught_up, st_saturated, kStatusFields
+  st_dm_ack, st_unacked, st_caught_up, st_saturated, st_watchdog_reverts, kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
 inline constexpr const char* kStatusFieldNames[kStatusFields] = {
@@ -106,7 +111,7 @@ inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
     "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
     "telemetry_errors", "channel_errors", "channel_reopens", "status_errors", "trainer_max_age_s",
-    "dm_ack", "unacked", "caught_up", "saturated"};
+    "dm_ack", "unacked", "caught_up", "saturated", "watchdog_reverts"};
 
 // Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
 // filter state never drops into the slow denormal path.
@@ -142,6 +147,8 @@ class Rtc {
   std::uint64_t clipped() const noexcept { return clipped_.load(std::memory_order_relaxed); }
   // Frames whose command was limited at the DM's stroke (dm_stroke).
   std::uint64_t saturated() const noexcept { return saturated_.load(std::memory_order_relaxed); }
+  // Returns to the identity filter by the watchdog.
+  std::uint64_t watchdog_reverts() const noexcept { return watchdog_reverts_.load(std::memory_order_relaxed); }
   std::uint64_t generation() const noexcept { return generation_.load(std::memory_order_relaxed); }
   std::uint64_t gaps() const noexcept { return gaps_.load(std::memory_order_relaxed); }
   std::uint64_t resets() const noexcept { return resets_.load(std::memory_order_relaxed); }
@@ -184,6 +191,7 @@ class Rtc {
   void on_timeout() noexcept;
   std::uint64_t account(std::uint64_t index, std::uint64_t* flags) noexcept;
   void reset_history() noexcept;
+  void watch_residual() noexcept;
   const float* acknowledged(std::uint64_t aux) noexcept;
   const float* acked_command(std::uint32_t tag32) const noexcept;
   static void bump(std::atomic<std::uint64_t>& c, std::uint64_t by = 1) noexcept {
@@ -232,7 +240,11 @@ class Rtc {
   std::atomic<bool> stalled_{false};
   std::atomic<std::uint64_t> rejects_{0}, accepted_{0}, reverts_{0}, channel_errors_{0}, channel_reopens_{0};
   std::atomic<std::uint64_t> status_errors_{0};  // helper thread only
-  std::atomic<std::uint64_t> unacked_{0}, caught_up_{0}, saturated_{0};
+  std::atomic<std::uint64_t> unacked_{0}, caught_up_{0}, saturated_{0}, watchdog_reverts_{0};
+  // Watchdog: residual power averages (real-time thread), and its request to the helper.
+  double wd_fast_ = 0, wd_slow_ = 0;
+  std::uint64_t wd_frames_ = 0;
+  std::atomic<bool> wd_fire_{false};
   std::atomic<std::uint64_t> accepted_ns_{0};  // when the filter in use was verified (0: not from the channel)
   std::uint64_t start_ns_ = 0;
   std::unique_ptr<HelperState> helper_state_;

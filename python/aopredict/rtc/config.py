@@ -29,6 +29,8 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
                              # (docs/rtc.md, "DM acknowledgement"); POL uses them
     catch_up_frames = 1      # woken late: handle up to this many frames before the newest
                              # in order instead of skipping them (0: always the newest)
+    watchdog_factor = 0.0    # > 0: WFS residual RMS over ~watchdog_frames above this times
+    watchdog_frames = 50     # its level over 20x as many: back to the identity filter
 
     [matrices]
     interaction = "im.fits"  # (n_wfs, n_act); default identity
@@ -66,7 +68,7 @@ from ..filter import Filter
 _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_clip", "wait",
               "cpu", "priority", "telemetry_slots", "group", "stall_timeout_ms", "stall_action",
               "trainer_max_age_s", "noise_gain_max", "dc_gain_max", "adopt_filter", "frame_clock",
-              "dm_ack", "catch_up_frames", "dm_stroke"}
+              "dm_ack", "catch_up_frames", "dm_stroke", "watchdog_factor", "watchdog_frames"}
 _MATRIX_KEYS = {"interaction", "control", "filter"}
 
 
@@ -96,6 +98,8 @@ class LoopConfig:
     dm_ack: bool = False
     catch_up_frames: int = 1
     dm_stroke: float = 0.0
+    watchdog_factor: float = 0.0
+    watchdog_frames: int = 50
     interaction: Path | None = None
     control: Path | None = None
     filter: Path | None = None
@@ -142,6 +146,12 @@ class LoopConfig:
         if not (_is_real(self.dm_stroke) and self.dm_stroke >= 0):
             raise ValueError(f"loop.dm_stroke must be finite and >= 0 (0: command_clip), "
                              f"got {self.dm_stroke!r}")
+        if not (_is_real(self.watchdog_factor) and self.watchdog_factor >= 0):
+            raise ValueError(f"loop.watchdog_factor must be finite and >= 0 (0: off), "
+                             f"got {self.watchdog_factor!r}")
+        if not _is_int(self.watchdog_frames) or not 1 <= self.watchdog_frames <= 100000:
+            raise ValueError(f"loop.watchdog_frames must be an integer 1..100000, "
+                             f"got {self.watchdog_frames!r}")
         if not _is_int(self.catch_up_frames) or not 0 <= self.catch_up_frames <= 64:
             raise ValueError(f"loop.catch_up_frames must be an integer 0..64, "
                              f"got {self.catch_up_frames!r}")
@@ -353,6 +363,8 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
             "--dm-ack", "1" if config.dm_ack else "0",
             "--catch-up-frames", str(config.catch_up_frames),
             "--dm-stroke", repr(float(config.dm_stroke)),
+            "--watchdog-factor", repr(float(config.watchdog_factor)),
+            "--watchdog-frames", str(config.watchdog_frames),
             "--group", str(-1 if config.gid is None else config.gid)]
     matrices = {
         "im": config.interaction and _fits_matrix(config.interaction, (n, a), "interaction matrix"),
