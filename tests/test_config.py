@@ -105,7 +105,8 @@ def test_each_new_key_maps_to_its_flag(tmp_path):
     ("dm_stroke = -1.0", "loop.dm_stroke"),
     ("dm_stroke = inf", "loop.dm_stroke"),
     ("watchdog_factor = -2.0", "loop.watchdog_factor"),
-    ("watchdog_frames = 0", "loop.watchdog_frames"),
+    ("watchdog_frames = 1", "loop.watchdog_frames"),
+    ("watchdog_factor = 0.5", "loop.watchdog_factor"),
     ("frame_clocks = 1", "frame_clocks"),  # unknown key, refused by name
 ])
 def test_bad_values_are_refused_by_key(tmp_path, line, key):

@@ -9,6 +9,7 @@
 #include <atomic>
 #include <cerrno>
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -159,7 +160,10 @@ int main(int argc, char** argv) {
   cfg.lag = number(a, "lag", 2.0);
   cfg.pol_delay = number(a, "pol-delay", cfg.lag);
   cfg.clip = float(number(a, "clip", 0));
-  cfg.dm_stroke = float(number(a, "dm-stroke", 0));
+  const double stroke = number(a, "dm-stroke", 0);
+  cfg.dm_stroke = float(stroke);
+  if (stroke != 0 && !(cfg.dm_stroke > 0 && std::isfinite(cfg.dm_stroke)))
+    usage_error("--dm-stroke: must be 0 (none) or a positive float32, got " + a["dm-stroke"]);
   cfg.telemetry_slots = std::uint32_t(integer(a, "telemetry-slots", 8192, 2, long(aopredict::kShmMaxSlots)));
   cfg.filter_poll_us = int(integer(a, "filter-poll-us", 1000, 0, 1000000));
   if (a.count("wfs-stream")) cfg.wfs_stream = a["wfs-stream"];
@@ -178,7 +182,7 @@ int main(int argc, char** argv) {
   cfg.dm_ack = integer(a, "dm-ack", 0, 0, 1) == 1;
   cfg.catch_up_frames = int(integer(a, "catch-up-frames", 1, 0, 64));
   cfg.watchdog_factor = number(a, "watchdog-factor", 0);
-  cfg.watchdog_frames = int(integer(a, "watchdog-frames", 50, 1, 100000));
+  cfg.watchdog_frames = int(integer(a, "watchdog-frames", 50, 2, 100000));
   aopredict::set_shm_group(integer(a, "group", -1, -1, 0x7fffffffL));
   const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
   try {

@@ -75,8 +75,9 @@ RtcConfig checked(RtcConfig c) {
   require(std::isfinite(c.trainer_max_age_s) && c.trainer_max_age_s >= 0, "trainer_max_age_s must be >= 0");
   require(c.noise_gain_max > 0 && c.dc_gain_max > 0, "noise_gain_max and dc_gain_max must be > 0");
   require(c.catch_up_frames >= 0 && c.catch_up_frames <= 64, "catch_up_frames must be 0..64");
-  require(std::isfinite(c.watchdog_factor) && c.watchdog_factor >= 0, "watchdog_factor must be >= 0 (0: off)");
-  require(c.watchdog_frames >= 1 && c.watchdog_frames <= 100000, "watchdog_frames must be 1..100000");
+  require(std::isfinite(c.watchdog_factor) && (c.watchdog_factor == 0 || c.watchdog_factor > 1),
+          "watchdog_factor must be 0 (off) or > 1");
+  require(c.watchdog_frames >= 2 && c.watchdog_frames <= 100000, "watchdog_frames must be 2..100000");
   if (c.filter.empty()) c.filter = identity_filter(n, std::size_t(c.order));
   return c;
 }
@@ -203,6 +204,7 @@ Rtc::Rtc(Streams st)
               {"reverted to the identity filter (watchdog: the WFS residual grew)", &watchdog_reverts_},
               {"reverted to the identity filter (trainer silent)", &reverts_}};
   last_wfs_ = wfs_->frame_counter();  // start with the next frame, not the backlog
+  wd_armed_at_ = 60 * std::uint64_t(cfg_.watchdog_frames);  // three slow time constants
   start_ns_ = monotonic_ns();
 }
 
@@ -213,6 +215,9 @@ void Rtc::reset_history() noexcept {
   predictor_.reset();
   have_frame_ = false;
   bump(resets_);
+  // The loop re-converges from scratch: not a divergence.
+  wd_fast_ = std::min(wd_fast_, wd_slow_);
+  wd_armed_at_ = std::max(wd_armed_at_, wd_frames_ + 3 * std::uint64_t(cfg_.watchdog_frames));
 }
 
 // Before the POL of frame `index`: advance the command history over the
@@ -272,19 +277,20 @@ const float* Rtc::acknowledged(std::uint64_t aux) noexcept {
 }
 
 // The watchdog's averages of the WFS residual power: fast over ~watchdog_frames,
-// slow over 20 times as many (frozen while the fast one is above the limit).
-// Armed once the slow one has settled, while a trained filter is in use.
+// slow over 20 times as many (frozen while a trained filter holds the fast one
+// above the limit). Armed once the slow one has settled, and again after a
+// history reset; a request names the generation it is about.
 void Rtc::watch_residual() noexcept {
   double p = 0;
   for (float v : s_) p += double(v) * double(v);
   p /= double(s_.size());
   const double a_fast = 1.0 / cfg_.watchdog_frames, a_slow = a_fast / 20;
   wd_fast_ += a_fast * (p - wd_fast_);
-  const bool armed = ++wd_frames_ > std::uint64_t(3 * 20 * cfg_.watchdog_frames);
-  const double limit = cfg_.watchdog_factor * cfg_.watchdog_factor;
-  if (armed && wd_fast_ > limit * wd_slow_) {
-    if (generation_.load(std::memory_order_relaxed) != 0 && !wd_fire_.load(std::memory_order_relaxed))
-      wd_fire_.store(true, std::memory_order_release);
+  ++wd_frames_;
+  const std::uint64_t gen = generation_.load(std::memory_order_relaxed);
+  const bool armed = wd_frames_ > wd_armed_at_ && wd_slow_ > 0;
+  if (armed && gen != 0 && wd_fast_ > cfg_.watchdog_factor * cfg_.watchdog_factor * wd_slow_) {
+    if (wd_fire_gen_.load(std::memory_order_relaxed) == 0) wd_fire_gen_.store(gen, std::memory_order_release);
     return;
   }
   wd_slow_ += (wd_frames_ == 1 ? 1.0 : a_slow) * (p - wd_slow_);
@@ -393,11 +399,14 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   // At the DM's stroke too: POL then uses what the DM applies, and nothing winds up.
   bool clipped = false, saturated = false;
   const float stroke = cfg_.dm_stroke > 0 ? cfg_.dm_stroke : INFINITY;
+  const float limit = std::min(cfg_.clip, stroke);
   for (std::size_t i = 0; i < a; ++i) {
     float v = command_[Eigen::Index(i)];
     if (!std::isfinite(v)) v = previous_[Eigen::Index(i)], clipped = true;
-    if (std::abs(v) > cfg_.clip) v = std::copysign(cfg_.clip, v), clipped = true;
-    if (std::abs(v) > stroke) v = std::copysign(stroke, v), saturated = true;
+    const float m = std::abs(v);  // each limit against the value asked for
+    clipped = clipped || m > cfg_.clip;
+    saturated = saturated || m > stroke;
+    if (m > limit) v = std::copysign(limit, v);
     command_[Eigen::Index(i)] = v;
   }
   if (clipped) {
@@ -560,10 +569,11 @@ void Rtc::helper_work(HelperState& h) {
     }
   }
   // The watchdog saw the residual grow: back to the integrator.
-  // (A request made while the identity was staged finds generation 0: dropped.)
-  if (wd_fire_.load(std::memory_order_acquire) && !ready_.load(std::memory_order_acquire)) {
-    wd_fire_.store(false, std::memory_order_relaxed);
-    if (generation_.load(std::memory_order_relaxed) != 0) {
+  // Only for the generation it names: a request about a filter already replaced is dropped.
+  const std::uint64_t fire = wd_fire_gen_.load(std::memory_order_acquire);
+  if (fire != 0 && !ready_.load(std::memory_order_acquire)) {
+    wd_fire_gen_.store(0, std::memory_order_relaxed);
+    if (generation_.load(std::memory_order_relaxed) == fire) {
       staging_.assign(identity_.data());
       staging_generation_ = 0;
       accepted_ns_.store(0, std::memory_order_relaxed);

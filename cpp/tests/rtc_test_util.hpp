@@ -117,6 +117,7 @@ struct DmModel {
   float dm_stroke = 0.f;    // the daemon's dm_stroke
   float gain = 1.f;         // the DM's true response relative to the daemon's IM
   double watchdog_factor = 0;  // the daemon's watchdog_factor
+  float clip = 0.f;            // the daemon's command_clip (0: base_config's, no limit)
 };
 
 // A bench around an Rtc on in-memory streams: phase phi(t) (smooth, known),
@@ -146,6 +147,7 @@ struct Bench {
     cfg.catch_up_frames = model.catch_up_frames;
     cfg.dm_stroke = model.dm_stroke;
     cfg.watchdog_factor = model.watchdog_factor;
+    if (model.clip > 0) cfg.clip = model.clip;
     cfg.frame_clock = clock;
     cfg.im.assign(n * n, 0.f);
     for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = g;

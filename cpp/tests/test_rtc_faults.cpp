@@ -570,6 +570,21 @@ TEST(RtcSaturation, KnownStrokeNoWindup) {
   EXPECT_EQ(u.rtc->saturated(), 0u);
 }
 
+// A stroke equal to the clip (what a user who knew the stroke set before):
+// every limited frame is both clipped and saturated, so the trainer skips it.
+TEST(RtcSaturation, StrokeEqualToTheClipFlagsBoth) {
+  Loop loop("strokeclip");
+  constexpr float stroke = 60.f;
+  DmModel m{2.0, 2.0, false, 1, stroke, stroke};
+  m.clip = stroke;
+  Bench b(loop.name, 3, RtcConfig::Clock::stream, {}, m);
+  for (int k = 0; k < 200; ++k) b.step(), b.expect_pol_is_phi(b.t - 1, "stroke = clip");
+  EXPECT_GT(b.rtc->saturated(), 20u);
+  EXPECT_EQ(b.rtc->clipped(), b.rtc->saturated());
+  for (const auto& w : b.tel->written)
+    EXPECT_EQ(bool(w.flags & frame_clipped), bool(w.flags & frame_saturated));
+}
+
 // The watchdog. The DM is half as strong as the IM says: the integrator is
 // stable, 3 I diverges (POL feeds back (1 - 0.5) 0.7 x 3 = 1.05 every two
 // frames). 3500 frames on the integrator, then 3 I from the filter channel:
@@ -579,9 +594,9 @@ TEST(RtcWatchdog, DivergingFilterRevertsToTheIdentity) {
   struct Case {
     const char* name;
     double factor;
-    float gain;  // of the filter published: 1 (a stable trained filter) or 3 (diverges)
+    float gain;  // of the filter published: 0.8 (stable, not the integrator) or 3 (diverges)
   };
-  for (const Case c : {Case{"wdstable", 3.0, 1.f}, Case{"wdon", 3.0, 3.f}, Case{"wdoff", 0.0, 3.f}}) {
+  for (const Case c : {Case{"wdstable", 3.0, 0.8f}, Case{"wdon", 3.0, 3.f}, Case{"wdoff", 0.0, 3.f}}) {
     Loop loop(c.name);
     DmModel weak{2.0, 2.0, false, 1, 0.f, 0.f, 0.5f, c.factor};
     Bench b(loop.name, 2, RtcConfig::Clock::stream, {}, weak);
@@ -593,12 +608,12 @@ TEST(RtcWatchdog, DivergingFilterRevertsToTheIdentity) {
     float worst = 0.f;
     int reverted_at = -1;
     for (int k = 0; k < 1500; ++k) {
-      b.step();
+      b.step(k >= 700 && k < 705);  // 5 frames lost: a history reset (order 2), not a divergence
       if (k % 5 == 0) b.rtc->helper_tick();  // the helper thread's polls
       if (reverted_at < 0 && b.rtc->watchdog_reverts() > 0) reverted_at = k;
       for (float v : b.wfs_frame(b.t)) worst = std::max(worst, std::abs(v));
     }
-    if (c.gain == 1.f) {  // a filter that does not diverge is left alone
+    if (c.gain < 1.f) {  // a filter that does not diverge is left alone, reset and all
       EXPECT_EQ(b.rtc->watchdog_reverts(), 0u) << c.name;
       EXPECT_EQ(b.rtc->generation(), 1u);
     } else if (c.factor > 0) {

@@ -52,9 +52,10 @@ struct RtcConfig {
   // limited to min(clip, dm_stroke), so POL uses what the DM applies and
   // nothing winds up; a command limited at the stroke flags its frame saturated.
   float dm_stroke = 0.f;
-  // Watchdog (> 0: on): when the WFS residual RMS over about watchdog_frames
-  // frames exceeds watchdog_factor times its level over the last ~20 times as
-  // many, the loop returns to the identity filter (docs/rtc.md, "Watchdog").
+  // Watchdog (0: off, else > 1): when the WFS residual RMS over about
+  // watchdog_frames frames exceeds watchdog_factor times its level over the
+  // last ~20 times as many while a filter from the channel is in use, the loop
+  // returns to the identity filter (docs/rtc.md, "Watchdog").
   double watchdog_factor = 0;
   int watchdog_frames = 50;
   WaitMode wait = WaitMode::futex;
@@ -243,8 +244,8 @@ class Rtc {
   std::atomic<std::uint64_t> unacked_{0}, caught_up_{0}, saturated_{0}, watchdog_reverts_{0};
   // Watchdog: residual power averages (real-time thread), and its request to the helper.
   double wd_fast_ = 0, wd_slow_ = 0;
-  std::uint64_t wd_frames_ = 0;
-  std::atomic<bool> wd_fire_{false};
+  std::uint64_t wd_frames_ = 0, wd_armed_at_ = 0;  // frames watched; armed after this many
+  std::atomic<std::uint64_t> wd_fire_gen_{0};      // a request to revert this generation (0: none)
   std::atomic<std::uint64_t> accepted_ns_{0};  // when the filter in use was verified (0: not from the channel)
   std::uint64_t start_ns_ = 0;
   std::unique_ptr<HelperState> helper_state_;

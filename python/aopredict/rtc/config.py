@@ -11,8 +11,8 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     lag = 2.0                # prediction lag, frames
     pol_delay = 2.0          # command-to-WFS delay of the POL reconstruction, frames
     command_clip = 5000.0    # |command| limit per actuator, command units (nm here)
-    dm_stroke = 0.0          # |command| the DM can apply (its stroke; 0: command_clip): POL
-                             # uses what it applies; frames at the stroke are flagged saturated
+    dm_stroke = 0.0          # |command| the DM can apply (its stroke; 0: none, command_clip
+                             # only): POL uses what it applies; frames at it are "saturated"
     wait = "futex"           # or "spin" (owns a core, lowest latency)
     cpu = 1                  # pin the real-time thread (-1: no pinning)
     priority = 0             # SCHED_FIFO priority (0: normal scheduling)
@@ -146,11 +146,12 @@ class LoopConfig:
         if not (_is_real(self.dm_stroke) and self.dm_stroke >= 0):
             raise ValueError(f"loop.dm_stroke must be finite and >= 0 (0: command_clip), "
                              f"got {self.dm_stroke!r}")
-        if not (_is_real(self.watchdog_factor) and self.watchdog_factor >= 0):
-            raise ValueError(f"loop.watchdog_factor must be finite and >= 0 (0: off), "
+        if not (_is_real(self.watchdog_factor)
+                and (self.watchdog_factor == 0 or self.watchdog_factor > 1)):
+            raise ValueError(f"loop.watchdog_factor must be 0 (off) or a finite number > 1, "
                              f"got {self.watchdog_factor!r}")
-        if not _is_int(self.watchdog_frames) or not 1 <= self.watchdog_frames <= 100000:
-            raise ValueError(f"loop.watchdog_frames must be an integer 1..100000, "
+        if not _is_int(self.watchdog_frames) or not 2 <= self.watchdog_frames <= 100000:
+            raise ValueError(f"loop.watchdog_frames must be an integer 2..100000, "
                              f"got {self.watchdog_frames!r}")
         if not _is_int(self.catch_up_frames) or not 0 <= self.catch_up_frames <= 64:
             raise ValueError(f"loop.catch_up_frames must be an integer 0..64, "
