@@ -11,7 +11,7 @@ from aopredict.gram import data_matrix, normal_equations, row_range
 from aopredict.rtc.plant import Plant
 from aopredict.rtc.trainer import LiveTrainer
 from aopredict.sim.atmosphere import rms_nm
-from aopredict.solve import tikhonov
+from aopredict.solve import tikhonov, tikhonov_priors
 
 ORDER, LAG = 12, 2
 
@@ -41,6 +41,19 @@ def test_integrator_prior_is_the_stacked_least_squares(lam):
     b0 = np.vstack([p, np.zeros((d.shape[1], 3))])
     np.testing.assert_allclose(tikhonov(neq, lam), np.linalg.lstsq(a, b0, rcond=None)[0].T,
                                atol=1e-8)
+
+
+def test_one_factorisation_gives_each_prior_the_same_filter():
+    w = random_walk(1200, 4, seed=11)
+    start, stop = row_range(len(w), 3, 1.5)
+    neq = normal_equations(w, 4, 3, 1.5, start, stop).select_outputs([2, 1])
+    both = tikhonov_priors(neq, 0.05)
+    for prior in ("zero", "integrator"):
+        np.testing.assert_allclose(both[prior], tikhonov(neq, 0.05, prior=prior), rtol=0,
+                                   atol=1e-12)
+    assert not np.allclose(both["zero"], both["integrator"])
+    with pytest.raises(ValueError, match="prior"):
+        tikhonov_priors(neq, 0.05, priors=("zero", "physics"))
 
 
 def test_integrator_prior_tends_to_the_identity_and_keeps_it_on_a_subset():

@@ -24,24 +24,37 @@ def tikhonov(neq: NormalEquations, regularization: float, input_weight: float = 
     the filter tends to ``F₀``: to predicting nothing, or to the integrator. With λ = 0 and
     a singular ``DᵀD`` this falls back to the minimum-norm (pseudo-inverse) solution.
     """
-    if prior not in PRIORS:
-        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
-    q = neq.gram.shape[0]
+    return tikhonov_priors(neq, regularization, input_weight, (prior,))[prior]
+
+
+def tikhonov_priors(neq: NormalEquations, regularization: float, input_weight: float = 1.0,
+                    priors=PRIORS) -> dict[str, np.ndarray]:
+    """:func:`tikhonov` for several priors from one Cholesky factorisation: the priors change
+    only the right-hand side. Returns ``{prior: matrix}``."""
+    priors = tuple(priors)
+    for prior in priors:
+        if prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+    q, m = neq.gram.shape[0], neq.m_out
     a = neq.gram.copy()
     weights = regularization * neq.penalty(input_weight)
     a.flat[:: q + 1] += weights
-    rhs = neq.cross
-    if prior == "integrator" and regularization > 0:
-        rhs = rhs.copy()
-        k = neq.output_index  # F₀ᵀ[k(j), j] = 1: predicted value j from its input at delay 0
-        rhs[k, np.arange(neq.m_out)] += weights[k]
+    rhs = np.empty((q, m * len(priors)))
+    for i, prior in enumerate(priors):
+        block = rhs[:, i * m:(i + 1) * m]
+        block[:] = neq.cross
+        if prior == "integrator":
+            k = neq.output_index  # F₀ᵀ[k(j), j] = 1: predicted value j from its input at delay 0
+            block[k, np.arange(m)] += weights[k]
     try:
         factor = scipy.linalg.cho_factor(a, overwrite_a=True, check_finite=False)
-        return scipy.linalg.cho_solve(factor, rhs, check_finite=False).T
+        sol = scipy.linalg.cho_solve(factor, rhs, check_finite=False)
+        return {prior: sol[:, i * m:(i + 1) * m].T.copy() for i, prior in enumerate(priors)}
     except np.linalg.LinAlgError:
         if regularization > 0:
             raise
-        return truncated(neq, None, 0.0)
+        fallback = truncated(neq, None, 0.0)  # λ = 0: no penalty, no prior
+        return {prior: fallback for prior in priors}
 
 
 def truncated(neq: NormalEquations, rank: int | None, regularization: float) -> np.ndarray:

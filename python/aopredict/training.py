@@ -10,7 +10,7 @@ import scipy.linalg
 
 from .filter import Filter, average
 from .gram import NormalEquations, data_matrix, normal_equations, penalty_weights, row_range
-from .solve import PRIORS, solve
+from .solve import PRIORS, solve, tikhonov_priors
 from .telemetry import join_inputs
 from .tuning import search_lambda
 
@@ -232,11 +232,20 @@ class _Problem:
         else:
             neqs = [self.normal_equations(a, b).select_outputs(outputs) for a, b in parts]
             val = self.normal_equations(split, stop).select_outputs(outputs)
+            scores = {}  # (λ, input weight) -> {prior: residual}: one factorisation for all priors
 
             def residual(lam, input_weight=1.0, prior="zero"):
-                f = sum(wt * solve(n, lam, self.rank, input_weight, prior)
-                        for wt, n in zip(weights, neqs))
-                return float(np.sum(val.residual_power(f)))
+                key = (lam, input_weight)
+                if key not in scores:
+                    if self.rank is None:
+                        sols = [tikhonov_priors(n, lam, input_weight, priors) for n in neqs]
+                        mats = {p: sum(wt * s[p] for wt, s in zip(weights, sols)) for p in priors}
+                    else:
+                        mats = {"zero": sum(wt * solve(n, lam, self.rank) for wt, n in
+                                            zip(weights, neqs))}
+                    scores[key] = {p: float(np.sum(val.residual_power(f)))
+                                   for p, f in mats.items()}
+                return scores[key][prior]
         candidates = []
         for prior in priors:
             lam, seen = search_lambda(lambda x: residual(x, 1.0, prior))

@@ -59,7 +59,7 @@ import numpy as np
 
 from ..filter import Filter, average as average_filters
 from ..gram import NormalEquations, normal_equations, row_range
-from ..solve import PRIORS, solve
+from ..solve import PRIORS, solve, tikhonov_priors
 from ..training import _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
 from .config import add_group_argument, apply_group
@@ -396,10 +396,17 @@ class LiveTrainer:
         earlier = _difference(self._sum, tune).select_outputs(outputs)
         target = tune.select_outputs(outputs)
         best = None
+        scores: dict[float, dict[str, float]] = {}  # λ -> {prior: residual}, one factorisation
+
+        def score_all(lam: float) -> dict[str, float]:
+            if lam not in scores:
+                scores[lam] = {p: float(np.sum(target.residual_power(f)))
+                               for p, f in tikhonov_priors(earlier, lam).items()}
+            return scores[lam]
+
         for prior in PRIORS:
             def residual(lam: float) -> float:
-                return float(np.sum(target.residual_power(solve(earlier, lam, None,
-                                                                prior=prior))))
+                return score_all(lam)[prior]
 
             lam, seen = search_lambda(residual, start=self._log_lam[prior])
             self._log_lam[prior] = math.log10(lam)
