@@ -8,18 +8,14 @@ WFS frame, and a daemon with ``dm_ack = true`` reconstructs POL from them.
   open-loop phase to float precision; without it, POL is off at the frames that follow each
   late command (what the ack fixes).
 """
-import signal
-import subprocess
-import time
-
 import numpy as np
 import pytest
+from daemon_run import run_against_daemon
 
 from aopredict import _core
 from aopredict.rtc import plant as plant_mod
-from aopredict.rtc.config import LoopConfig, daemon_command
+from aopredict.rtc.config import LoopConfig
 from aopredict.rtc.shm_tool import remove_loop
-from aopredict.rtc.status import read_status
 
 N_ACROSS, RATE_HZ, RUN_S = 8, 1000.0, 3.0
 LATE_EVERY = 7  # every 7th answer is held back until its step is decided
@@ -101,23 +97,10 @@ def run_loop(loop, tmp_path, dm_ack):
     streams = LateStreams(loop, plant.n_wfs, lag=plant.lag)
     config = LoopConfig(name=loop, n_wfs=plant.n_wfs, order=4, lag=2.0, command_clip=20000.0,
                         dm_ack=dm_ack, telemetry_slots=8192)
-    daemon = subprocess.Popen(daemon_command(config, tmp_path), stderr=subprocess.PIPE, text=True)
     try:
-        for _ in range(1000):
-            if read_status(loop) is not None:
-                break
-            assert daemon.poll() is None, daemon.communicate()[1]
-            time.sleep(0.01)
-        stats = plant_mod.run(plant, streams, quiet=True)
-        time.sleep(0.25)
-        status = read_status(loop)
-        tel = _core.ShmReader(loop, "telemetry")
-        values, meta = tel.read_range(1, tel.frame_counter)
+        stats, status, values, meta, _ = run_against_daemon(config, plant, streams, tmp_path)
     finally:
-        daemon.send_signal(signal.SIGTERM)
-        _, err = daemon.communicate(timeout=10)
         remove_loop(loop)
-    assert daemon.returncode == 0, err
     step_of = {f: t for t, f in enumerate(streams.frame_of_step) if f}
     steps = np.array([step_of[int(tag)] for tag in meta[:, 3]])
     error = values[:, :plant.n_wfs] - plant.phases_nm[steps]

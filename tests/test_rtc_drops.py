@@ -11,18 +11,14 @@ Issue 8's requirement: with 1 % drops the true residual stays within 10 % of the
 without drops. Besides, the daemon must see every drop: every telemetry frame after a
 dropped step carries the ``gap`` flag, and its gap / missed counters add up.
 """
-import signal
-import subprocess
-import time
-
 import numpy as np
 import pytest
+from daemon_run import run_against_daemon
 
 from aopredict import Filter, _core, fit
 from aopredict.rtc import plant as plant_mod
-from aopredict.rtc.config import LoopConfig, daemon_command
+from aopredict.rtc.config import LoopConfig
 from aopredict.rtc.shm_tool import remove_loop
-from aopredict.rtc.status import read_status
 from aopredict.sim.atmosphere import rms_nm
 
 N_ACROSS, ORDER, LAG = 10, 6, 2.0  # 76 elements
@@ -66,22 +62,7 @@ def closed_loop(loop, tmp_path, filter_file, drop_fraction):
     streams = RecordingStreams(loop, plant.n_wfs)  # creates wfs: the daemon starts on it
     config = LoopConfig(name=loop, n_wfs=plant.n_wfs, order=ORDER, lag=LAG, command_clip=20000.0,
                         frame_clock="tag", telemetry_slots=16384, filter=filter_file)
-    daemon = subprocess.Popen(daemon_command(config, tmp_path), stderr=subprocess.PIPE, text=True)
-    try:
-        for _ in range(1000):
-            if read_status(loop) is not None:
-                break
-            assert daemon.poll() is None, daemon.communicate()[1]
-            time.sleep(0.01)
-        stats = plant_mod.run(plant, streams, quiet=True)
-        time.sleep(0.25)  # a status period after the last frame
-        status = read_status(loop)
-        tel = _core.ShmReader(loop, "telemetry")
-        _, meta = tel.read_range(1, tel.frame_counter)
-    finally:
-        daemon.send_signal(signal.SIGTERM)
-        _, err = daemon.communicate(timeout=10)
-    assert daemon.returncode == 0, err
+    stats, status, _, meta, err = run_against_daemon(config, plant, streams, tmp_path)
     assert "filter=" in err and "identity" not in err.split("filter=", 1)[1].split()[0]
     return np.array(streams.residuals), np.array(streams.frame_of_step), stats, status, meta
 
