@@ -108,7 +108,7 @@ def test_first_solve_tunes_on_the_block_before_the_newest_and_refits_on_all_trai
     for prior in ("zero", "integrator"):  # each prior's λ, then the better of the two
         lam, seen = search_lambda(lambda x: np.sum(tune_part.residual_power(
             solve(fit_part, x, None, prior=prior))))
-        score = seen[round(np.log10(lam), 6)]
+        score = min(seen.values())
         if best is None or score < best[0]:
             best = (score, lam, prior)
     _, lam, prior = best

@@ -60,7 +60,7 @@ RtcConfig checked(RtcConfig c) {
   require(std::isfinite(c.pol_delay) && c.pol_delay >= 1 && c.pol_delay <= kMaxPolDelay,
           "pol_delay must be 1.." + std::to_string(int(kMaxPolDelay)) + " frames");
   require(std::isfinite(c.clip) && c.clip > 0, "command clip must be finite and > 0");
-  require(std::isfinite(c.dm_stroke) && c.dm_stroke >= 0, "dm_stroke must be finite and >= 0 (0: the clip)");
+  require(std::isfinite(c.dm_stroke) && c.dm_stroke >= 0, "dm_stroke must be finite and >= 0 (0: none)");
   const auto n = std::size_t(c.n_wfs), a = std::size_t(c.n_act);
   require(c.im.empty() || c.im.size() == n * a, "interaction matrix must be (n_wfs, n_act)");
   require(c.cm.empty() || c.cm.size() == a * n, "control matrix must be (n_act, n_wfs)");
@@ -498,6 +498,16 @@ void Rtc::stop_helper() {
 
 void Rtc::helper_tick() { helper_work(*helper_state_); }
 
+// Helper thread, with ready_ false: hand the identity filter (generation 0)
+// to the real-time thread, counted in `counter`.
+void Rtc::stage_identity(std::atomic<std::uint64_t>& counter) {
+  staging_.assign(identity_.data());
+  staging_generation_ = 0;
+  accepted_ns_.store(0, std::memory_order_relaxed);
+  bump(counter);
+  ready_.store(true, std::memory_order_release);
+}
+
 void Rtc::helper_loop() {
   helper_state_->scratch.reserve(kSamples);
   while (!helper_stop_.load(std::memory_order_acquire)) {
@@ -573,25 +583,13 @@ void Rtc::helper_work(HelperState& h) {
   const std::uint64_t fire = wd_fire_gen_.load(std::memory_order_acquire);
   if (fire != 0 && !ready_.load(std::memory_order_acquire)) {
     wd_fire_gen_.store(0, std::memory_order_relaxed);
-    if (generation_.load(std::memory_order_relaxed) == fire) {
-      staging_.assign(identity_.data());
-      staging_generation_ = 0;
-      accepted_ns_.store(0, std::memory_order_relaxed);
-      bump(watchdog_reverts_);
-      ready_.store(true, std::memory_order_release);
-    }
+    if (generation_.load(std::memory_order_relaxed) == fire) stage_identity(watchdog_reverts_);
   }
   // The trainer fell silent: back to the integrator.
   if (cfg_.trainer_max_age_s > 0 && !ready_.load(std::memory_order_acquire) &&
       generation_.load(std::memory_order_relaxed) != 0) {
     const std::uint64_t t = accepted_ns_.load(std::memory_order_relaxed);
-    if (t != 0 && double(monotonic_ns() - t) * 1e-9 > cfg_.trainer_max_age_s) {
-      staging_.assign(identity_.data());
-      staging_generation_ = 0;
-      accepted_ns_.store(0, std::memory_order_relaxed);
-      bump(reverts_);
-      ready_.store(true, std::memory_order_release);
-    }
+    if (t != 0 && double(monotonic_ns() - t) * 1e-9 > cfg_.trainer_max_age_s) stage_identity(reverts_);
   }
   if (now >= h.next_status) {
     log_events(h);

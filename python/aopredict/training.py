@@ -249,12 +249,12 @@ class _Problem:
         candidates = []
         for prior in priors:
             lam, seen = search_lambda(lambda x: residual(x, 1.0, prior))
-            weight, score = 1.0, seen[round(math.log10(lam), 6)]
+            weight, score = 1.0, min(seen.values())  # the residual at the λ returned
             if self.rank is None and m_in > self.m_out:
                 # Other sensors: how strongly to regularise them relative to the telemetry.
                 weight, seen = search_lambda(lambda wt: residual(lam, wt, prior), start=0.0,
                                              domain=INPUT_WEIGHT_RANGE)
-                score = seen[round(math.log10(weight), 6)]
+                score = min(seen.values())
             candidates.append((score, lam, weight, prior))
         return candidates
 

@@ -186,6 +186,7 @@ class Rtc {
   void helper_loop();
   void helper_work(HelperState& h);
   void check_channel(HelperState& h);
+  void stage_identity(std::atomic<std::uint64_t>& counter);
   void log_events(HelperState& h);
   void publish_status(std::vector<std::uint32_t>& scratch);
   FilterChecks filter_checks() const noexcept;

@@ -410,7 +410,7 @@ class LiveTrainer:
 
             lam, seen = search_lambda(residual, start=self._log_lam[prior])
             self._log_lam[prior] = math.log10(lam)
-            score = seen[round(math.log10(lam), 6)]
+            score = min(seen.values())  # the residual at the λ returned
             if best is None or score < best[0]:
                 best = (score, lam, prior)
         return best[1], best[2]
