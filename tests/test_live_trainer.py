@@ -655,7 +655,9 @@ def test_run_live_skips_flagged_telemetry_and_publishes_for_the_daemons_lag_and_
         assert stop.is_set(), lines
         return counts, lines
 
-    counts, lines = run(save_dir=tmp_path)
+    # These oscillators' filters diverge with a 0.5-frame delay error where the integrator
+    # does not: the stability check (test_stability.py) would refuse them all.
+    counts, lines = run(save_dir=tmp_path, stability_delay_frames=0.0, stability_gain=0.0)
     assert counts["blocks"] == n_blocks and counts["published"] >= 1
     assert counts["invalid_frames"] == len(rows)
     assert counts["skipped_frames"] == int(skipped.sum()) == len(rows) * (skip_after + 1) - 4

@@ -27,6 +27,11 @@ Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
    is published), and its residual on ``b_n`` is lower than that of the integrator (the
    identity) and than that of the filter in use: no filter that loses to the integrator on
    held-out data is ever published.
+5. Last, the closed loop with the candidate must stay stable for delay errors up to
+   ``stability_delay_frames`` and optical-gain errors up to ``stability_gain``
+   (:func:`aopredict.stability.check`; default ±0.5 frame, ±20%). If it does not, the filter
+   is solved again toward the integrator at larger λ (:data:`STABILITY_LADDER` tries), and the
+   first that passes every check is published; otherwise nothing is.
    Residuals come from the block's normal equations (:meth:`NormalEquations.residual_power`):
    exact, without a prediction pass over the frames.
 
@@ -60,6 +65,8 @@ import numpy as np
 from ..filter import Filter, average as average_filters
 from ..gram import NormalEquations, normal_equations, row_range
 from ..solve import PRIORS, solve, tikhonov_priors
+from ..stability import DELAY_ERROR_FRAMES, GAIN_ERROR, Stability
+from ..stability import check as check_stability
 from ..training import _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
 from .config import add_group_argument, apply_group
@@ -84,6 +91,8 @@ WINDOW_S = 60.0
 MIN_TRAIN_BLOCKS = 3
 #: Default number of recent block filters averaged (§3.3).
 AVERAGE = 3
+#: Solves tried toward the integrator (λ ×100 each) when a candidate fails the stability check.
+STABILITY_LADDER = 3
 #: Telemetry meta columns (``ShmReader.read_range``).
 META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX, META_FLAGS = range(6)
 try:  # the daemon's frame-validity bits (docs/rtc.md)
@@ -124,6 +133,9 @@ class Decision:
         The candidate (the average of the last ``average`` block filters), if one was solved.
     solve_s : float
         Wall time of tuning, refit and checks, in seconds (0 before a solve).
+    stability : Stability or None
+        The closed-loop stability check of ``filter`` (:mod:`aopredict.stability`), when the
+        other checks passed and it was run.
     """
 
     block: int
@@ -136,6 +148,7 @@ class Decision:
     dc_gain: float | None = None
     filter: Filter | None = None
     solve_s: float = 0.0
+    stability: Stability | None = None
 
 
 @dataclass
@@ -178,6 +191,11 @@ class LiveTrainer:
         POL delay [frames] of the telemetry (the daemon's): recorded on every filter made.
     loop : str, optional
         Loop name, recorded on every filter made.
+    stability_delay_frames, stability_gain : float
+        Delay error [frames] and relative optical-gain error, each in [0, 1), under which a
+        filter must keep the closed loop stable to be published (:mod:`aopredict.stability`;
+        default ±0.5 frame and ±20%). A candidate that fails is solved again toward the
+        integrator, up to :data:`STABILITY_LADDER` times, before it is refused.
 
     Notes
     -----
@@ -197,7 +215,9 @@ class LiveTrainer:
                  average: int = AVERAGE, noise_gain_max: float = NOISE_GAIN_MAX,
                  dc_gain_max: float = DC_GAIN_MAX, min_train_blocks: int = MIN_TRAIN_BLOCKS,
                  current: Filter | None = None, pol_delay: float | None = None,
-                 loop: str | None = None):
+                 loop: str | None = None,
+                 stability_delay_frames: float = DELAY_ERROR_FRAMES,
+                 stability_gain: float = GAIN_ERROR):
         self.m, self.order, self.lag = int(m), int(order), float(lag)
         if self.m < 1 or self.order < 1 or not (self.lag >= 0 and math.isfinite(self.lag)):
             raise ValueError(f"need m ≥ 1, order ≥ 1 and a finite lag ≥ 0, got "
@@ -222,6 +242,12 @@ class LiveTrainer:
             raise ValueError(f"dc_gain_max must be > 0, got {dc_gain_max}")
         self.window_blocks, self.min_train_blocks = int(window_blocks), int(min_train_blocks)
         self.noise_gain_max, self.dc_gain_max = float(noise_gain_max), float(dc_gain_max)
+        if not 0 <= stability_delay_frames < 1 or not 0 <= stability_gain < 1:
+            raise ValueError(f"need stability_delay_frames and stability_gain in [0, 1), got "
+                             f"{stability_delay_frames} and {stability_gain}")
+        #: Model errors every published filter must be stable under (0 and 0: no check).
+        self.stability_delay_frames = float(stability_delay_frames)
+        self.stability_gain = float(stability_gain)
         #: Recorded on every filter made (the Filter constructor checks them).
         self.pol_delay, self.loop = pol_delay, loop
         self._current = self._make(Filter.identity(self.m, self.order, self.lag).matrix)
@@ -416,11 +442,60 @@ class LiveTrainer:
         return best[1], best[2]
 
     def _judge(self, index, candidate: Filter, check: NormalEquations, lam, t0) -> Decision:
-        """The checks: noise gain and DC gain (the daemon's, on the float32 matrix that would
-        be published), then the held-out residual against the filter in use."""
-        rms_new = _rms(check, candidate.matrix)
+        """The checks (:meth:`_screen`), then closed-loop stability under model error; an
+        unstable candidate is retried toward the integrator (:data:`STABILITY_LADDER`)."""
         rms_old = _rms(check, self._current.matrix)
         rms_integrator = _rms(check, self._identity)
+        result, reason = self._screen(candidate, check, lam, rms_old, rms_integrator)
+        if reason is _LOSES and rms_old > rms_integrator:  # the filter in use loses too
+            identity = self._make(self._identity, method="identity")
+            self._current = identity
+            return Decision(index, True, f"published the integrator: the candidate "
+                                         f"({result['residual_rms']:.4g}) and the filter in "
+                                         f"use ({rms_old:.4g}) lose to it "
+                                         f"({rms_integrator:.4g} RMS) on the newest block",
+                            **{**result, "filter": identity, "residual_rms": rms_integrator,
+                               "noise_gain": 1.0, "dc_gain": 1.0},
+                            solve_s=time.perf_counter() - t0)
+        if reason is _LOSES:
+            reason = (f"refused: not better than the integrator on the newest block "
+                      f"({result['residual_rms']:.4g} vs {rms_integrator:.4g} RMS)")
+        if reason is None:
+            stability = self.stability(candidate)
+            result["stability"] = stability
+            if stability.stable:
+                self._current = candidate
+                return Decision(index, True, f"published: {result['residual_rms']:.4g} vs "
+                                             f"{rms_old:.4g} RMS on the newest block",
+                                **result, solve_s=time.perf_counter() - t0)
+            reason = f"refused: unstable under model error ({stability.describe()})"
+            for step_lam in _ladder(lam):
+                stiffer = self._make(solve(self._sum, step_lam, None, prior="integrator"),
+                                     regularization=step_lam, n_train=self._sum.n_rows,
+                                     method="tikhonov-integrator")
+                tried, why = self._screen(stiffer, check, step_lam, rms_old, rms_integrator)
+                if why is not None:
+                    reason += f"; λ = {step_lam:.3g} toward the integrator: not better"
+                    break
+                tried["stability"] = self.stability(stiffer)
+                if tried["stability"].stable:
+                    self._current = stiffer
+                    return Decision(index, True, f"published, stabilised at λ = "
+                                                 f"{step_lam:.3g} toward the integrator: "
+                                                 f"{tried['residual_rms']:.4g} vs "
+                                                 f"{rms_old:.4g} RMS on the newest block "
+                                                 f"(the tuned λ: {reason})", **tried,
+                                    solve_s=time.perf_counter() - t0)
+                reason += f"; λ = {step_lam:.3g} toward the integrator: unstable too"
+        return Decision(index, False, reason, **result, solve_s=time.perf_counter() - t0)
+
+    def _screen(self, candidate: Filter, check: NormalEquations, lam, rms_old: float,
+                rms_integrator: float) -> tuple[dict, str | None]:
+        """Noise gain and DC gain (the daemon's, on the float32 matrix that would be
+        published), then the held-out residual against the integrator and the filter in use.
+        Returns the Decision fields and why it fails (None: it passes; :data:`_LOSES`: it
+        loses to the integrator)."""
+        rms_new = _rms(check, candidate.matrix)
         published = published_matrix(candidate.matrix).astype(np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
             gain = float(np.max(np.sum(published * published, axis=1)))
@@ -428,35 +503,36 @@ class LiveTrainer:
         result = dict(lam=lam, residual_rms=rms_new, current_rms=rms_old, noise_gain=gain,
                       dc_gain=dc, filter=candidate)
         if not math.isfinite(rms_new):
-            reason = "refused: held-out residual not finite"
-        elif not gain <= self.noise_gain_max:
-            reason = (f"refused: noise gain {gain:.3g} above the limit "
-                      f"{self.noise_gain_max:.3g}")
-        elif not dc <= self.dc_gain_max:
-            reason = (f"refused: DC gain {dc:.3g} above the limit {self.dc_gain_max:.3g}")
-        elif not rms_new < rms_integrator:
-            if rms_old > rms_integrator:  # the filter in use loses to it too: back to it
-                identity = self._make(self._identity, method="identity")
-                self._current = identity
-                return Decision(index, True, f"published the integrator: the candidate "
-                                             f"({rms_new:.4g}) and the filter in use "
-                                             f"({rms_old:.4g}) lose to it ({rms_integrator:.4g} "
-                                             f"RMS) on the newest block",
-                                **{**result, "filter": identity,
-                                   "residual_rms": rms_integrator, "noise_gain": 1.0,
-                                   "dc_gain": 1.0},
-                                solve_s=time.perf_counter() - t0)
-            reason = (f"refused: not better than the integrator on the newest block "
-                      f"({rms_new:.4g} vs {rms_integrator:.4g} RMS)")
-        elif not rms_new < rms_old:
-            reason = (f"refused: not better than the filter in use on the newest block "
-                      f"({rms_new:.4g} vs {rms_old:.4g} RMS)")
-        else:
-            self._current = candidate
-            return Decision(index, True, f"published: {rms_new:.4g} vs {rms_old:.4g} RMS "
-                                         f"on the newest block", **result,
-                            solve_s=time.perf_counter() - t0)
-        return Decision(index, False, reason, **result, solve_s=time.perf_counter() - t0)
+            return result, "refused: held-out residual not finite"
+        if not gain <= self.noise_gain_max:
+            return result, (f"refused: noise gain {gain:.3g} above the limit "
+                            f"{self.noise_gain_max:.3g}")
+        if not dc <= self.dc_gain_max:
+            return result, f"refused: DC gain {dc:.3g} above the limit {self.dc_gain_max:.3g}"
+        if not rms_new < rms_integrator:
+            return result, _LOSES
+        if not rms_new < rms_old:
+            return result, (f"refused: not better than the filter in use on the newest block "
+                            f"({rms_new:.4g} vs {rms_old:.4g} RMS)")
+        return result, None
+
+    def stability(self, filt: Filter) -> Stability:
+        """:func:`aopredict.stability.check` of ``filt`` at this trainer's error margins,
+        around its ``pol_delay`` (``max(1, lag)`` when unknown)."""
+        pol_delay = self.pol_delay if self.pol_delay is not None else max(1.0, self.lag)
+        return check_stability(filt, pol_delay, self.stability_delay_frames,
+                               self.stability_gain)
+
+
+#: Marks a candidate that loses to the integrator (:meth:`LiveTrainer._screen`).
+_LOSES = "loses to the integrator"
+
+
+def _ladder(lam: float) -> list[float]:
+    """λ tried toward the integrator when the tuned filter fails the stability check: ×100
+    steps from ``max(100 λ, 1e-4)``; the limit (λ → ∞) is the integrator itself."""
+    first = max(100.0 * lam, 1e-4)
+    return [first * 100.0**k for k in range(STABILITY_LADDER)]
 
 
 # --- filter checks ---
@@ -731,7 +807,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
              noise_gain_max: float = NOISE_GAIN_MAX, dc_gain_max: float = DC_GAIN_MAX,
              save_dir=None, duration_s: float | None = None,
              log: Callable[[str], None] = print, stop=None, poll_s: float = 0.01, core=None,
-             backlog: bool = False) -> dict:
+             backlog: bool = False, stability_delay_frames: float = DELAY_ERROR_FRAMES,
+             stability_gain: float = GAIN_ERROR) -> dict:
     """Train on loop ``loop``'s telemetry and publish checked filters until stopped.
 
     Parameters
@@ -768,6 +845,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     backlog : bool
         Also train on the frames already in the ring (default: only frames from now on, as
         the backlog may hold a start-up transient).
+    stability_delay_frames, stability_gain : float
+        Model errors a published filter must be stable under (:class:`LiveTrainer`).
 
     Returns
     -------
@@ -830,7 +909,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
                           window_blocks=max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s))),
                           average=average, noise_gain_max=noise_gain_max,
                           dc_gain_max=dc_gain_max, pol_delay=pol_delay, loop=loop,
-                          current=current)
+                          current=current, stability_delay_frames=stability_delay_frames,
+                          stability_gain=stability_gain)
     # The daemon returns to the identity when no filter came for trainer_max_age_s: publish the
     # filter in use again at a third of that, so that a trainer with nothing better is not silent.
     max_age_s = float(status.get("trainer_max_age_s", 0.0) or 0.0)
@@ -840,7 +920,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     log(f"live training on loop {loop!r}: m={m_in} order={order} lag={lag:g} frames, "
         f"pol_delay={pol_delay:g} frames, {trainer.block_frames} frames per block, window "
         f"{trainer.window_blocks} blocks, average {average}, noise gain <= {noise_gain_max:g}, "
-        f"DC gain <= {dc_gain_max:g}")
+        f"DC gain <= {dc_gain_max:g}, stable under ±{stability_delay_frames:g} frame and "
+        f"±{100 * stability_gain:g}% gain")
 
     stopped = _stopper(stop)
     deadline = None if duration_s is None else time.monotonic() + duration_s
@@ -998,6 +1079,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"largest DC gain ||Σ_j F_j||_inf of a published filter (default "
                              f"{DC_GAIN_MAX:g}; the daemon refuses filters above its own "
                              f"dc_gain_max)")
+    parser.add_argument("--stability-delay-frames", type=float, default=DELAY_ERROR_FRAMES,
+                        help=f"delay error a published filter must stay stable under, frames "
+                             f"(default {DELAY_ERROR_FRAMES:g}; 0 with --stability-gain 0: "
+                             f"no check)")
+    parser.add_argument("--stability-gain", type=float, default=GAIN_ERROR,
+                        help=f"relative optical-gain error likewise (default {GAIN_ERROR:g})")
     parser.add_argument("--save-dir", default=None,
                         help="write each published filter to DIR/filter_<generation>.fits")
     parser.add_argument("--duration-s", type=float, default=None,
@@ -1013,6 +1100,8 @@ def main(args: argparse.Namespace) -> int:
                               average=args.average, window_s=args.window_s,
                               noise_gain_max=args.noise_gain_max,
                               dc_gain_max=args.dc_gain_max, save_dir=args.save_dir,
+                              stability_delay_frames=args.stability_delay_frames,
+                              stability_gain=args.stability_gain,
                               duration_s=args.duration_s, stop=stop,
                               log=lambda line: print(line, flush=True))
     except (RuntimeError, ValueError) as exc:

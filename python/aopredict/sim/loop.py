@@ -94,12 +94,29 @@ class AOLoop:
         RMS of the white WFS noise per element and frame, in nm (1.51 nm in §5.1).
     seed : int
         Seed of the noise.
+    pol_delay : float, optional
+        Delay [frames] the POL reconstruction assumes (≥ 1); default ``lag`` (exact POL).
+        A different value is the delay error of :mod:`aopredict.stability`.
+    optical_gain : float
+        The WFS's true gain (> 0): it measures ``g·r(t) + n(t)`` while POL assumes 1.
     """
 
-    def __init__(self, lag: float = 2.0, noise_nm: float = 0.0, seed: int = 0):
+    def __init__(self, lag: float = 2.0, noise_nm: float = 0.0, seed: int = 0,
+                 pol_delay: float | None = None, optical_gain: float = 1.0):
         if not (np.isfinite(lag) and lag >= 1):
             raise ValueError(f"lag must be ≥ 1 frame, got {lag}")
+        pol_delay = lag if pol_delay is None else pol_delay
+        if not (np.isfinite(pol_delay) and pol_delay >= 1):
+            raise ValueError(f"pol_delay must be ≥ 1 frame, got {pol_delay}")
+        if not (np.isfinite(optical_gain) and optical_gain > 0):
+            raise ValueError(f"optical_gain must be > 0, got {optical_gain}")
         self.lag, self.noise_nm, self.seed = float(lag), float(noise_nm), seed
+        self.pol_delay, self.optical_gain = float(pol_delay), float(optical_gain)
+
+    @property
+    def exact_pol(self) -> bool:
+        """True when the POL model matches the loop (no delay or gain error)."""
+        return self.pol_delay == self.lag and self.optical_gain == 1.0
 
     def noise(self, shape) -> np.ndarray:
         """The WFS noise sequence of this loop (the same for every controller)."""
@@ -111,7 +128,8 @@ class AOLoop:
         phase = np.asarray(phase_nm, dtype=np.float32)
         n_frames, m = phase.shape
         noise = self.noise(phase.shape)
-        pol_rec = PolReconstructor(m, self.lag)
+        pol_rec = PolReconstructor(m, self.pol_delay)
+        gain = np.float32(self.optical_gain)
         controller.reset(m)
         i = int(np.floor(self.lag))
         f = np.float32(self.lag - i)
@@ -123,7 +141,7 @@ class AOLoop:
         for t in range(n_frames):
             applied = (1 - f) * history[i - 1] + f * history[i] if f else history[i - 1]
             residual[t] = phase[t] - applied
-            s = residual[t] + noise[t]
+            s = gain * residual[t] + noise[t]
             pol[t] = pol_rec.push(s, history[0])
             command[t] = controller.command(pol[t], s)
             history[1:] = history[:-1]
@@ -135,8 +153,12 @@ class AOLoop:
 
         With exact POL reconstruction the controller sees ``w = φ + n`` whatever it did
         before, so the commands are the predictor's outputs on ``φ + n``; the tests show this
-        equals :meth:`run` with a :class:`PredictiveController`.
+        equals :meth:`run` with a :class:`PredictiveController`. Refused with a model error
+        (:attr:`exact_pol` false), where that no longer holds.
         """
+        if not self.exact_pol:
+            raise ValueError("run_batch needs exact POL (pol_delay = lag, optical_gain = 1); "
+                             "use run()")
         phase = np.asarray(phase_nm, dtype=np.float32)
         pol = phase + self.noise(phase.shape)
         command = Predictor(filt).run(pol)

@@ -1,0 +1,223 @@
+"""Closed-loop stability of a predictive filter under delay and optical-gain errors.
+
+With exact pseudo-open-loop (POL) reconstruction the predictive loop is open: the controller
+sees ``w = φ + n`` whatever it commanded, so any filter is stable. A model error closes it
+again. If the DM applies commands with a true delay ``d`` while the POL model assumes
+``d̂ = pol_delay``, and the WFS's optical gain is ``g`` instead of 1, the controller sees::
+
+    w(t) = g·φ(t) + Σ_k c_k · v(t − k),      c(z) = D̂(z) − g·D(z),
+
+where ``D(z) = (1 − f) z⁻ⁱ + f z⁻ⁱ⁻¹`` (``i = floor(d)``, ``f = d − i``, the DM model of
+:mod:`aopredict.sim.loop`) and ``v`` is the command in WFS space (``IM·u``; ``u`` itself in the
+zonal case). The loop ``v(t) = P Σ_j F_j w(t − j)`` (``P = IM·CM``, the identity by default)
+is then a linear system whose closed-loop spectral radius ρ says whether it diverges (ρ > 1).
+
+:func:`closed_loop_radius` estimates ρ for many (delay, gain) cases at once by power iteration
+on the loop itself: one filter product per step for all cases together, so it scales to the
+§5 size (404 elements, order 12) where the state has ~6000 dimensions. The unity integrator
+``[I, 0, …, 0]`` is the reference: its ρ is the largest root of the scalar ``1 − c(z)``
+(:func:`integrator_radius`), and it is itself only marginally stable at ±0.5 frame with an
+integer delay (a pole at z = −1). :func:`check` accepts a filter when, in every case, its ρ
+is below 1, or no larger than the integrator's (within the estimate's resolution): falling
+back to the integrator would not make the loop more stable.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .filter import Filter
+
+#: Delay error [frames] and relative optical-gain error checked by default (issue 9).
+DELAY_ERROR_FRAMES = 0.5
+GAIN_ERROR = 0.2
+#: Resolution of the power-iteration estimate of ρ; a growth slower than this per frame
+#: (e-folding ≥ 1000 frames) is not told apart from a marginal pole.
+TOLERANCE = 1e-3
+#: Power-iteration steps; ρ is measured over the second half.
+STEPS = 2000
+
+
+def delay_taps(delay_frames: float, n: int) -> np.ndarray:
+    """Taps ``t[k]`` of ``D(z) = Σ_k t[k] z⁻ᵏ`` for a delay in frames (≥ 1), length ``n``."""
+    i = int(np.floor(delay_frames))
+    f = delay_frames - i
+    taps = np.zeros(n)
+    taps[i] = 1.0 - f
+    if f:
+        taps[i + 1] += f
+    return taps
+
+
+def _error_taps(pol_delay: float, cases) -> np.ndarray:
+    """``c_k`` of each (true delay, gain) case, shape (cases, N + 1); ``c_0 = 0``."""
+    n = int(np.floor(max([pol_delay] + [d for d, _ in cases]))) + 2
+    return np.array([delay_taps(pol_delay, n) - g * delay_taps(d, n) for d, g in cases])
+
+
+def _validate_cases(pol_delay, cases):
+    pol_delay = float(pol_delay)
+    if not (np.isfinite(pol_delay) and pol_delay >= 1):
+        raise ValueError(f"pol_delay must be a finite delay ≥ 1 frame, got {pol_delay}")
+    cases = [(float(d), float(g)) for d, g in cases]
+    for d, g in cases:
+        if not (np.isfinite(d) and d >= 1 and np.isfinite(g) and g > 0):
+            raise ValueError(f"each case needs a true delay ≥ 1 frame and a gain > 0, "
+                             f"got ({d}, {g})")
+    if not cases:
+        raise ValueError("no (delay, gain) case to check")
+    return pol_delay, cases
+
+
+def integrator_radius(pol_delay: float, delay_frames: float, gain: float) -> float:
+    """Closed-loop spectral radius of the unity integrator ``u = w`` (exact: polynomial roots)."""
+    pol_delay, [(d, g)] = _validate_cases(pol_delay, [(delay_frames, gain)])
+    c = _error_taps(pol_delay, [(d, g)])[0]
+    poly = -c
+    poly[0] += 1.0  # 1 − c(z), in powers of z⁻¹; its roots in z are the closed-loop poles
+    roots = np.roots(np.trim_zeros(poly, "b"))
+    return float(np.max(np.abs(roots))) if roots.size else 0.0
+
+
+def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None,
+                       steps: int = STEPS, seed: int = 0) -> np.ndarray:
+    """Closed-loop spectral radius of the predictive loop for each (true delay, gain) case.
+
+    Parameters
+    ----------
+    filt : Filter
+        The filter; only its loop inputs (the first ``m_out`` of each delay block) are fed
+        back, extra sensors are exogenous.
+    pol_delay : float
+        Delay [frames] the POL reconstruction assumes (the daemon's ``pol_delay``).
+    cases : sequence of (float, float)
+        (true delay [frames] ≥ 1, optical gain > 0) pairs.
+    projection : array_like (m_out, m_out), optional
+        ``IM·CM``, the map from predicted WFS values to the DM's effect in WFS space;
+        the identity (zonal loop) by default.
+    steps : int
+        Power-iteration steps (≥ 100); ρ is the growth per frame over the second half.
+    seed : int
+        Seed of the random start.
+
+    Returns
+    -------
+    ndarray (cases,)
+        ρ per case, to about :data:`TOLERANCE`. A case without error (true delay equal to
+        ``pol_delay``, gain 1) gives 0: the loop is open.
+    """
+    pol_delay, cases = _validate_cases(pol_delay, cases)
+    if steps < 100:
+        raise ValueError(f"steps must be ≥ 100, got {steps}")
+    m, order = filt.m_out, filt.order
+    blocks = filt.matrix.reshape(m, order, filt.m_in)[:, :, :m]
+    if projection is not None:
+        projection = np.asarray(projection, dtype=np.float64)
+        if projection.shape != (m, m) or not np.isfinite(projection).all():
+            raise ValueError(f"projection must be a finite ({m}, {m}) matrix, got "
+                             f"shape {projection.shape}")
+        blocks = np.einsum("ab,bjc->ajc", projection, blocks)
+    loop = np.ascontiguousarray(blocks.reshape(m, order * m), dtype=np.float32)
+    taps = _error_taps(pol_delay, cases).astype(np.float32)[:, 1:]  # c_1 … c_N
+    n_cases, n_u = taps.shape
+    rng = np.random.default_rng(seed)
+    # Doubled circular buffers: window [p, p + len) holds the newest first.
+    w = np.zeros((2 * order, m, n_cases), dtype=np.float32)
+    u = np.zeros((2 * n_u, m, n_cases), dtype=np.float32)
+    w[:order] = rng.standard_normal((order, m, n_cases))
+    u[:n_u] = rng.standard_normal((n_u, m, n_cases))
+    w[order:], u[n_u:] = w[:order], u[:n_u]
+    pw = pu = 0
+    log_norm = np.zeros(n_cases)
+    half = steps // 2
+    mark = log_norm
+    for step in range(steps):
+        pw, pu = (pw - 1) % order, (pu - 1) % n_u
+        past_u = u[pu + 1 : pu + 1 + n_u]  # u(t−1) … u(t−N)
+        new_w = np.einsum("bk,kmb->mb", taps, past_u)
+        w[pw], w[pw + order] = new_w, new_w
+        new_u = loop @ w[pw : pw + order].reshape(order * m, n_cases)
+        u[pu], u[pu + n_u] = new_u, new_u
+        norm = np.sqrt(np.einsum("kmb,kmb->b", w[pw : pw + order], w[pw : pw + order],
+                                 dtype=np.float64)
+                       + np.einsum("kmb,kmb->b", u[pu : pu + n_u], u[pu : pu + n_u],
+                                   dtype=np.float64))
+        zero = norm == 0  # an error-free case: the state is gone, ρ = 0
+        scale = np.where(zero, 1.0, norm).astype(np.float32)
+        w /= scale
+        u /= scale
+        log_norm = log_norm + np.log(np.where(zero, 1e-300, norm))
+        if step + 1 == half:
+            mark = log_norm.copy()
+    return np.exp((log_norm - mark) / (steps - half))
+
+
+@dataclass(frozen=True)
+class Stability:
+    """The result of :func:`check`.
+
+    Attributes
+    ----------
+    stable : bool
+        True if every case passed.
+    cases : tuple of (float, float)
+        The (true delay [frames], optical gain) cases checked.
+    radius : ndarray (cases,)
+        The filter's closed-loop spectral radius per case.
+    integrator : ndarray (cases,)
+        The unity integrator's, per case.
+    worst : int
+        Index of the case with the least margin (``radius − limit`` largest).
+    """
+
+    stable: bool
+    cases: tuple
+    radius: np.ndarray
+    integrator: np.ndarray
+    worst: int
+
+    @property
+    def limit(self) -> np.ndarray:
+        """Largest radius accepted per case: 1, or the integrator's plus :data:`TOLERANCE`."""
+        return np.maximum(1.0, self.integrator + TOLERANCE)
+
+    def describe(self) -> str:
+        """One line for a log: the worst case."""
+        d, g = self.cases[self.worst]
+        return (f"closed-loop radius {self.radius[self.worst]:.4f} (integrator "
+                f"{self.integrator[self.worst]:.4f}) at true delay {d:g} frames, gain {g:g}")
+
+
+def error_cases(pol_delay: float, delay_error_frames: float = DELAY_ERROR_FRAMES,
+                gain_error: float = GAIN_ERROR) -> list[tuple[float, float]]:
+    """The checked grid: delay errors ``±e, ±e/2, 0`` × gains ``1 − γ, 1, 1 + γ``, without
+    the error-free case, and without true delays below 1 frame."""
+    if not (np.isfinite(delay_error_frames) and 0 <= delay_error_frames < 1):
+        raise ValueError(f"delay error must be in [0, 1) frame, got {delay_error_frames}")
+    if not (np.isfinite(gain_error) and 0 <= gain_error < 1):
+        raise ValueError(f"gain error must be in [0, 1), got {gain_error}")
+    delays = sorted({pol_delay + k * delay_error_frames for k in (-1.0, -0.5, 0.0, 0.5, 1.0)})
+    gains = sorted({1.0 - gain_error, 1.0, 1.0 + gain_error})
+    return [(d, g) for d in delays for g in gains
+            if d >= 1 and not (d == pol_delay and g == 1.0)]
+
+
+def check(filt: Filter, pol_delay: float, delay_error_frames: float = DELAY_ERROR_FRAMES,
+          gain_error: float = GAIN_ERROR, *, projection=None, steps: int = STEPS) -> Stability:
+    """Is the loop with ``filt`` stable for delay errors up to ``±delay_error_frames`` and
+    optical-gain errors up to ``±gain_error`` (relative)?
+
+    A case passes when the filter's closed-loop spectral radius is at most
+    ``max(1, ρ_integrator + TOLERANCE)``: below 1, or no worse than the integrator the loop
+    would fall back to. With no error to check (both 0) the filter passes trivially.
+    """
+    pol_delay = float(pol_delay)
+    cases = error_cases(pol_delay, delay_error_frames, gain_error)
+    if not cases:
+        return Stability(True, (), np.zeros(0), np.zeros(0), 0)
+    radius = closed_loop_radius(filt, pol_delay, cases, projection=projection, steps=steps)
+    reference = np.array([integrator_radius(pol_delay, d, g) for d, g in cases])
+    margin = radius - np.maximum(1.0, reference + TOLERANCE)
+    worst = int(np.argmax(margin))
+    return Stability(bool(np.all(margin <= 0)), tuple(cases), radius, reference, worst)

@@ -1,0 +1,173 @@
+"""Closed-loop stability under delay and gain errors (issue 9, point 4): the power-iteration
+radius against exact eigenvalues, the integrator's poles, and a filter that diverges in a
+simulated loop with a 0.4-frame delay error."""
+import numpy as np
+import pytest
+
+import aopredict as ao
+from aopredict.rtc.trainer import LiveTrainer
+from aopredict.sim.atmosphere import FrozenFlowAtmosphere
+from aopredict.sim.loop import AOLoop, OpenLoopIntegrator, PredictiveController
+from aopredict.sim.pupil import Pupil
+from aopredict.stability import (check, closed_loop_radius, delay_taps, error_cases,
+                                 integrator_radius)
+
+
+def companion_radius(filt, pol_delay, delay, gain):
+    """Exact ρ: eigenvalues of the loop's state matrix (state w(t−1..t−n+1), u(t−1..t−N))."""
+    m, order = filt.m_out, filt.order
+    n_u = int(np.floor(max(pol_delay, delay))) + 1
+    c = delay_taps(pol_delay, n_u + 1) - gain * delay_taps(delay, n_u + 1)
+    blocks = [filt.matrix[:, j * filt.m_in : j * filt.m_in + m] for j in range(order)]
+    n_w = (order - 1) * m
+    a = np.zeros((n_w + n_u * m,) * 2)
+    w_now = np.zeros((m, a.shape[1]))  # w(t) = Σ c_k u(t−k)
+    for k in range(1, n_u + 1):
+        w_now[:, n_w + (k - 1) * m : n_w + k * m] = c[k] * np.eye(m)
+    u_now = blocks[0] @ w_now
+    for j in range(1, order):
+        u_now[:, (j - 1) * m : j * m] += blocks[j]
+    if order > 1:
+        a[:m] = w_now
+        for r in range(1, order - 1):
+            a[r * m : (r + 1) * m, (r - 1) * m : r * m] = np.eye(m)
+    a[n_w : n_w + m] = u_now
+    a[n_w + m :, n_w : n_w + (n_u - 1) * m] = np.eye((n_u - 1) * m)
+    return float(np.max(np.abs(np.linalg.eigvals(a))))
+
+
+def test_integrator_poles():
+    # Delay 2 with a 0.5-frame error: a pole at z = −1 (1 − c(z) vanishes there).
+    assert integrator_radius(2.0, 2.5, 1.0) == pytest.approx(1.0, abs=1e-9)
+    assert integrator_radius(2.0, 1.5, 1.0) == pytest.approx(1.0, abs=1e-9)
+    assert integrator_radius(2.0, 2.0, 1.0) == 0.0  # no error: open loop
+    # 1 − c = 1 + 0.2 z⁻²: poles at ±j·√0.2.
+    assert integrator_radius(2.0, 2.0, 1.2) == pytest.approx(np.sqrt(0.2))
+    assert integrator_radius(3.5, 3.0, 1.2) > 1.0  # the integrator itself diverges
+
+
+@pytest.mark.parametrize("pol_delay", [1.0, 2.0, 3.5])
+def test_identity_radius_matches_its_poles(pol_delay):
+    filt = ao.Filter.identity(5, 3, 2.0)
+    cases = [(d, g) for d in (pol_delay - 0.4, pol_delay + 0.3, pol_delay + 0.5)
+             for g in (0.8, 1.2) if d >= 1]
+    radius = closed_loop_radius(filt, pol_delay, cases)
+    exact = [integrator_radius(pol_delay, d, g) for d, g in cases]
+    np.testing.assert_allclose(radius, exact, atol=2e-3)
+
+
+def test_radius_matches_eigenvalues_of_random_filters():
+    rng = np.random.default_rng(4)
+    for trial in range(4):
+        m, order = 4, 3
+        matrix = ao.Filter.identity(m, order, 2.0).matrix.copy()
+        matrix += 0.4 * rng.standard_normal(matrix.shape)
+        filt = ao.Filter(matrix, order, 2.0)
+        cases = [(1.6, 1.0), (2.4, 1.2), (2.0, 0.8), (1.5, 1.1)]
+        radius = closed_loop_radius(filt, 2.0, cases, seed=trial)
+        exact = [companion_radius(filt, 2.0, d, g) for d, g in cases]
+        np.testing.assert_allclose(radius, exact, atol=3e-3)
+
+
+def test_extra_inputs_are_not_fed_back():
+    rng = np.random.default_rng(2)
+    core = ao.Filter.identity(3, 2, 2.0).matrix + 0.3 * rng.standard_normal((3, 6))
+    with_extra = np.zeros((3, 2 * 5))
+    for j in range(2):
+        with_extra[:, j * 5 : j * 5 + 3] = core[:, j * 3 : (j + 1) * 3]
+        with_extra[:, j * 5 + 3 : (j + 1) * 5] = 50.0 * rng.standard_normal((3, 2))
+    cases = [(2.4, 1.0), (1.6, 0.8)]
+    np.testing.assert_allclose(
+        closed_loop_radius(ao.Filter(with_extra, 2, 2.0), 2.0, cases),
+        closed_loop_radius(ao.Filter(core, 2, 2.0), 2.0, cases), rtol=1e-6)
+
+
+def test_projection_changes_the_loop():
+    filt = ao.Filter(2.0 * ao.Filter.identity(3, 1, 2.0).matrix, 1, 2.0)
+    cases = [(2.3, 1.0)]
+    full = closed_loop_radius(filt, 2.0, cases)
+    half = closed_loop_radius(filt, 2.0, cases, projection=0.5 * np.eye(3))
+    np.testing.assert_allclose(half, [integrator_radius(2.0, 2.3, 1.0)], atol=2e-3)
+    assert full[0] > half[0] + 0.1
+    with pytest.raises(ValueError, match="projection"):
+        closed_loop_radius(filt, 2.0, cases, projection=np.eye(2))
+
+
+def test_error_cases_and_bad_input():
+    cases = error_cases(2.0, 0.5, 0.2)
+    assert (2.0, 1.0) not in cases and len(cases) == 14
+    assert {d for d, _ in cases} == {1.5, 1.75, 2.0, 2.25, 2.5}
+    assert all(d >= 1 for d, _ in error_cases(1.0, 0.5, 0.0))
+    assert check(ao.Filter.identity(2, 1, 1.0), 2.0, 0.0, 0.0).stable
+    for bad in (np.nan, -0.1, 1.0):
+        with pytest.raises(ValueError, match="delay error"):
+            error_cases(2.0, bad, 0.2)
+    with pytest.raises(ValueError, match="gain error"):
+        error_cases(2.0, 0.5, 1.5)
+    with pytest.raises(ValueError, match="pol_delay"):
+        closed_loop_radius(ao.Filter.identity(2, 1, 1.0), 0.5, [(1.0, 1.0)])
+    with pytest.raises(ValueError, match="gain > 0"):
+        closed_loop_radius(ao.Filter.identity(2, 1, 1.0), 2.0, [(2.0, 0.0)])
+
+
+def test_integrator_passes_its_own_marginal_cases():
+    """At ±0.5 frame the integrator has a pole on the unit circle: the check, which compares
+    against it, must still accept it (and a filter no worse)."""
+    for pol_delay in (1.0, 2.0, 3.5):
+        result = check(ao.Filter.identity(6, 4, 2.0), pol_delay)
+        assert result.stable, result.describe()
+
+
+@pytest.fixture(scope="module")
+def wrong_delay_filter():
+    """The live-training failure: POL recorded with a true delay of 2.4 frames while the
+    reconstruction assumes 2.0, fitted with almost no regularisation toward the integrator."""
+    pupil = Pupil(n_across=10)
+    atmosphere = FrozenFlowAtmosphere(pupil, r0_m=0.2, rate_hz=1000.0, seed=1)
+    phase = atmosphere.phases_nm(15000).astype(np.float32)
+    phase *= np.float32(2000 / np.sqrt(np.mean(np.var(phase, axis=1))))
+    recording = AOLoop(lag=2.4, pol_delay=2.0, noise_nm=1.51, seed=3).run(
+        phase[:10000], OpenLoopIntegrator())
+    filt = ao.fit(recording.pol, order=12, lag=2.0, regularization=1e-12, prior="integrator")
+    return filt, phase[10000:], recording.pol
+
+
+def test_check_rejects_a_filter_that_diverges_with_a_04_frame_error(wrong_delay_filter):
+    filt, phase, _ = wrong_delay_filter
+
+    def residual_nm(true_delay):
+        run = AOLoop(lag=true_delay, pol_delay=2.0, noise_nm=1.51, seed=3).run(
+            phase, PredictiveController(filt))
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.sqrt(np.mean(run.residual[-1000:].astype(np.float64) ** 2))
+
+    # In the simulated loop: the correct delay and a 0.25-frame error are fine, 1.6 diverges.
+    assert residual_nm(2.0) < 10
+    assert residual_nm(1.75) < 10
+    assert not residual_nm(1.6) < 1e3
+    rejected = check(filt, 2.0, 0.4, 0.0)
+    assert not rejected.stable
+    assert rejected.radius[rejected.worst] > 1.0
+    assert check(filt, 2.0, 0.25, 0.0).stable
+    assert check(filt, 2.0, 0.0, 0.0).stable  # the correct delay: the loop is open
+
+
+def test_live_trainer_publishes_only_filters_that_pass(wrong_delay_filter):
+    """Live training on the same wrong-delay POL: without the check it publishes filters that
+    diverge with a 0.4-frame error; with it, none (each failure is retried toward the
+    integrator, and a stabilised filter may be published)."""
+    _, _, pol = wrong_delay_filter
+
+    def train(margin):
+        trainer = LiveTrainer(pol.shape[1], 12, 2.0, rate_hz=1000.0, block_s=1.0,
+                              pol_delay=2.0, stability_delay_frames=margin, stability_gain=0.0)
+        return [d for d in trainer.add(pol) if d.filter is not None]
+
+    unchecked = [d.filter for d in train(0.0) if d.published]
+    assert unchecked and not all(check(f, 2.0, 0.4, 0.0).stable for f in unchecked)
+    decisions = train(0.4)
+    assert any("unstable under model error" in d.reason for d in decisions)
+    for d in decisions:
+        if d.published:
+            assert d.stability is not None and d.stability.stable, d.reason
+            assert check(d.filter, 2.0, 0.4, 0.0, steps=4000).stable, d.reason
