@@ -8,6 +8,7 @@ from .errors import FilterError
 from .filter import Filter, average, blend
 from .training import fit, fit_normal_equations
 from .gram import NormalEquations, normal_equations
+from .identification import Identification, identify
 
 try:
     from .realtime import PolReconstructor, Predictor
@@ -21,6 +22,7 @@ except ImportError as exc:  # the compiled core is missing: say so when it is us
 
 __version__ = "0.1.0"
 __all__ = [
-    "Filter", "FilterError", "NormalEquations", "PolReconstructor", "Predictor",
-    "average", "blend", "fit", "fit_normal_equations", "normal_equations",
+    "Filter", "FilterError", "Identification", "NormalEquations", "PolReconstructor",
+    "Predictor", "average", "blend", "fit", "fit_normal_equations", "identify",
+    "normal_equations",
 ]

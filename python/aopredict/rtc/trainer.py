@@ -29,9 +29,10 @@ Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
    held-out data is ever published.
 5. Last, the closed loop with the candidate must stay stable for delay errors up to
    ``stability_delay_frames`` and optical-gain errors up to ``stability_gain``
-   (:func:`aopredict.stability.check`; default ±0.5 frame, ±20%). If it does not, the filter
-   is solved again toward the integrator at larger λ (:data:`STABILITY_LADDER` tries), and the
-   first that passes every check is published; otherwise nothing is.
+   (:func:`aopredict.stability.check`; default ±0.5 frame, ±20%). If it does not, the
+   least-regularised filter toward zero that does (:meth:`LiveTrainer._stabilise`: the λ that
+   worked last time, else a bisection in log λ) is published if it passes the other checks;
+   otherwise nothing is.
    Residuals come from the block's normal equations (:meth:`NormalEquations.residual_power`):
    exact, without a prediction pass over the frames.
 
@@ -91,8 +92,9 @@ WINDOW_S = 60.0
 MIN_TRAIN_BLOCKS = 3
 #: Default number of recent block filters averaged (§3.3).
 AVERAGE = 3
-#: Solves tried toward the integrator (λ ×100 each) when a candidate fails the stability check.
-STABILITY_LADDER = 3
+#: Bisection steps (in log λ, over 8 decades toward zero) for a filter that passes the
+#: stability check when the tuned candidate does not (:meth:`LiveTrainer._stabilise`).
+STABILITY_BISECTIONS = 5
 #: Telemetry meta columns (``ShmReader.read_range``).
 META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX, META_FLAGS = range(6)
 try:  # the daemon's frame-validity bits (docs/rtc.md)
@@ -194,8 +196,9 @@ class LiveTrainer:
     stability_delay_frames, stability_gain : float
         Delay error [frames] and relative optical-gain error, each in [0, 1), under which a
         filter must keep the closed loop stable to be published (:mod:`aopredict.stability`;
-        default ±0.5 frame and ±20%). A candidate that fails is solved again toward the
-        integrator, up to :data:`STABILITY_LADDER` times, before it is refused.
+        default ±0.5 frame and ±20%). A candidate that fails is replaced by the
+        least-regularised stable filter toward zero (:meth:`_stabilise`), if that passes the
+        other checks.
 
     Notes
     -----
@@ -257,6 +260,8 @@ class LiveTrainer:
         self._identity = Filter.identity(self.m, self.order, self.lag).matrix
         # Each prior's λ search starts at its choice on the last block.
         self._log_lam = dict.fromkeys(PRIORS, LOG_LAMBDA_START)
+        # The λ toward zero that last made a filter pass the stability check.
+        self._stable_lam: float | None = None
         # The current block: a buffer for the run being received, and the closed runs.
         self._buf = np.empty((self.context + self.block_frames, self.m))
         self._fill = 0  # frames in _buf (carried frames included)
@@ -443,7 +448,8 @@ class LiveTrainer:
 
     def _judge(self, index, candidate: Filter, check: NormalEquations, lam, t0) -> Decision:
         """The checks (:meth:`_screen`), then closed-loop stability under model error; an
-        unstable candidate is retried toward the integrator (:data:`STABILITY_LADDER`)."""
+        unstable candidate is replaced by the least-regularised stable one toward zero
+        (:meth:`_stabilise`), which must pass the same checks."""
         rms_old = _rms(check, self._current.matrix)
         rms_integrator = _rms(check, self._identity)
         result, reason = self._screen(candidate, check, lam, rms_old, rms_integrator)
@@ -469,25 +475,57 @@ class LiveTrainer:
                                              f"{rms_old:.4g} RMS on the newest block",
                                 **result, solve_s=time.perf_counter() - t0)
             reason = f"refused: unstable under model error ({stability.describe()})"
-            for step_lam in _ladder(lam):
-                stiffer = self._make(solve(self._sum, step_lam, None, prior="integrator"),
-                                     regularization=step_lam, n_train=self._sum.n_rows,
-                                     method="tikhonov-integrator")
+            stiffer, step_lam, why = self._stabilise()
+            if stiffer is None:
+                reason += f"; toward zero: {why}"
+            else:
                 tried, why = self._screen(stiffer, check, step_lam, rms_old, rms_integrator)
-                if why is not None:
-                    reason += f"; λ = {step_lam:.3g} toward the integrator: not better"
-                    break
-                tried["stability"] = self.stability(stiffer)
-                if tried["stability"].stable:
+                if why is None:
+                    tried["stability"] = self.stability(stiffer)
                     self._current = stiffer
                     return Decision(index, True, f"published, stabilised at λ = "
-                                                 f"{step_lam:.3g} toward the integrator: "
+                                                 f"{step_lam:.3g} toward zero: "
                                                  f"{tried['residual_rms']:.4g} vs "
                                                  f"{rms_old:.4g} RMS on the newest block "
-                                                 f"(the tuned λ: {reason})", **tried,
+                                                 f"(the tuned filter: {reason})", **tried,
                                     solve_s=time.perf_counter() - t0)
-                reason += f"; λ = {step_lam:.3g} toward the integrator: unstable too"
+                reason += f"; stable at λ = {step_lam:.3g} toward zero, but {why}"
         return Decision(index, False, reason, **result, solve_s=time.perf_counter() - t0)
+
+    def _stabilise(self) -> tuple[Filter | None, float, str]:
+        """The least-regularised filter toward zero that passes the stability check.
+
+        Shrinking toward zero ends in no correction at all, an open and stable loop (the
+        integrator, the other prior's limit, is itself marginal at ±0.5 frame), so a large
+        enough λ always passes. The λ found last time is tried first (and a step below it);
+        otherwise λ is bisected in log between the zero prior's tuned λ and 10⁸ times it
+        (:data:`STABILITY_BISECTIONS` steps). Returns (filter, λ, why not)."""
+        def solved(lam):
+            filt = self._make(solve(self._sum, lam, None, prior="zero"), regularization=lam,
+                              n_train=self._sum.n_rows, method="tikhonov")
+            return filt if self.stability(filt).stable else None
+
+        if self._stable_lam is not None:
+            for lam in (self._stable_lam / math.sqrt(10.0), self._stable_lam):
+                filt = solved(lam)
+                if filt is not None:
+                    self._stable_lam = lam
+                    return filt, lam, ""
+        lo = self._log_lam["zero"]
+        hi = lo + 8.0
+        best = solved(10.0**hi)
+        if best is None:
+            return None, 10.0**hi, f"unstable even at λ = {10.0**hi:.3g}"
+        best_lam = 10.0**hi
+        for _ in range(STABILITY_BISECTIONS):
+            mid = (lo + hi) / 2
+            filt = solved(10.0**mid)
+            if filt is None:
+                lo = mid
+            else:
+                hi, best, best_lam = mid, filt, 10.0**mid
+        self._stable_lam = best_lam
+        return best, best_lam, ""
 
     def _screen(self, candidate: Filter, check: NormalEquations, lam, rms_old: float,
                 rms_integrator: float) -> tuple[dict, str | None]:
@@ -526,13 +564,6 @@ class LiveTrainer:
 
 #: Marks a candidate that loses to the integrator (:meth:`LiveTrainer._screen`).
 _LOSES = "loses to the integrator"
-
-
-def _ladder(lam: float) -> list[float]:
-    """λ tried toward the integrator when the tuned filter fails the stability check: ×100
-    steps from ``max(100 λ, 1e-4)``; the limit (λ → ∞) is the integrator itself."""
-    first = max(100.0 * lam, 1e-4)
-    return [first * 100.0**k for k in range(STABILITY_LADDER)]
 
 
 # --- filter checks ---

@@ -71,12 +71,16 @@ class LoopRun:
     ----------
     residual : (T, m) true residual ``φ − u_applied`` (only a simulation knows it)
     pol : (T, m) POL frames seen by the controller
-    command : (T, m) commands ``u(t)`` computed at each frame
+    command : (T, m) commands ``u(t)`` sent at each frame (the probe included)
+    measurement : (T, m) or None
+        WFS measurements ``s(t) = g·r(t) + n(t)`` (:meth:`AOLoop.run`; None from
+        :meth:`AOLoop.run_batch`)
     """
 
     residual: np.ndarray
     pol: np.ndarray
     command: np.ndarray
+    measurement: np.ndarray | None = None
 
     def rms_nm(self, start: int = 0) -> float:
         """RMS residual over frames ``start:`` and elements (piston included), in nm."""
@@ -123,10 +127,19 @@ class AOLoop:
         rng = np.random.default_rng(self.seed)
         return (self.noise_nm * rng.standard_normal(shape)).astype(np.float32)
 
-    def run(self, phase_nm: np.ndarray, controller) -> LoopRun:
-        """Close the loop on an open-loop phase sequence (T, m) in nm."""
+    def run(self, phase_nm: np.ndarray, controller, probe_nm: np.ndarray | None = None) -> LoopRun:
+        """Close the loop on an open-loop phase sequence (T, m) in nm.
+
+        ``probe_nm`` (T, m), if given, is added to the controller's command at each frame (the
+        identification probe of :func:`aopredict.identify`): the DM and the POL reconstruction
+        see the sum, the controller does not."""
         phase = np.asarray(phase_nm, dtype=np.float32)
         n_frames, m = phase.shape
+        if probe_nm is not None:
+            probe_nm = np.asarray(probe_nm, dtype=np.float32)
+            if probe_nm.shape != phase.shape:
+                raise ValueError(f"probe shape {probe_nm.shape} differs from the phase's "
+                                 f"{phase.shape}")
         noise = self.noise(phase.shape)
         pol_rec = PolReconstructor(m, self.pol_delay)
         gain = np.float32(self.optical_gain)
@@ -138,15 +151,18 @@ class AOLoop:
         residual = np.empty_like(phase)
         pol = np.empty_like(phase)
         command = np.empty_like(phase)
+        measured = np.empty_like(phase)
         for t in range(n_frames):
             applied = (1 - f) * history[i - 1] + f * history[i] if f else history[i - 1]
             residual[t] = phase[t] - applied
-            s = gain * residual[t] + noise[t]
-            pol[t] = pol_rec.push(s, history[0])
-            command[t] = controller.command(pol[t], s)
+            measured[t] = gain * residual[t] + noise[t]
+            pol[t] = pol_rec.push(measured[t], history[0])
+            command[t] = controller.command(pol[t], measured[t])
+            if probe_nm is not None:
+                command[t] += probe_nm[t]
             history[1:] = history[:-1]
             history[0] = command[t]
-        return LoopRun(residual, pol, command)
+        return LoopRun(residual, pol, command, measured)
 
     def run_batch(self, phase_nm: np.ndarray, filt: Filter) -> LoopRun:
         """The predictive loop as one C++ pass over the whole sequence (offline evaluation).
