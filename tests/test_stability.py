@@ -171,3 +171,26 @@ def test_live_trainer_publishes_only_filters_that_pass(wrong_delay_filter):
         if d.published:
             assert d.stability is not None and d.stability.stable, d.reason
             assert check(d.filter, 2.0, 0.4, 0.0, steps=4000).stable, d.reason
+
+
+def test_live_trainer_stabilises_toward_zero():
+    """Exact POL, and filters that predict well but diverge at −0.5 frame with a 20% gain
+    error (the integrator is marginal there): the trainer publishes instead the least
+    regularised filter toward zero that passes, and it still beats the integrator."""
+    pupil = Pupil(n_across=10)
+    atmosphere = FrozenFlowAtmosphere(pupil, r0_m=0.2, rate_hz=1000.0, seed=4)
+    phase = atmosphere.phases_nm(10000).astype(np.float32)
+    phase *= np.float32(2000 / np.sqrt(np.mean(np.var(phase, axis=1))))
+    loop = AOLoop(lag=2.0, noise_nm=1.51, seed=5)
+    pol = phase[:8000] + loop.noise((8000, phase.shape[1]))
+    trainer = LiveTrainer(pol.shape[1], 12, 2.0, rate_hz=1000.0, block_s=1.0, pol_delay=2.0)
+    decisions = [d for d in trainer.add(pol) if d.filter is not None]
+    stabilised = [d for d in decisions if d.published and "stabilised" in d.reason]
+    assert stabilised, [d.reason for d in decisions]
+    integrator = loop.run_batch(phase[8000:], ao.Filter.identity(pol.shape[1], 12, 2.0))
+    for d in stabilised:
+        assert "unstable under model error" in d.reason
+        assert d.filter.method == "tikhonov" and d.stability.stable
+        assert check(d.filter, 2.0, steps=4000).stable
+    final = loop.run_batch(phase[8000:], stabilised[-1].filter)
+    assert final.rms_nm(100) < 0.8 * integrator.rms_nm(100)

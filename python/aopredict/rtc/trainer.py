@@ -475,13 +475,13 @@ class LiveTrainer:
                                              f"{rms_old:.4g} RMS on the newest block",
                                 **result, solve_s=time.perf_counter() - t0)
             reason = f"refused: unstable under model error ({stability.describe()})"
-            stiffer, step_lam, why = self._stabilise()
+            stiffer, step_lam, passed = self._stabilise()
             if stiffer is None:
-                reason += f"; toward zero: {why}"
+                reason += f"; toward zero: unstable even at λ = {step_lam:.3g}"
             else:
                 tried, why = self._screen(stiffer, check, step_lam, rms_old, rms_integrator)
                 if why is None:
-                    tried["stability"] = self.stability(stiffer)
+                    tried["stability"] = passed
                     self._current = stiffer
                     return Decision(index, True, f"published, stabilised at λ = "
                                                  f"{step_lam:.3g} toward zero: "
@@ -492,40 +492,41 @@ class LiveTrainer:
                 reason += f"; stable at λ = {step_lam:.3g} toward zero, but {why}"
         return Decision(index, False, reason, **result, solve_s=time.perf_counter() - t0)
 
-    def _stabilise(self) -> tuple[Filter | None, float, str]:
+    def _stabilise(self) -> tuple[Filter | None, float, Stability | None]:
         """The least-regularised filter toward zero that passes the stability check.
 
         Shrinking toward zero ends in no correction at all, an open and stable loop (the
         integrator, the other prior's limit, is itself marginal at ±0.5 frame), so a large
         enough λ always passes. The λ found last time is tried first (and a step below it);
         otherwise λ is bisected in log between the zero prior's tuned λ and 10⁸ times it
-        (:data:`STABILITY_BISECTIONS` steps). Returns (filter, λ, why not)."""
+        (:data:`STABILITY_BISECTIONS` steps). Returns (filter, λ, its check); the filter is
+        None if even the largest λ fails."""
         def solved(lam):
             filt = self._make(solve(self._sum, lam, None, prior="zero"), regularization=lam,
                               n_train=self._sum.n_rows, method="tikhonov")
-            return filt if self.stability(filt).stable else None
+            result = self.stability(filt)
+            return (filt, result) if result.stable else None
 
         if self._stable_lam is not None:
             for lam in (self._stable_lam / math.sqrt(10.0), self._stable_lam):
-                filt = solved(lam)
-                if filt is not None:
+                found = solved(lam)
+                if found is not None:
                     self._stable_lam = lam
-                    return filt, lam, ""
+                    return found[0], lam, found[1]
         lo = self._log_lam["zero"]
         hi = lo + 8.0
         best = solved(10.0**hi)
         if best is None:
-            return None, 10.0**hi, f"unstable even at λ = {10.0**hi:.3g}"
-        best_lam = 10.0**hi
+            return None, 10.0**hi, None
         for _ in range(STABILITY_BISECTIONS):
             mid = (lo + hi) / 2
-            filt = solved(10.0**mid)
-            if filt is None:
+            found = solved(10.0**mid)
+            if found is None:
                 lo = mid
             else:
-                hi, best, best_lam = mid, filt, 10.0**mid
-        self._stable_lam = best_lam
-        return best, best_lam, ""
+                hi, best = mid, found
+        self._stable_lam = 10.0**hi
+        return best[0], 10.0**hi, best[1]
 
     def _screen(self, candidate: Filter, check: NormalEquations, lam, rms_old: float,
                 rms_integrator: float) -> tuple[dict, str | None]:
