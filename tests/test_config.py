@@ -50,6 +50,7 @@ def test_defaults_are_passed_explicitly(tmp_path):
     assert flag(argv, "dm-ack") == "0" and flag(argv, "catch-up-frames") == "1"
     assert float(flag(argv, "dm-stroke")) == 0.0
     assert float(flag(argv, "watchdog-factor")) == 0.0 and flag(argv, "watchdog-frames") == "50"
+    assert float(flag(argv, "probe-rms")) == 0.0 and flag(argv, "probe-seed") == "1"
     assert flag(argv, "group") == "-1"  # no group: the daemon's segments stay 0600
 
 
@@ -107,6 +108,11 @@ def test_each_new_key_maps_to_its_flag(tmp_path):
     ("watchdog_factor = -2.0", "loop.watchdog_factor"),
     ("watchdog_frames = 1", "loop.watchdog_frames"),
     ("watchdog_factor = 0.5", "loop.watchdog_factor"),
+    ("probe_rms = -1.0", "loop.probe_rms"),
+    ("probe_rms = nan", "loop.probe_rms"),
+    ("probe_rms = 1e9", "loop.probe_rms"),  # above the command clip
+    ("probe_seed = -1", "loop.probe_seed"),
+    ("probe_seed = 1.5", "loop.probe_seed"),
     ("frame_clocks = 1", "frame_clocks"),  # unknown key, refused by name
 ])
 def test_bad_values_are_refused_by_key(tmp_path, line, key):

@@ -11,6 +11,8 @@ from aopredict.sim.loop import AOLoop, LoopRun, OpenLoopIntegrator
 from aopredict.sim.pupil import Pupil
 from aopredict.stability import integrator_radius
 
+from test_live_trainer import fake_daemon  # noqa: F401  (the fixture)
+
 
 @pytest.fixture(scope="module")
 def phase():
@@ -83,3 +85,72 @@ def test_bad_input_refused(phase):
         identify(s[:100], u[:100], probe[:100])
     with pytest.raises(ValueError, match="interaction matrix"):
         identify(s, u, probe, np.eye(3))
+
+
+def test_run_live_identifies_the_delay_and_warns(fake_daemon, phase):
+    """The trainer with the daemon's probe on: telemetry [POL | command | probe] from a loop
+    whose true delay is 2.3 frames while POL assumes 2.0."""
+    from aopredict.rtc.trainer import run_live
+
+    core, loop, make = fake_daemon
+    run, probe = closed_loop(phase, 2.3, 1.0, pol_delay=2.0, seed=7)
+    n = phase.shape[1]
+    n_frames = len(run.pol)
+    tele = make(n, 2 * n, 4, dict(rate_hz=1000.0, lag=2.0, order=4, pol_delay=2.0,
+                                  probe_rms=float(probe[0, 0] ** 2) ** 0.5),
+                slots=32768)
+    for t in range(n_frames):
+        tele.write(np.concatenate([run.pol[t], run.command[t], probe[t]]).astype(np.float32),
+                   tag=t + 1)
+    lines = []
+    counts = run_live(loop, log=lines.append, duration_s=60.0, poll_s=0.002, backlog=True,
+                      identify_s=15.0, stop=lambda: any(ln.startswith("identified")
+                                                        for ln in lines))
+    assert len(counts["identifications"]) == 1, lines
+    found = counts["identifications"][0]
+    assert abs(found["delay_frames"] - 2.3) < 0.1 and abs(found["gain"] - 1) < 0.05
+    assert any(ln.startswith("warning: the identified delay") for ln in lines), lines
+
+
+def test_real_daemon_probe_identifies_the_plant_delay(tmp_path):
+    """The real plant (true delay 2.3 frames) against the real daemon (pol_delay 2.0) with
+    its probe at about 1% of the residual: the telemetry [POL | command | probe] it records
+    gives back the plant's delay."""
+    import os
+
+    from daemon_run import run_against_daemon
+
+    from aopredict.rtc import plant as plant_mod
+    from aopredict.rtc.config import LoopConfig
+    from aopredict.rtc.identifier import LiveIdentifier
+    from aopredict.rtc.shm_tool import remove_loop
+
+    loop = f"test_probe_{os.getpid()}"
+    plant = plant_mod.Plant(loop=loop, n_across=12, rate_hz=1000.0, lag=2.3, duration_s=8.0,
+                            seed=3)
+    streams = plant_mod.PlantStreams(loop, plant.n_wfs)
+    config = LoopConfig(name=loop, n_wfs=plant.n_wfs, order=4, lag=2.0, pol_delay=2.0,
+                        command_clip=20000.0, dm_ack=True, probe_rms=0.4, telemetry_slots=16384)
+    try:
+        _, status, values, meta, _ = run_against_daemon(config, plant, streams, tmp_path)
+    finally:
+        remove_loop(loop)
+    assert status["probe_rms"] == pytest.approx(0.4)
+    n = plant.n_wfs
+    assert values.shape[1] == 3 * n
+    probe = values[:, 2 * n:]
+    assert np.all(np.isclose(np.abs(probe), 0.4))
+    identifier = LiveIdentifier(n, n, 2.0, window_frames=len(values) - 1000,
+                                invalid_flags=int(_core_invalid()))
+    found = identifier.add(values[500:], meta[500:, 0], meta[500:, 5])
+    assert len(found) == 1
+    assert abs(found[0].delay_frames - 2.3) < 0.1, found[0].describe()
+    # 7 s here, not the 20 s of the ±5% target: the gain within 3σ, σ below 10%.
+    assert abs(found[0].gain - 1.0) < 3 * found[0].gain_uncertainty, found[0].describe()
+    assert found[0].gain_uncertainty < 0.1, found[0].describe()
+    assert identifier.warning(found[0]) is not None
+
+
+def _core_invalid():
+    from aopredict import _core
+    return _core.FRAME_INVALID

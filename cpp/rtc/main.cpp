@@ -39,6 +39,7 @@ const char* kUsage =
     "                     [--stall-action hold|zero] [--trainer-max-age-s S] [--noise-gain-max X]\n"
     "                     [--dc-gain-max X] [--adopt-filter 0|1] [--dm-ack 0|1]\n"
     "                     [--catch-up-frames N] [--dm-stroke S] [--watchdog-factor X]\n"
+    "                     [--probe-rms P] [--probe-seed N]\n"
     "                     [--watchdog-frames N]\n"
     "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
@@ -143,7 +144,7 @@ int main(int argc, char** argv) {
                                 "filter-poll-us", "duration-s", "group", "frame-clock", "stall-timeout-ms",
                                 "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
                                 "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke",
-                                "watchdog-factor", "watchdog-frames"};
+                                "watchdog-factor", "watchdog-frames", "probe-rms", "probe-seed"};
   for (const auto& kv : a) {
     bool ok = false;
     for (const char* k : known) ok = ok || kv.first == k;
@@ -183,6 +184,11 @@ int main(int argc, char** argv) {
   cfg.catch_up_frames = int(integer(a, "catch-up-frames", 1, 0, 64));
   cfg.watchdog_factor = number(a, "watchdog-factor", 0);
   cfg.watchdog_frames = int(integer(a, "watchdog-frames", 50, 2, 100000));
+  const double probe = number(a, "probe-rms", 0);
+  cfg.probe_rms = float(probe);
+  if (probe != 0 && !(cfg.probe_rms > 0 && std::isfinite(cfg.probe_rms)))
+    usage_error("--probe-rms: must be 0 (off) or a positive float32, got " + a["probe-rms"]);
+  cfg.probe_seed = std::uint64_t(integer(a, "probe-seed", 1, 0, 0x7fffffffffffffffL));
   aopredict::set_shm_group(integer(a, "group", -1, -1, 0x7fffffffL));
   const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
   try {

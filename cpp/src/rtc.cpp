@@ -49,8 +49,9 @@ RtcConfig checked(RtcConfig c) {
   require(c.n_wfs >= 1 && std::uint32_t(c.n_wfs) <= kShmMaxN, "n_wfs must be 1.." + std::to_string(kShmMaxN));
   if (c.n_act == 0) c.n_act = c.n_wfs;
   require(c.n_act >= 1 && std::uint32_t(c.n_act) <= kShmMaxN, "n_act must be 1.." + std::to_string(kShmMaxN));
-  require(std::uint64_t(c.n_wfs) + std::uint64_t(c.n_act) <= kShmMaxN,
-          "n_wfs + n_act (the telemetry frame) must be <= " + std::to_string(kShmMaxN));
+  require(std::isfinite(c.probe_rms) && c.probe_rms >= 0, "probe_rms must be finite and >= 0 (0: off)");
+  require(std::uint64_t(c.n_wfs) + std::uint64_t(c.n_act) * (c.probe_rms > 0 ? 2 : 1) <= kShmMaxN,
+          "the telemetry frame (n_wfs + n_act, + n_act with the probe) must be <= " + std::to_string(kShmMaxN));
   require(c.order >= 1, "order must be >= 1");
   std::uint64_t filter_size = 0;
   require(shm_util::mul_ok(std::uint64_t(c.n_wfs), std::uint64_t(c.n_wfs), std::uint64_t(c.order), &filter_size) &&
@@ -61,6 +62,8 @@ RtcConfig checked(RtcConfig c) {
           "pol_delay must be 1.." + std::to_string(int(kMaxPolDelay)) + " frames");
   require(std::isfinite(c.clip) && c.clip > 0, "command clip must be finite and > 0");
   require(std::isfinite(c.dm_stroke) && c.dm_stroke >= 0, "dm_stroke must be finite and >= 0 (0: none)");
+  require(c.probe_rms < std::min(c.clip, c.dm_stroke > 0 ? c.dm_stroke : c.clip),
+          "probe_rms must be below the command clip and the DM stroke");
   const auto n = std::size_t(c.n_wfs), a = std::size_t(c.n_act);
   require(c.im.empty() || c.im.size() == n * a, "interaction matrix must be (n_wfs, n_act)");
   require(c.cm.empty() || c.cm.size() == a * n, "control matrix must be (n_act, n_wfs)");
@@ -109,8 +112,7 @@ Rtc::Streams Rtc::shm_streams(RtcConfig cfg) {
   Streams s{cfg, nullptr, nullptr, nullptr};
   s.wfs = std::make_unique<ShmFrameSource>(cfg.loop, cfg.wfs_stream, std::uint32_t(cfg.n_wfs));
   s.dm = std::make_unique<ShmFrameSink>(cfg.loop, "dm", std::uint32_t(cfg.n_act), kDmSlots);
-  s.telemetry = std::make_unique<ShmFrameSink>(cfg.loop, "telemetry", std::uint32_t(cfg.n_wfs + cfg.n_act),
-                                               cfg.telemetry_slots);
+  s.telemetry = std::make_unique<ShmFrameSink>(cfg.loop, "telemetry", telemetry_n(cfg), cfg.telemetry_slots);
   return s;
 }
 
@@ -161,7 +163,8 @@ Rtc::Rtc(Streams st)
       pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act),
       predictor_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
       s_(std::size_t(cfg_.n_wfs), 0.f),
-      record_(std::size_t(cfg_.n_wfs + cfg_.n_act), 0.f),
+      record_(std::size_t(telemetry_n(cfg_)), 0.f),
+      probe_(Eigen::VectorXf::Zero(cfg_.probe_rms > 0 ? cfg_.n_act : 0)),
       w_last_(std::size_t(cfg_.n_wfs), 0.f),
       w_fill_(std::size_t(cfg_.n_wfs), 0.f),
       prediction_(Eigen::VectorXf::Zero(cfg_.n_wfs)),
@@ -177,8 +180,8 @@ Rtc::Rtc(Streams st)
       helper_state_(std::make_unique<HelperState>()) {
   require(wfs_ && wfs_->n() == std::uint32_t(cfg_.n_wfs), "the WFS source must give n_wfs values per frame");
   require(dm_ && dm_->n() == std::uint32_t(cfg_.n_act), "the DM sink must take n_act values per frame");
-  require(telemetry_ && telemetry_->n() == std::uint32_t(cfg_.n_wfs + cfg_.n_act),
-          "the telemetry sink must take n_wfs + n_act values per frame");
+  require(telemetry_ && telemetry_->n() == telemetry_n(cfg_),
+          "the telemetry sink must take n_wfs + n_act values per frame (+ n_act with the probe)");
   if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_wfs);
   if (cfg_.trainer_max_age_s > 0 || cfg_.watchdog_factor > 0)
     identity_ = identity_filter(std::size_t(cfg_.n_wfs), std::size_t(cfg_.order));
@@ -396,6 +399,11 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   // 5. Command, clipped; a non-finite value holds the previous command.
   if (cm_.size() == 0) command_ = prediction_;
   else command_.noalias() = cm_ * prediction_;
+  if (cfg_.probe_rms > 0) {  // before the limits: the DM applies what POL assumes
+    for (std::size_t i = 0; i < a; ++i)
+      probe_[Eigen::Index(i)] = probe_value(cfg_.probe_seed, meta.frame, i, cfg_.probe_rms);
+    command_ += probe_;
+  }
   // At the DM's stroke too: POL then uses what the DM applies, and nothing winds up.
   bool clipped = false, saturated = false;
   const float stroke = cfg_.dm_stroke > 0 ? cfg_.dm_stroke : INFINITY;
@@ -422,9 +430,10 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   if (dm_->write(command_.data(), a, meta.frame, gen, t_in, flags) != ShmStatus::ok) bump(dm_errors_);
   sent_.record(meta.frame, command_.data());
   const std::uint64_t t_out = monotonic_ns();
-  // 7. Telemetry [POL | command].
+  // 7. Telemetry [POL | command | probe].
   std::memcpy(record_.data() + n, command_.data(), a * sizeof(float));
-  if (telemetry_->write(record_.data(), n + a, meta.frame, gen, t_in, flags) != ShmStatus::ok)
+  if (cfg_.probe_rms > 0) std::memcpy(record_.data() + n + a, probe_.data(), a * sizeof(float));
+  if (telemetry_->write(record_.data(), record_.size(), meta.frame, gen, t_in, flags) != ShmStatus::ok)
     bump(telemetry_errors_);
   const std::uint64_t f = frames_.load(std::memory_order_relaxed);
   sample_t_[f % kSamples].store(t_out, std::memory_order_relaxed);
@@ -678,6 +687,7 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_caught_up] = double(caught_up());
   v[st_saturated] = double(saturated());
   v[st_watchdog_reverts] = double(watchdog_reverts());
+  v[st_probe_rms] = double(cfg_.probe_rms);
   if (status_.write(v, kStatusFields) != ShmStatus::ok) bump(status_errors_);
 }
 

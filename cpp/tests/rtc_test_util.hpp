@@ -118,6 +118,7 @@ struct DmModel {
   float gain = 1.f;         // the DM's true response relative to the daemon's IM
   double watchdog_factor = 0;  // the daemon's watchdog_factor
   float clip = 0.f;            // the daemon's command_clip (0: base_config's, no limit)
+  float probe_rms = 0.f;       // the daemon's probe_rms
 };
 
 // A bench around an Rtc on in-memory streams: phase phi(t) (smooth, known),
@@ -148,13 +149,14 @@ struct Bench {
     cfg.dm_stroke = model.dm_stroke;
     cfg.watchdog_factor = model.watchdog_factor;
     if (model.clip > 0) cfg.clip = model.clip;
+    cfg.probe_rms = model.probe_rms;
     cfg.frame_clock = clock;
     cfg.im.assign(n * n, 0.f);
     for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = g;
     cfg.filter = std::move(filter);
     auto src = std::make_unique<MemorySource>(n);
     auto d = std::make_unique<MemorySink>(n);
-    auto te = std::make_unique<MemorySink>(2 * n);
+    auto te = std::make_unique<MemorySink>(telemetry_n(cfg));
     wfs = src.get(), dm = d.get(), tel = te.get();
     rtc = std::make_unique<Rtc>(cfg, std::move(src), std::move(d), std::move(te));
   }

@@ -270,6 +270,7 @@ void rtc_step_allocates_nothing(bool dm_ack) {
   cfg.stall_timeout_ms = 1, cfg.stall_action = RtcConfig::StallAction::zero;
   cfg.dm_ack = dm_ack, cfg.pol_delay = dm_ack ? 2.5 : 2.0;
   cfg.watchdog_factor = dm_ack ? 3.0 : 0.0, cfg.watchdog_frames = 2;  // armed after 120 frames
+  cfg.probe_rms = dm_ack ? 0.1f : 0.f;
   cfg.im.assign(std::size_t(n) * n, 0.f);
   for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = 0.5f;
   Rtc rtc(cfg);
@@ -320,6 +321,7 @@ void rtc_step_allocates_nothing(bool dm_ack) {
 }
 
 TEST(NoAlloc, RtcStepAllocatesNothing) { rtc_step_allocates_nothing(false); }
+// With dm_ack, the watchdog and the identification probe on.
 TEST(NoAlloc, RtcStepWithDmAckAllocatesNothing) { rtc_step_allocates_nothing(true); }
 
 }  // namespace

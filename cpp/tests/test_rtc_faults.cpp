@@ -628,3 +628,41 @@ TEST(RtcWatchdog, DivergingFilterRevertsToTheIdentity) {
     }
   }
 }
+
+// The identification probe: +-probe_rms on every actuator, a function of the
+// frame number, added before the limits and recorded after the command in
+// telemetry. POL uses the command sent, so the probe never reaches it: POL is
+// still the phase, exactly, and the integrator's command is POL/g + probe.
+TEST(RtcProbe, AddedRecordedAndKeptOutOfPol) {
+  Loop loop("probe");
+  DmModel m;
+  m.probe_rms = 0.5f;
+  Bench b(loop.name, 3, RtcConfig::Clock::stream, {}, m);
+  ASSERT_EQ(b.tel->n(), 3u * Bench::n);
+  double sum = 0;
+  int count = 0;
+  for (int k = 0; k < 300; ++k) {
+    b.step();
+    b.expect_pol_is_phi(b.t - 1, "with the probe");
+    const auto& rec = b.tel->written.back();
+    const auto& cmd = b.dm->written.back().values;
+    for (int i = 0; i < Bench::n; ++i) {
+      const float p = rec.values[std::size_t(2 * Bench::n + i)];
+      EXPECT_EQ(p, probe_value(1, rec.tag, std::uint64_t(i), 0.5f));
+      EXPECT_EQ(std::abs(p), 0.5f);
+      EXPECT_EQ(cmd[std::size_t(i)], rec.values[std::size_t(Bench::n + i)]);
+      // The integrator: command = CM . POL + probe, CM = I (the bench's IM is 0.7 I).
+      EXPECT_NEAR(cmd[std::size_t(i)], rec.values[std::size_t(i)] + p, 1e-3f);
+      sum += p, ++count;
+    }
+  }
+  EXPECT_LT(std::abs(sum / count), 0.1);  // balanced: 1800 values of +-0.5
+  RtcConfig bad = base_config(loop.name, 4, 2);
+  bad.clip = 1.f;
+  bad.probe_rms = 1.f;
+  EXPECT_THROW(Rtc r(bad), std::invalid_argument);
+  bad.probe_rms = -0.1f;
+  EXPECT_THROW(Rtc r(bad), std::invalid_argument);
+  bad.probe_rms = NAN;
+  EXPECT_THROW(Rtc r(bad), std::invalid_argument);
+}

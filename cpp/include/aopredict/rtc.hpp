@@ -86,7 +86,24 @@ struct RtcConfig {
   // newest). Capped at floor(pol_delay) - 1: older answers cannot reach the
   // DM in time (docs/rtc.md, "Frames handled late").
   int catch_up_frames = 1;
+  // Identification probe (0: off): a white pseudo-random +-probe_rms added to
+  // every actuator's command (command units), a function of (probe_seed, WFS
+  // frame number, actuator) alone (probe_value), recorded in telemetry after
+  // the command. aopredict.identify correlates it with the residual to find the
+  // true delay and optical gain (docs/rtc.md, "Identification probe").
+  float probe_rms = 0.f;
+  std::uint64_t probe_seed = 1;
 };
+
+// The probe added to actuator `actuator` of the command answering WFS frame
+// `frame`: +-rms by one bit of a SplitMix64 hash of (seed, frame, actuator).
+inline float probe_value(std::uint64_t seed, std::uint64_t frame, std::uint64_t actuator, float rms) noexcept {
+  std::uint64_t z = seed * 0x9e3779b97f4a7c15ull + frame * 0xbf58476d1ce4e5b9ull + actuator * 0x94d049bb133111ebull;
+  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ull;
+  z = (z ^ (z >> 27)) * 0x94d049bb133111ebull;
+  z ^= z >> 31;
+  return (z >> 63) ? rms : -rms;
+}
 
 // A WFS frame's aux with dm_ack: the low 32 bits of the dm-stream tag of the
 // command the DM held for u(t-i), and in the high 32 bits that of u(t-i-1)
@@ -104,7 +121,7 @@ enum StatusField : int {
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
   st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors, st_trainer_max_age_s,
-  st_dm_ack, st_unacked, st_caught_up, st_saturated, st_watchdog_reverts, kStatusFields
+  st_dm_ack, st_unacked, st_caught_up, st_saturated, st_watchdog_reverts, st_probe_rms, kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
 inline constexpr const char* kStatusFieldNames[kStatusFields] = {
@@ -112,7 +129,13 @@ inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
     "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
     "telemetry_errors", "channel_errors", "channel_reopens", "status_errors", "trainer_max_age_s",
-    "dm_ack", "unacked", "caught_up", "saturated", "watchdog_reverts"};
+    "dm_ack", "unacked", "caught_up", "saturated", "watchdog_reverts", "probe_rms"};
+
+// Values per telemetry frame: POL, command, and the probe when it is on.
+inline std::uint32_t telemetry_n(const RtcConfig& c) noexcept {
+  const int a = c.n_act ? c.n_act : c.n_wfs;
+  return std::uint32_t(c.n_wfs + a + (c.probe_rms > 0 ? a : 0));
+}
 
 // Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
 // filter state never drops into the slow denormal path.
@@ -126,7 +149,7 @@ class Rtc {
   explicit Rtc(RtcConfig cfg);
   // The same loop on other WFS/DM/telemetry streams (an adapter to another
   // stream library); status and the filter channel stay aopredict.<loop>.*.
-  // n must be n_wfs, n_act and n_wfs + n_act (std::invalid_argument).
+  // n must be n_wfs, n_act and telemetry_n(cfg) (std::invalid_argument).
   Rtc(RtcConfig cfg, std::unique_ptr<FrameSource> wfs, std::unique_ptr<FrameSink> dm,
       std::unique_ptr<FrameSink> telemetry);
   ~Rtc();
@@ -210,7 +233,8 @@ class Rtc {
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> cm_;
 
   // Per-frame buffers, allocated once.
-  std::vector<float> s_, record_;            // WFS frame, [POL | command]
+  std::vector<float> s_, record_;            // WFS frame, [POL | command | probe]
+  Eigen::VectorXf probe_;                    // this frame's probe (probe_rms > 0)
   std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL
   Eigen::VectorXf prediction_, command_, previous_;
   CommandHistory sent_;           // commands written to dm, by tag (dm_ack)

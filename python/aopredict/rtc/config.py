@@ -31,6 +31,8 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
                              # in order instead of skipping them (0: always the newest)
     watchdog_factor = 0.0    # > 0: WFS residual RMS over ~watchdog_frames above this times
     watchdog_frames = 50     # its level over 20x as many: back to the identity filter
+    probe_rms = 0.0          # > 0: a white +-probe_rms pseudo-random probe on every command,
+    probe_seed = 1           # recorded in telemetry, for aopredict.identify (delay and gain)
 
     [matrices]
     interaction = "im.fits"  # (n_wfs, n_act); default identity
@@ -68,7 +70,8 @@ from ..filter import Filter
 _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_clip", "wait",
               "cpu", "priority", "telemetry_slots", "group", "stall_timeout_ms", "stall_action",
               "trainer_max_age_s", "noise_gain_max", "dc_gain_max", "adopt_filter", "frame_clock",
-              "dm_ack", "catch_up_frames", "dm_stroke", "watchdog_factor", "watchdog_frames"}
+              "dm_ack", "catch_up_frames", "dm_stroke", "watchdog_factor", "watchdog_frames",
+              "probe_rms", "probe_seed"}
 _MATRIX_KEYS = {"interaction", "control", "filter"}
 
 
@@ -100,6 +103,8 @@ class LoopConfig:
     dm_stroke: float = 0.0
     watchdog_factor: float = 0.0
     watchdog_frames: int = 50
+    probe_rms: float = 0.0
+    probe_seed: int = 1
     interaction: Path | None = None
     control: Path | None = None
     filter: Path | None = None
@@ -146,6 +151,13 @@ class LoopConfig:
         if not (_is_real(self.dm_stroke) and self.dm_stroke >= 0):
             raise ValueError(f"loop.dm_stroke must be finite and >= 0 (0: command_clip), "
                              f"got {self.dm_stroke!r}")
+        if not (_is_real(self.probe_rms) and 0 <= self.probe_rms < self.command_clip
+                and (self.dm_stroke == 0 or self.probe_rms < self.dm_stroke)):
+            raise ValueError(f"loop.probe_rms must be finite, >= 0 (0: off) and below "
+                             f"command_clip and dm_stroke, got {self.probe_rms!r}")
+        if not _is_int(self.probe_seed) or not 0 <= self.probe_seed < 2**63:
+            raise ValueError(f"loop.probe_seed must be an integer 0..2^63-1, "
+                             f"got {self.probe_seed!r}")
         if not (_is_real(self.watchdog_factor)
                 and (self.watchdog_factor == 0 or self.watchdog_factor > 1)):
             raise ValueError(f"loop.watchdog_factor must be 0 (off) or a finite number > 1, "
@@ -366,6 +378,8 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
             "--dm-stroke", repr(float(config.dm_stroke)),
             "--watchdog-factor", repr(float(config.watchdog_factor)),
             "--watchdog-frames", str(config.watchdog_frames),
+            "--probe-rms", repr(float(config.probe_rms)),
+            "--probe-seed", str(config.probe_seed),
             "--group", str(-1 if config.gid is None else config.gid)]
     matrices = {
         "im": config.interaction and _fits_matrix(config.interaction, (n, a), "interaction matrix"),

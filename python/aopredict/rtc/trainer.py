@@ -71,6 +71,7 @@ from ..stability import check as check_stability
 from ..training import _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
 from .config import add_group_argument, apply_group
+from .identifier import WINDOW_S as IDENTIFY_WINDOW_S, LiveIdentifier
 from .signals import stop_on_signals
 from .status import read_status
 
@@ -840,7 +841,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
              save_dir=None, duration_s: float | None = None,
              log: Callable[[str], None] = print, stop=None, poll_s: float = 0.01, core=None,
              backlog: bool = False, stability_delay_frames: float = DELAY_ERROR_FRAMES,
-             stability_gain: float = GAIN_ERROR) -> dict:
+             stability_gain: float = GAIN_ERROR, identify_s: float = IDENTIFY_WINDOW_S,
+             interaction_matrix=None) -> dict:
     """Train on loop ``loop``'s telemetry and publish checked filters until stopped.
 
     Parameters
@@ -879,6 +881,13 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         the backlog may hold a start-up transient).
     stability_delay_frames, stability_gain : float
         Model errors a published filter must be stable under (:class:`LiveTrainer`).
+    identify_s : float
+        With the daemon's probe on (status ``probe_rms`` > 0): seconds of consecutive valid
+        telemetry per identification of the true delay and optical gain
+        (:class:`~aopredict.rtc.identifier.LiveIdentifier`); each is logged, with a warning
+        when the delay differs from ``pol_delay`` by more than 0.2 frame.
+    interaction_matrix : array_like (n_wfs, n_act), optional
+        The daemon's IM, for the identification (the identity by default: zonal).
 
     Returns
     -------
@@ -886,7 +895,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         ``blocks``, ``published``, ``refused``, ``lost_frames``, ``breaks``, ``generation``,
         ``invalid_frames`` (telemetry frames flagged :data:`FRAME_INVALID`),
         ``skipped_frames`` (those and the ``order + ceil(lag)`` frames after each, not learned
-        from), ``pol_delay``.
+        from), ``pol_delay``, ``identifications`` (one dict per identification:
+        ``delay_frames``, ``delay_uncertainty``, ``gain``, ``gain_uncertainty``).
 
     Notes
     -----
@@ -935,6 +945,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     telemetry = core.ShmReader(loop, "telemetry")
     if telemetry.n < m_in:
         raise RuntimeError(f"telemetry frames hold {telemetry.n} values, fewer than m_in={m_in}")
+    identifier = _identifier(status, telemetry.n, m_in, pol_delay, rate_hz, identify_s,
+                             interaction_matrix, log)
     publisher = core.FilterPublisher(loop, m_out, m_in, order, attach=True)
     current, current_generation = _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log)
     trainer = LiveTrainer(m_in, order, lag, rate_hz=rate_hz, block_s=interval_s,
@@ -959,7 +971,7 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     deadline = None if duration_s is None else time.monotonic() + duration_s
     counts = dict(blocks=0, published=0, refused=0, lost_frames=0, breaks=0,
                   invalid_frames=0, skipped_frames=0, generation=publisher.generation,
-                  pol_delay=pol_delay)
+                  pol_delay=pol_delay, identifications=[])
     # The last filter published, its generation, since when, and whether the daemon was seen
     # applying it (the telemetry's aux is the generation in use).
     in_use = {"filter": trainer.current, "generation": current_generation,
@@ -995,6 +1007,15 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         cursor = int(meta[-1, META_FRAME]) + 1
         values = np.asarray(frames)[:, :m_in]
         flags = meta[:, META_FLAGS] if meta.shape[1] > META_FLAGS else None
+        if identifier is not None:
+            for found in identifier.add(frames, meta[:, META_FRAME], flags):
+                counts["identifications"].append(dict(
+                    delay_frames=found.delay_frames, delay_uncertainty=found.delay_uncertainty,
+                    gain=found.gain, gain_uncertainty=found.gain_uncertainty))
+                log(f"identified: {found.describe()} (pol_delay {pol_delay:g})")
+                warning = identifier.warning(found)
+                if warning:
+                    log(warning)
         feed_telemetry(trainer, splitter, values, meta[:, META_TAG], flags, report)
         counts["invalid_frames"] = splitter.invalid_frames
         counts["skipped_frames"] = splitter.skipped_frames
@@ -1006,6 +1027,29 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     counts["breaks"] = trainer.n_breaks
     counts["generation"] = publisher.generation
     return counts
+
+
+def _identifier(status: dict, width: int, n_wfs: int, pol_delay: float, rate_hz: float,
+                identify_s: float, interaction_matrix, log) -> LiveIdentifier | None:
+    """A :class:`LiveIdentifier` when the daemon's probe is on, else None (logged why)."""
+    if not status.get("probe_rms", 0.0) > 0:
+        return None
+    n_act, odd = divmod(width - n_wfs, 2)
+    if odd or n_act < 1:
+        log(f"identification off: telemetry frames of {width} values do not hold POL "
+            f"({n_wfs}), command and probe")
+        return None
+    if not (math.isfinite(identify_s) and identify_s > 0):
+        raise ValueError(f"identify_s must be > 0, got {identify_s}")
+    try:
+        made = LiveIdentifier(n_wfs, n_act, pol_delay, int(round(identify_s * rate_hz)),
+                              interaction_matrix, invalid_flags=FRAME_INVALID)
+    except ValueError as exc:
+        log(f"identification off: {exc}")
+        return None
+    log(f"probe on ({status['probe_rms']:g} RMS): delay and gain identified every "
+        f"{identify_s:g} s of valid telemetry")
+    return made
 
 
 def _follow_daemon(generation: int, in_use: dict, identity: Filter, trainer: LiveTrainer,
@@ -1117,10 +1161,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"no check)")
     parser.add_argument("--stability-gain", type=float, default=GAIN_ERROR,
                         help=f"relative optical-gain error likewise (default {GAIN_ERROR:g})")
+    parser.add_argument("--identify-s", type=float, default=IDENTIFY_WINDOW_S,
+                        help=f"with the daemon's probe on: seconds of telemetry per "
+                             f"identification of the delay and gain (default "
+                             f"{IDENTIFY_WINDOW_S:g})")
+    parser.add_argument("--interaction", default=None,
+                        help="the daemon's interaction matrix (FITS, n_wfs x n_act), for the "
+                             "identification (default: identity, zonal)")
     parser.add_argument("--save-dir", default=None,
                         help="write each published filter to DIR/filter_<generation>.fits")
     parser.add_argument("--duration-s", type=float, default=None,
                         help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+
+
+def _read_matrix(path):
+    """A FITS matrix (the primary HDU's data), or None."""
+    if path is None:
+        return None
+    from astropy.io import fits
+    try:
+        with fits.open(path) as hdul:
+            return np.array(hdul[0].data, dtype=np.float64)
+    except (OSError, TypeError, ValueError) as exc:
+        raise ValueError(f"--interaction {path}: not a readable FITS matrix ({exc})") from None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -1134,6 +1197,8 @@ def main(args: argparse.Namespace) -> int:
                               dc_gain_max=args.dc_gain_max, save_dir=args.save_dir,
                               stability_delay_frames=args.stability_delay_frames,
                               stability_gain=args.stability_gain,
+                              identify_s=args.identify_s,
+                              interaction_matrix=_read_matrix(args.interaction),
                               duration_s=args.duration_s, stop=stop,
                               log=lambda line: print(line, flush=True))
     except (RuntimeError, ValueError) as exc:
