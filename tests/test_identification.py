@@ -140,7 +140,7 @@ def test_real_daemon_probe_identifies_the_plant_delay(tmp_path):
     assert values.shape[1] == 3 * n
     probe = values[:, 2 * n:]
     assert np.all(np.isclose(np.abs(probe), 0.4))
-    identifier = LiveIdentifier(n, n, 2.0, window_frames=len(values) - 1000,
+    identifier = LiveIdentifier(n, n, 2.0, window_frames=int(0.8 * len(values)),
                                 invalid_flags=int(_core_invalid()))
     found = identifier.add(values[500:], meta[500:, 0], meta[500:, 5])
     assert len(found) == 1
@@ -154,3 +154,25 @@ def test_real_daemon_probe_identifies_the_plant_delay(tmp_path):
 def _core_invalid():
     from aopredict import _core
     return _core.FRAME_INVALID
+
+
+def test_live_identifier_bridges_lost_and_flagged_frames(phase):
+    """Frames lost and frames flagged invalid start new segments: the window still completes
+    (lags never cross a gap) and the delay is still right."""
+    from aopredict.rtc.identifier import LiveIdentifier
+
+    run, probe = closed_loop(phase, 2.3, 1.0, pol_delay=2.0, seed=8)
+    rows = np.concatenate([run.pol, run.command, probe], axis=1)
+    tags = np.arange(1, len(rows) + 1)
+    keep = np.ones(len(rows), dtype=bool)
+    keep[5000:5040] = False  # lost
+    flags = np.zeros(len(rows), dtype=np.int64)
+    flags[12000:12003] = 1  # refused (e.g. replaced)
+    n = phase.shape[1]
+    identifier = LiveIdentifier(n, n, 2.0, window_frames=int(keep.sum()) - 200,
+                                invalid_flags=1)
+    found = identifier.add(rows[keep], tags[keep], flags[keep])
+    assert len(found) == 1
+    assert abs(found[0].delay_frames - 2.3) < 0.1, found[0].describe()
+    with pytest.raises(ValueError, match="segments"):
+        identify(run.measurement, run.command, probe, segments=[(100, 50)])

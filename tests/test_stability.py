@@ -173,10 +173,11 @@ def test_live_trainer_publishes_only_filters_that_pass(wrong_delay_filter):
             assert check(d.filter, 2.0, 0.4, 0.0, steps=4000).stable, d.reason
 
 
-def test_live_trainer_stabilises_toward_zero():
+def test_live_trainer_publishes_a_stabilised_filter():
     """Exact POL, and filters that predict well but diverge at −0.5 frame with a 20% gain
     error (the integrator is marginal there): the trainer publishes instead the least
-    regularised filter toward zero that passes, and it still beats the integrator."""
+    regularised filter that passes (toward zero or the integrator), and it still beats the
+    integrator."""
     pupil = Pupil(n_across=10)
     atmosphere = FrozenFlowAtmosphere(pupil, r0_m=0.2, rate_hz=1000.0, seed=4)
     phase = atmosphere.phases_nm(10000).astype(np.float32)
@@ -190,7 +191,7 @@ def test_live_trainer_stabilises_toward_zero():
     integrator = loop.run_batch(phase[8000:], ao.Filter.identity(pol.shape[1], 12, 2.0))
     for d in stabilised:
         assert "unstable under model error" in d.reason
-        assert d.filter.method == "tikhonov" and d.stability.stable
+        assert d.filter.method in ("tikhonov", "tikhonov-integrator") and d.stability.stable
         assert check(d.filter, 2.0, steps=4000).stable
     final = loop.run_batch(phase[8000:], stabilised[-1].filter)
     assert final.rms_nm(100) < 0.8 * integrator.rms_nm(100)

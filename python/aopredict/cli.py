@@ -29,6 +29,15 @@ def _paper(args) -> int:
     return 0
 
 
+def _robustness(args) -> int:
+    from . import robustness
+
+    results = robustness.run(args.out, quick=args.quick)
+    print(f"wrote figures, results.json and results.md to {args.out} "
+          f"({results['runtime_s']:.0f} s)")
+    return 0
+
+
 def _hook(parser, module: str) -> None:
     """Arguments and entry point of aopredict.rtc.<module>, imported only when chosen."""
     import importlib
@@ -75,6 +84,12 @@ def main(argv=None) -> int:
     paper.add_argument("--out", required=True, help="output directory for figures and results")
     paper.add_argument("--quick", action="store_true", help="shorter sequences, every step")
     paper.set_defaults(func=_paper)
+
+    robust = sub.add_parser("robustness", help="sensitivity of the gain to delay and gain "
+                                               "errors, noise and training length")
+    robust.add_argument("--out", required=True, help="output directory for figures and results")
+    robust.add_argument("--quick", action="store_true", help="coarser sweeps, shorter runs")
+    robust.set_defaults(func=_robustness)
 
     args = parser.parse_args(argv)
     return args.func(args)

@@ -115,7 +115,8 @@ def _lagged_sums(x: np.ndarray, y: np.ndarray, lags_x, lags_y, start: int, stop:
 
 
 def identify(residual, commands, probe=None, interaction_matrix=None, *,
-             max_delay_frames: int = MAX_DELAY_FRAMES, blocks: int = BLOCKS) -> Identification:
+             max_delay_frames: int = MAX_DELAY_FRAMES, blocks: int = BLOCKS,
+             segments=None) -> Identification:
     """Identify the loop delay and optical gain from closed-loop telemetry.
 
     Parameters
@@ -132,7 +133,10 @@ def identify(residual, commands, probe=None, interaction_matrix=None, *,
     max_delay_frames : int
         Longest delay considered (≥ 1).
     blocks : int
-        Contiguous blocks of the jackknife (≥ 3).
+        Contiguous blocks of the jackknife (≥ 3; about that many, each within a segment).
+    segments : sequence of (int, int), optional
+        Row ranges ``[start, stop)`` of consecutive frames (between them frames were lost or
+        refused): differences and lags never cross a boundary. Default: all rows are one.
 
     Returns
     -------
@@ -166,6 +170,10 @@ def identify(residual, commands, probe=None, interaction_matrix=None, *,
     lags = list(range(1, n_lags + 1))
     if n_frames < blocks * 10 * n_lags:
         raise ValueError(f"{n_frames} frames are too few: need at least {blocks * 10 * n_lags}")
+    if segments is not None and sum(b - a for a, b in _segments(segments, n_frames)) < \
+            blocks * 10 * n_lags:
+        raise ValueError(f"the segments hold too few frames: need at least "
+                         f"{blocks * 10 * n_lags}")
     if probe is not None:
         p = _finite_2d(probe, "probe")
         if p.shape != u.shape:
@@ -176,17 +184,22 @@ def identify(residual, commands, probe=None, interaction_matrix=None, *,
         p = None
     # Prewhitening: s = −g·D·IM·u + e holds for any common filter of s and u, and a
     # difference removes most of e (the turbulence) and of u (the loop's correction), whose
-    # slow, large values would otherwise swamp the probe's response.
-    ds, du = np.diff(s, n=DIFFERENCES, axis=0), np.diff(u, n=DIFFERENCES, axis=0)
-    instrument = du if p is None else np.diff(p, n=DIFFERENCES, axis=0)
-    # In WFS space: ⟨IM a, IM b⟩ = aᵀ (IMᵀ IM) b and ⟨IM a, s⟩ = aᵀ (IMᵀ s).
-    metric = instrument if im is None else instrument @ (im.T @ im)
-    ds_act = ds if im is None else ds @ im
-    edges = np.linspace(n_lags, len(ds), blocks + 1).astype(int)
-    spans = list(zip(edges[:-1], edges[1:]))
-    a_blocks = np.array([_lagged_sums(metric, du, lags, lags, lo, hi) for lo, hi in spans])
-    b_blocks = np.array([_lagged_sums(instrument, ds_act, lags, [0], lo, hi)[:, 0]
-                         for lo, hi in spans])
+    # slow, large values would otherwise swamp the probe's response. Within each segment.
+    spans = _jackknife_spans(_segments(segments, n_frames), blocks, n_lags)
+    a_blocks, b_blocks = [], []
+    for lo, hi, first in spans:  # rows [lo, hi) of one segment starting at `first`
+        seg = slice(first, hi)
+        ds = np.diff(s[seg], n=DIFFERENCES, axis=0)
+        du = np.diff(u[seg], n=DIFFERENCES, axis=0)
+        instrument = du if p is None else np.diff(p[seg], n=DIFFERENCES, axis=0)
+        # In WFS space: ⟨IM a, IM b⟩ = aᵀ (IMᵀ IM) b and ⟨IM a, s⟩ = aᵀ (IMᵀ s).
+        metric = instrument if im is None else instrument @ (im.T @ im)
+        ds_act = ds if im is None else ds @ im
+        start, stop = lo - first - DIFFERENCES, hi - first - DIFFERENCES
+        a_blocks.append(_lagged_sums(metric, du, lags, lags, start, stop))
+        b_blocks.append(_lagged_sums(instrument, ds_act, lags, [0], start, stop)[:, 0])
+    a_blocks, b_blocks = np.array(a_blocks), np.array(b_blocks)
+    blocks = len(spans)
     a_all, b_all = a_blocks.sum(axis=0), b_blocks.sum(axis=0)
     beta = np.linalg.lstsq(a_all, b_all, rcond=None)[0]
     delay, gain = _two_tap(beta)
@@ -199,6 +212,35 @@ def identify(residual, commands, probe=None, interaction_matrix=None, *,
     if not np.isfinite(delay):
         spread[:] = np.inf
     return Identification(delay, gain, float(spread[0]), float(spread[1]), beta, True, n_frames)
+
+
+def _segments(segments, n_frames: int) -> list[tuple[int, int]]:
+    if segments is None:
+        return [(0, n_frames)]
+    out, last = [], 0
+    for a, b in segments:
+        a, b = int(a), int(b)
+        if not last <= a < b <= n_frames:
+            raise ValueError(f"segments must be increasing, disjoint row ranges within "
+                             f"[0, {n_frames}), got ({a}, {b})")
+        out.append((a, b))
+        last = b
+    return out
+
+
+def _jackknife_spans(segments, blocks: int, n_lags: int) -> list[tuple[int, int, int]]:
+    """About ``blocks`` spans ``(lo, hi, first)`` of rows with a full lag history inside
+    their segment ``[first, …)``; segments too short for one are skipped."""
+    usable = [(a, b) for a, b in segments if b - a > n_lags + DIFFERENCES + 10]
+    total = sum(b - a for a, b in usable)
+    spans = []
+    for a, b in usable:
+        k = max(1, round(blocks * (b - a) / total))
+        edges = np.linspace(a + n_lags + DIFFERENCES, b, k + 1).astype(int)
+        spans += [(lo, hi, a) for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
+    if len(spans) < 3:
+        raise ValueError(f"the frames make {len(spans)} usable blocks; need at least 3")
+    return spans
 
 
 def probe_sequence(n_frames: int, n_act: int, rms: float, seed: int = 0) -> np.ndarray:

@@ -37,6 +37,8 @@ GAIN_ERROR = 0.2
 TOLERANCE = 1e-3
 #: Power-iteration steps; ρ is measured over the second half.
 STEPS = 2000
+#: log10 of a relative λ at which a Tikhonov filter is essentially its prior.
+LOG_LAMBDA_PRIOR = 4.0
 
 
 def delay_taps(delay_frames: float, n: int) -> np.ndarray:
@@ -221,3 +223,56 @@ def check(filt: Filter, pol_delay: float, delay_error_frames: float = DELAY_ERRO
     margin = radius - np.maximum(1.0, reference + TOLERANCE)
     worst = int(np.argmax(margin))
     return Stability(bool(np.all(margin <= 0)), tuple(cases), radius, reference, worst)
+
+
+def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remembered=None,
+                             decades: float = 8.0, bisections: int = 6):
+    """The least-regularised filter of one Tikhonov prior that passes a stability check.
+
+    As λ grows the filter tends to its prior: toward zero, to no correction at all, an open
+    and stable loop; toward the integrator, to the integrator, which passes :func:`check` by
+    construction (it is the reference). So a large enough λ passes. ``remembered`` (the λ
+    that passed last time) is tried first, and a step of √10 below it; otherwise λ is
+    bisected in log between ``10**log_lambda`` and ``decades`` decades above it, or 10⁴
+    (a filter within about 10⁻⁴ of its prior) if that is larger.
+
+    Parameters
+    ----------
+    solve_at : callable
+        λ → Filter, the solution at that relative λ (a ``LinAlgError`` counts as a failure at
+        that λ).
+    log_lambda : float
+        log10 of the λ to start from (the tuned one, which failed).
+    is_stable : callable
+        Filter → :class:`Stability`.
+
+    Returns
+    -------
+    (Filter or None, float, Stability or None)
+        The filter, its λ and its check; None, the largest λ tried, None if that failed too.
+    """
+    def passing(lam):
+        try:
+            filt = solve_at(lam)
+        except np.linalg.LinAlgError:  # a λ too small for the factorisation: not a candidate
+            return None
+        result = is_stable(filt)
+        return (filt, result) if result.stable else None
+
+    if remembered is not None:
+        for lam in (remembered / np.sqrt(10.0), remembered):
+            found = passing(lam)
+            if found is not None:
+                return found[0], lam, found[1]
+    lo, hi = log_lambda, max(log_lambda + decades, LOG_LAMBDA_PRIOR)
+    best = passing(10.0**hi)
+    if best is None:
+        return None, 10.0**hi, None
+    for _ in range(bisections):
+        mid = (lo + hi) / 2
+        found = passing(10.0**mid)
+        if found is None:
+            lo = mid
+        else:
+            hi, best = mid, found
+    return best[0], 10.0**hi, best[1]

@@ -4,8 +4,9 @@ With ``probe_rms > 0`` each telemetry frame is ``[w (n_wfs) | u (n_act) | p (n_a
 frame, the command sent (probe included) and the probe. The daemon built ``w = s + IM·D̂u``
 with its ``pol_delay`` model ``D̂`` (:mod:`aopredict.stability`), so the WFS residual is
 recovered exactly as ``s = w − IM·D̂u`` (with ``dm_ack`` the daemon used the acknowledged
-commands instead, which agree with the model unless commands came late). Windows of
-consecutive, valid frames go to :func:`aopredict.identify`.
+commands instead, which agree with the model unless commands came late). Windows of valid
+frames go to :func:`aopredict.identify`, as segments of consecutive frames: a lost or flagged
+frame starts a new segment (lags never cross it) instead of discarding the window.
 """
 from __future__ import annotations
 
@@ -50,8 +51,8 @@ class LiveIdentifier:
         self.n_wfs, self.n_act, self.pol_delay = int(n_wfs), int(n_act), float(pol_delay)
         self.window_frames, self.invalid_flags = int(window_frames), int(invalid_flags)
         self._taps = delay_taps(self.pol_delay, int(np.floor(self.pol_delay)) + 2)
-        self._rows: list[np.ndarray] = []
-        self._count = 0
+        self._segments: list[list[np.ndarray]] = [[]]  # runs of consecutive valid frames
+        self._count = 0  # residual rows they give
         self._last_tag: int | None = None
 
     @property
@@ -69,28 +70,41 @@ class LiveIdentifier:
         if values.ndim != 2 or values.shape[1] < self.frame_width or len(tags) != len(values):
             raise ValueError(f"expected ({len(tags)}, ≥ {self.frame_width}) telemetry, got "
                              f"{values.shape}")
+        reach = len(self._taps) - 1  # frames before a segment's first residual row
         out = []
         for k in range(len(values)):
-            breaks = (self._last_tag is not None and tags[k] != self._last_tag + 1)
-            if breaks or (flags[k] & self.invalid_flags) or not np.isfinite(values[k]).all():
-                self._rows, self._count = [], 0
+            valid = not (flags[k] & self.invalid_flags) and np.isfinite(values[k]).all()
+            follows = self._last_tag is None or tags[k] == self._last_tag + 1
             self._last_tag = int(tags[k])
-            if (flags[k] & self.invalid_flags) or not np.isfinite(values[k]).all():
+            if (not valid or not follows) and self._segments[-1]:
+                self._segments.append([])
+            if not valid:
                 continue
-            self._rows.append(values[k, : self.frame_width])
-            self._count += 1
+            run = self._segments[-1]
+            run.append(values[k, : self.frame_width])
+            self._count += len(run) > reach
             if self._count >= self.window_frames:
-                out.append(self._identify(np.array(self._rows)))
-                self._rows, self._count = [], 0
+                out.append(self._identify())
+                self._segments, self._count = [[]], 0
         return out
 
-    def _identify(self, frames: np.ndarray) -> Identification:
+    def _identify(self) -> Identification:
         n, a = self.n_wfs, self.n_act
-        w, u, p = frames[:, :n], frames[:, n : n + a], frames[:, n + a : n + 2 * a]
         reach = len(self._taps) - 1
-        applied = sum(self._taps[k] * u[reach - k : len(u) - k] for k in range(reach + 1))
-        s = w[reach:] - (applied if self.im is None else applied @ self.im.T)
-        return identify(s, u[reach:], p[reach:], self.im)
+        s_rows, u_rows, p_rows, bounds = [], [], [], []
+        for run in self._segments:
+            if len(run) <= reach:
+                continue
+            frames = np.array(run)
+            w, u, p = frames[:, :n], frames[:, n : n + a], frames[:, n + a : n + 2 * a]
+            applied = sum(self._taps[k] * u[reach - k : len(u) - k] for k in range(reach + 1))
+            first = sum(len(r) for r in s_rows)
+            s_rows.append(w[reach:] - (applied if self.im is None else applied @ self.im.T))
+            u_rows.append(u[reach:])
+            p_rows.append(p[reach:])
+            bounds.append((first, first + len(s_rows[-1])))
+        return identify(np.concatenate(s_rows), np.concatenate(u_rows), np.concatenate(p_rows),
+                        self.im, segments=bounds)
 
     def warning(self, found: Identification) -> str | None:
         """A warning when the identified delay differs from ``pol_delay`` by more than

@@ -30,8 +30,9 @@ Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
 5. Last, the closed loop with the candidate must stay stable for delay errors up to
    ``stability_delay_frames`` and optical-gain errors up to ``stability_gain``
    (:func:`aopredict.stability.check`; default ±0.5 frame, ±20%). If it does not, the
-   least-regularised filter toward zero that does (:meth:`LiveTrainer._stabilise`: the λ that
-   worked last time, else a bisection in log λ) is published if it passes the other checks;
+   least-regularised filter that does, toward zero and toward the integrator
+   (:meth:`LiveTrainer._stabilise`: the λ that worked last time, else a bisection in log λ),
+   the better of the two on the newest block, is published if it passes the other checks;
    otherwise nothing is.
    Residuals come from the block's normal equations (:meth:`NormalEquations.residual_power`):
    exact, without a prediction pass over the frames.
@@ -66,9 +67,9 @@ import numpy as np
 from ..filter import Filter, average as average_filters
 from ..gram import NormalEquations, normal_equations, row_range
 from ..solve import PRIORS, solve, tikhonov_priors
-from ..stability import DELAY_ERROR_FRAMES, GAIN_ERROR, Stability
+from ..stability import DELAY_ERROR_FRAMES, GAIN_ERROR, Stability, least_regularised_stable
 from ..stability import check as check_stability
-from ..training import _tuning_outputs
+from ..training import _method_name, _tuning_outputs
 from ..tuning import LOG_LAMBDA_START, search_lambda
 from .config import add_group_argument, apply_group
 from .identifier import WINDOW_S as IDENTIFY_WINDOW_S, LiveIdentifier
@@ -93,9 +94,9 @@ WINDOW_S = 60.0
 MIN_TRAIN_BLOCKS = 3
 #: Default number of recent block filters averaged (§3.3).
 AVERAGE = 3
-#: Bisection steps (in log λ, over 8 decades toward zero) for a filter that passes the
-#: stability check when the tuned candidate does not (:meth:`LiveTrainer._stabilise`).
-STABILITY_BISECTIONS = 5
+#: Bisection steps in log λ, per prior, for a filter that passes the stability check when the
+#: tuned candidate does not (:meth:`LiveTrainer._stabilise`).
+STABILITY_BISECTIONS = 6
 #: Telemetry meta columns (``ShmReader.read_range``).
 META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX, META_FLAGS = range(6)
 try:  # the daemon's frame-validity bits (docs/rtc.md)
@@ -197,9 +198,9 @@ class LiveTrainer:
     stability_delay_frames, stability_gain : float
         Delay error [frames] and relative optical-gain error, each in [0, 1), under which a
         filter must keep the closed loop stable to be published (:mod:`aopredict.stability`;
-        default ±0.5 frame and ±20%). A candidate that fails is replaced by the
-        least-regularised stable filter toward zero (:meth:`_stabilise`), if that passes the
-        other checks.
+        default ±0.5 frame and ±20%). A candidate that fails is replaced by the better of the
+        least-regularised stable filters toward zero and toward the integrator
+        (:meth:`_stabilise`), if it passes the other checks.
 
     Notes
     -----
@@ -261,8 +262,8 @@ class LiveTrainer:
         self._identity = Filter.identity(self.m, self.order, self.lag).matrix
         # Each prior's λ search starts at its choice on the last block.
         self._log_lam = dict.fromkeys(PRIORS, LOG_LAMBDA_START)
-        # The λ toward zero that last made a filter pass the stability check.
-        self._stable_lam: float | None = None
+        # Per prior, the λ that last made a filter pass the stability check.
+        self._stable_lam: dict[str, float] = {}
         # The current block: a buffer for the run being received, and the closed runs.
         self._buf = np.empty((self.context + self.block_frames, self.m))
         self._fill = 0  # frames in _buf (carried frames included)
@@ -449,8 +450,8 @@ class LiveTrainer:
 
     def _judge(self, index, candidate: Filter, check: NormalEquations, lam, t0) -> Decision:
         """The checks (:meth:`_screen`), then closed-loop stability under model error; an
-        unstable candidate is replaced by the least-regularised stable one toward zero
-        (:meth:`_stabilise`), which must pass the same checks."""
+        unstable candidate is replaced by the better least-regularised stable one (toward zero
+        or the integrator, :meth:`_stabilise`), which must pass the same checks."""
         rms_old = _rms(check, self._current.matrix)
         rms_integrator = _rms(check, self._identity)
         result, reason = self._screen(candidate, check, lam, rms_old, rms_integrator)
@@ -476,58 +477,44 @@ class LiveTrainer:
                                              f"{rms_old:.4g} RMS on the newest block",
                                 **result, solve_s=time.perf_counter() - t0)
             reason = f"refused: unstable under model error ({stability.describe()})"
-            stiffer, step_lam, passed = self._stabilise()
-            if stiffer is None:
-                reason += f"; toward zero: unstable even at λ = {step_lam:.3g}"
-            else:
+            best = None
+            for prior, (stiffer, step_lam, passed) in self._stabilise().items():
+                if stiffer is None:
+                    reason += f"; toward {prior}: unstable even at λ = {step_lam:.3g}"
+                    continue
                 tried, why = self._screen(stiffer, check, step_lam, rms_old, rms_integrator)
-                if why is None:
-                    tried["stability"] = passed
-                    self._current = stiffer
-                    return Decision(index, True, f"published, stabilised at λ = "
-                                                 f"{step_lam:.3g} toward zero: "
-                                                 f"{tried['residual_rms']:.4g} vs "
-                                                 f"{rms_old:.4g} RMS on the newest block "
-                                                 f"(the tuned filter: {reason})", **tried,
-                                    solve_s=time.perf_counter() - t0)
-                reason += f"; stable at λ = {step_lam:.3g} toward zero, but {why}"
+                if why is not None:
+                    reason += (f"; stable at λ = {step_lam:.3g} toward {prior}, but "
+                               f"{'it loses to the integrator' if why is _LOSES else why}")
+                elif best is None or tried["residual_rms"] < best[0]["residual_rms"]:
+                    best = ({**tried, "stability": passed}, step_lam, prior)
+            if best is not None:
+                tried, step_lam, prior = best
+                self._current = tried["filter"]
+                return Decision(index, True, f"published, stabilised at λ = {step_lam:.3g} "
+                                             f"toward {prior}: {tried['residual_rms']:.4g} vs "
+                                             f"{rms_old:.4g} RMS on the newest block (the "
+                                             f"tuned filter: {reason})", **tried,
+                                solve_s=time.perf_counter() - t0)
         return Decision(index, False, reason, **result, solve_s=time.perf_counter() - t0)
 
-    def _stabilise(self) -> tuple[Filter | None, float, Stability | None]:
-        """The least-regularised filter toward zero that passes the stability check.
+    def _stabilise(self) -> dict[str, tuple[Filter | None, float, Stability | None]]:
+        """For each prior, the least-regularised filter that passes the stability check
+        (:func:`aopredict.stability.least_regularised_stable`, from that prior's tuned λ, the
+        λ that passed last time tried first): ``{prior: (filter or None, λ, its check)}``."""
+        found = {}
+        for prior in PRIORS:
+            def solve_at(lam, prior=prior):
+                return self._make(solve(self._sum, lam, None, prior=prior), regularization=lam,
+                                  n_train=self._sum.n_rows, method=_method_name(lam, None, prior))
 
-        Shrinking toward zero ends in no correction at all, an open and stable loop (the
-        integrator, the other prior's limit, is itself marginal at ±0.5 frame), so a large
-        enough λ always passes. The λ found last time is tried first (and a step below it);
-        otherwise λ is bisected in log between the zero prior's tuned λ and 10⁸ times it
-        (:data:`STABILITY_BISECTIONS` steps). Returns (filter, λ, its check); the filter is
-        None if even the largest λ fails."""
-        def solved(lam):
-            filt = self._make(solve(self._sum, lam, None, prior="zero"), regularization=lam,
-                              n_train=self._sum.n_rows, method="tikhonov")
-            result = self.stability(filt)
-            return (filt, result) if result.stable else None
-
-        if self._stable_lam is not None:
-            for lam in (self._stable_lam / math.sqrt(10.0), self._stable_lam):
-                found = solved(lam)
-                if found is not None:
-                    self._stable_lam = lam
-                    return found[0], lam, found[1]
-        lo = self._log_lam["zero"]
-        hi = lo + 8.0
-        best = solved(10.0**hi)
-        if best is None:
-            return None, 10.0**hi, None
-        for _ in range(STABILITY_BISECTIONS):
-            mid = (lo + hi) / 2
-            found = solved(10.0**mid)
-            if found is None:
-                lo = mid
-            else:
-                hi, best = mid, found
-        self._stable_lam = 10.0**hi
-        return best[0], 10.0**hi, best[1]
+            filt, lam, passed = least_regularised_stable(
+                solve_at, self._log_lam[prior], self.stability,
+                remembered=self._stable_lam.get(prior), bisections=STABILITY_BISECTIONS)
+            if filt is not None:
+                self._stable_lam[prior] = lam
+            found[prior] = (filt, lam, passed)
+        return found
 
     def _screen(self, candidate: Filter, check: NormalEquations, lam, rms_old: float,
                 rms_integrator: float) -> tuple[dict, str | None]:
