@@ -780,3 +780,22 @@ def test_heartbeat_republishes_the_filter_in_use():
     np.testing.assert_array_equal(pub.got[0], tr.published_matrix(f.matrix))
     assert pub.got[1:] == (lag, 1.5)
     assert in_use["generation"] == 8 and not in_use["seen"] and counts["republished"] == 1
+
+
+def test_latest_only_decides_the_newest_block_of_a_backlog():
+    """A trainer that fell behind (run_live's setting) solves once for the blocks one add()
+    completes, on the newest; the others still join the training sum."""
+    w, _ = oscillators(6000, 4, seed=3)
+    eager = LiveTrainer(4, 3, 1.0, rate_hz=500.0, block_s=1.0, stability_delay_frames=0.0,
+                        stability_gain=0.0)
+    lazy = LiveTrainer(4, 3, 1.0, rate_hz=500.0, block_s=1.0, stability_delay_frames=0.0,
+                       stability_gain=0.0)
+    lazy.latest_only = True
+    eager.add(w[:2500])
+    lazy.add(w[:2500])
+    decisions = lazy.add(w[2500:5000])  # five blocks at once
+    assert len(decisions) == 5
+    assert all("no solve" in d.reason for d in decisions[:-1])
+    assert decisions[-1].lam is not None
+    eager.add(w[2500:5000])
+    np.testing.assert_allclose(lazy.training.gram, eager.training.gram)

@@ -226,13 +226,15 @@ def check(filt: Filter, pol_delay: float, delay_error_frames: float = DELAY_ERRO
 
 
 def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remembered=None,
-                             decades: float = 8.0, bisections: int = 6):
+                             lower_first: bool = True, decades: float = 8.0,
+                             bisections: int = 6):
     """The least-regularised filter of one Tikhonov prior that passes a stability check.
 
     As λ grows the filter tends to its prior: toward zero, to no correction at all, an open
     and stable loop; toward the integrator, to the integrator, which passes :func:`check` by
     construction (it is the reference). So a large enough λ passes. ``remembered`` (the λ
-    that passed last time) is tried first, and a step of √10 below it; otherwise λ is
+    that passed last time) is tried first, after a step of √10 below it if ``lower_first``;
+    otherwise λ is
     bisected in log between ``10**log_lambda`` and ``decades`` decades above it, or 10⁴
     (a filter within about 10⁻⁴ of its prior) if that is larger.
 
@@ -260,7 +262,7 @@ def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remember
         return (filt, result) if result.stable else None
 
     if remembered is not None:
-        for lam in (remembered / np.sqrt(10.0), remembered):
+        for lam in ((remembered / np.sqrt(10.0), remembered) if lower_first else (remembered,)):
             found = passing(lam)
             if found is not None:
                 return found[0], lam, found[1]

@@ -97,6 +97,9 @@ AVERAGE = 3
 #: Bisection steps in log λ, per prior, for a filter that passes the stability check when the
 #: tuned candidate does not (:meth:`LiveTrainer._stabilise`).
 STABILITY_BISECTIONS = 6
+#: Every this many blocks, a stabilised filter √10 less regularised than the last is tried
+#: first (one solve and one check more); in between the last λ is reused.
+STABILITY_LOWER_EVERY = 10
 #: Telemetry meta columns (``ShmReader.read_range``).
 META_FRAME, META_TIME_NS, META_SOURCE_NS, META_TAG, META_AUX, META_FLAGS = range(6)
 try:  # the daemon's frame-validity bits (docs/rtc.md)
@@ -262,8 +265,8 @@ class LiveTrainer:
         self._identity = Filter.identity(self.m, self.order, self.lag).matrix
         # Each prior's λ search starts at its choice on the last block.
         self._log_lam = dict.fromkeys(PRIORS, LOG_LAMBDA_START)
-        # Per prior, the λ that last made a filter pass the stability check.
-        self._stable_lam: dict[str, float] = {}
+        # The prior and λ of the last stabilised filter published (None: none yet).
+        self._stable: tuple[str, float] | None = None
         # The current block: a buffer for the run being received, and the closed runs.
         self._buf = np.empty((self.context + self.block_frames, self.m))
         self._fill = 0  # frames in _buf (carried frames included)
@@ -274,6 +277,9 @@ class LiveTrainer:
         self._sum: NormalEquations | None = None  # the training blocks (all but the newest)
         self._fresh: NormalEquations | None = None  # restarted sum, replaces _sum when full
         self._fresh_blocks = 0
+        #: Decide only the newest of the blocks one :meth:`add` completes (a trainer that fell
+        #: behind catches up instead of solving every block it missed; :func:`run_live`).
+        self.latest_only = False
         #: Blocks completed, sequence breaks seen.
         self.n_blocks = 0
         self.n_breaks = 0
@@ -339,7 +345,9 @@ class LiveTrainer:
             self._new += take
             pos += take
             if self._new == self.block_frames:
-                decisions.append(self._close_block())
+                # Behind (another block completes in this call): no solve for this one.
+                behind = self.latest_only and len(w) - pos >= self.block_frames
+                decisions.append(self._close_block(decide=not behind))
         return decisions
 
     def break_sequence(self) -> None:
@@ -358,7 +366,7 @@ class LiveTrainer:
 
     # --- blocks ---
 
-    def _close_block(self) -> Decision:
+    def _close_block(self, decide: bool = True) -> Decision:
         run = self._buf[: self._fill]
         keep = min(self._fill, self.context)
         if self._fill > self.context:
@@ -376,6 +384,9 @@ class LiveTrainer:
             return Decision(index, False, f"block {index}: normal equations not finite "
                                           f"(telemetry values too large); block discarded")
         self._push(_Block(runs, neq))
+        if not decide:
+            return Decision(index, False, f"block {index}: a newer block is complete; "
+                                          f"no solve for this one (latest_only)")
         return self._decide(index)
 
     def _push(self, block: _Block) -> None:
@@ -491,6 +502,7 @@ class LiveTrainer:
             if best is not None:
                 tried, step_lam, prior = best
                 self._current = tried["filter"]
+                self._stable = (prior, step_lam)
                 return Decision(index, True, f"published, stabilised at λ = {step_lam:.3g} "
                                              f"toward {prior}: {tried['residual_rms']:.4g} vs "
                                              f"{rms_old:.4g} RMS on the newest block (the "
@@ -500,20 +512,26 @@ class LiveTrainer:
 
     def _stabilise(self) -> dict[str, tuple[Filter | None, float, Stability | None]]:
         """For each prior, the least-regularised filter that passes the stability check
-        (:func:`aopredict.stability.least_regularised_stable`, from that prior's tuned λ, the
-        λ that passed last time tried first): ``{prior: (filter or None, λ, its check)}``."""
-        found = {}
-        for prior in PRIORS:
-            def solve_at(lam, prior=prior):
-                return self._make(solve(self._sum, lam, None, prior=prior), regularization=lam,
-                                  n_train=self._sum.n_rows, method=_method_name(lam, None, prior))
+        (:func:`aopredict.stability.least_regularised_stable`, from that prior's tuned λ):
+        ``{prior: (filter or None, λ, its check)}``. The prior published last time is tried
+        first at its λ (every :data:`STABILITY_LOWER_EVERY` blocks √10 below it first); only
+        if that fails are both searched."""
+        def solve_at(lam, prior):
+            return self._make(solve(self._sum, lam, None, prior=prior), regularization=lam,
+                              n_train=self._sum.n_rows, method=_method_name(lam, None, prior))
 
-            filt, lam, passed = least_regularised_stable(
-                solve_at, self._log_lam[prior], self.stability,
-                remembered=self._stable_lam.get(prior), bisections=STABILITY_BISECTIONS)
-            if filt is not None:
-                self._stable_lam[prior] = lam
-            found[prior] = (filt, lam, passed)
+        def search(prior, remembered):
+            return least_regularised_stable(
+                lambda lam: solve_at(lam, prior), self._log_lam[prior], self.stability,
+                remembered=remembered, bisections=STABILITY_BISECTIONS,
+                lower_first=self.n_blocks % STABILITY_LOWER_EVERY == 0)
+
+        if self._stable is None:
+            return {prior: search(prior, None) for prior in PRIORS}
+        prior, lam = self._stable
+        found = {prior: search(prior, lam)}  # its bisection, if the remembered λ fails
+        if found[prior][0] is None or found[prior][1] > lam:
+            found.update({other: search(other, None) for other in PRIORS if other != prior})
         return found
 
     def _screen(self, candidate: Filter, check: NormalEquations, lam, rms_old: float,
@@ -942,6 +960,7 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
                           dc_gain_max=dc_gain_max, pol_delay=pol_delay, loop=loop,
                           current=current, stability_delay_frames=stability_delay_frames,
                           stability_gain=stability_gain)
+    trainer.latest_only = True  # behind after a long solve: decide on the newest block only
     # The daemon returns to the identity when no filter came for trainer_max_age_s: publish the
     # filter in use again at a third of that, so that a trainer with nothing better is not silent.
     max_age_s = float(status.get("trainer_max_age_s", 0.0) or 0.0)
@@ -1096,7 +1115,7 @@ class _Reporter:
         self.in_use.update(filter=filt, generation=generation, since=time.monotonic(), seen=False)
         counts["published"] += 1
         counts["generation"] = generation
-        self.log(f"generation={generation} lambda={decision.lam:.3g} "
+        self.log(f"generation={generation} method={filt.method} lambda={decision.lam:.3g} "
                  f"residual_nm={decision.residual_rms:.4g} (in use {decision.current_rms:.4g}) "
                  f"noise_gain={decision.noise_gain:.3g} dc_gain={decision.dc_gain:.3g} "
                  f"solve_s={decision.solve_s:.3f}{self._skipped()}")
