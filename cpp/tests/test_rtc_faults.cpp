@@ -594,11 +594,17 @@ TEST(RtcWatchdog, DivergingFilterRevertsToTheIdentity) {
   struct Case {
     const char* name;
     double factor;
-    float gain;  // of the filter published: 0.8 (stable, not the integrator) or 3 (diverges)
+    float gain;       // of the filter published: 0.8 (stable, not the integrator) or 3 (diverges)
+    double delay;     // the DM's true delay (the daemon's pol_delay is 2)
+    float dm_gain;    // the DM's true response relative to the IM
   };
-  for (const Case c : {Case{"wdstable", 3.0, 0.8f}, Case{"wdon", 3.0, 3.f}, Case{"wdoff", 0.0, 3.f}}) {
+  // A gain error (the DM half as strong as the IM), and a delay error (true delay 2.4: the
+  // integrator is stable, closed-loop radius 0.92; 3 I has a pole near z = -1.43).
+  for (const Case c : {Case{"wdstable", 3.0, 0.8f, 2.0, 0.5f}, Case{"wdon", 3.0, 3.f, 2.0, 0.5f},
+                       Case{"wdoff", 0.0, 3.f, 2.0, 0.5f}, Case{"wddelay", 3.0, 3.f, 2.4, 1.f},
+                       Case{"wddelayoff", 0.0, 3.f, 2.4, 1.f}}) {
     Loop loop(c.name);
-    DmModel weak{2.0, 2.0, false, 1, 0.f, 0.f, 0.5f, c.factor};
+    DmModel weak{c.delay, 2.0, false, 1, 0.f, 0.f, c.dm_gain, c.factor};
     Bench b(loop.name, 2, RtcConfig::Clock::stream, {}, weak);
     auto pub = FilterPublisher::open(loop.name, Bench::n, Bench::n, 2);
     for (int k = 0; k < 3500; ++k) b.step();
@@ -617,14 +623,14 @@ TEST(RtcWatchdog, DivergingFilterRevertsToTheIdentity) {
       EXPECT_EQ(b.rtc->watchdog_reverts(), 0u) << c.name;
       EXPECT_EQ(b.rtc->generation(), 1u);
     } else if (c.factor > 0) {
-      EXPECT_EQ(b.rtc->watchdog_reverts(), 1u);
-      EXPECT_GT(reverted_at, 0);
-      EXPECT_LT(reverted_at, 400);
+      EXPECT_EQ(b.rtc->watchdog_reverts(), 1u) << c.name;
+      EXPECT_GT(reverted_at, 0) << c.name;
+      EXPECT_LT(reverted_at, 400) << c.name;
       EXPECT_EQ(b.rtc->generation(), 0u);  // the identity
       EXPECT_LT(worst, 3000.f) << "bounded after the revert";
     } else {
       EXPECT_EQ(b.rtc->watchdog_reverts(), 0u);
-      EXPECT_GT(worst, 1e6f) << "without the watchdog the loop diverges";
+      EXPECT_GT(worst, 1e6f) << c.name << ": without the watchdog the loop diverges";
     }
   }
 }
