@@ -53,6 +53,8 @@ from .signals import stop_on_signals
 
 #: Slots of the plant's streams (docs/rtc.md).
 WFS_SLOTS = 64
+#: Frames without a new dm command after which the dm segment is checked at once (replaced?).
+SILENT_POLLS = 3
 #: A second of frames at 1 kHz: a reader polling every 0.25 s (the demo) sees every step.
 TRUTH_SLOTS = 1024
 #: Frames of WFS noise drawn at a time.
@@ -406,7 +408,9 @@ class PlantStreams:
     n_wfs : int
         Values per WFS frame (= DM actuators, zonal).
     check_interval_s : float
-        How often the ``dm`` segment is re-checked (opened if missing, writer pid, inode).
+        How often the ``dm`` segment is re-checked (opened if missing, writer pid, inode);
+        also after :data:`SILENT_POLLS` polls in a row without a new command (a daemon that
+        re-created its ``dm`` leaves the old mapping silent: found within a few frames).
     core : module, optional
         Provides ``ShmWriter``/``ShmReader`` (default ``aopredict._core``).
     log : callable, optional
@@ -435,6 +439,7 @@ class PlantStreams:
         self._dm_inode = None
         self._dm_last = 0  # last dm frame number read
         self._next_check = 0.0
+        self._silent = 0  # polls in a row without a new command
         self._dm_error = ""
         self.dm_opens = 0
         self.dm_pid = 0
@@ -482,8 +487,9 @@ class PlantStreams:
         """
         # Until the daemon's dm stream is open, look for it every frame: commands held
         # at zero while the daemon assumes they were applied corrupt its POL telemetry.
-        if self._dm is None or now_s >= self._next_check:
+        if self._dm is None or now_s >= self._next_check or self._silent >= SILENT_POLLS:
             self._next_check = now_s + self.check_interval_s
+            self._silent = 0
             self._check_dm()
         if self._dm is None:
             return []
@@ -492,12 +498,14 @@ class PlantStreams:
             if counter < self._dm_last:  # counter went back: a new segment in place
                 self._dm_last = max(0, counter - int(self._dm.slots))
             if counter == self._dm_last:
+                self._silent += 1
                 return []
             frames, meta = self._dm.read_range(self._dm_last + 1, counter)
         except Exception as error:  # noqa: BLE001 - any failure: drop it, re-open later
             self._drop_dm(f"dm read failed: {error}")
             return []
         self._dm_last = counter
+        self._silent = 0
         out = []
         for values, tag in zip(frames, meta[:, 3]):
             step = self.step_of(int(tag))
