@@ -63,25 +63,16 @@ def truncated(neq: NormalEquations, rank: int | None, regularization: float) -> 
     Keeps the ``rank`` largest singular values (all when None), each damped by the relative
     Tikhonov λ. Eigenvalues below the float64 resolution are dropped as a pseudo-inverse does.
     """
-    return truncated_path(neq, [rank], regularization)[rank]
-
-
-def truncated_path(neq: NormalEquations, ranks, regularization: float = 0.0) -> dict:
-    """:func:`truncated` for several ranks from one eigen-decomposition: ``{rank: matrix}``
-    (a rank above the number of usable singular values keeps them all)."""
     eigval, eigvec = scipy.linalg.eigh(neq.gram, check_finite=False)
     order = np.argsort(eigval)[::-1]
     eigval, eigvec = eigval[order], eigvec[:, order]
     floor = eigval[0] * eigval.size * np.finfo(float).eps
-    usable = int(np.sum(eigval > floor))
+    keep = eigval > floor
+    if rank is not None:
+        keep[rank:] = False
     inv = np.zeros_like(eigval)
-    inv[:usable] = 1.0 / (eigval[:usable] + regularization * neq.mean_diagonal)
-    projected = eigvec.T @ neq.cross  # (q, m): the cross products in the eigenbasis
-    out = {}
-    for rank in ranks:
-        k = usable if rank is None else min(int(rank), usable)
-        out[rank] = (eigvec[:, :k] @ (inv[:k, None] * projected[:k])).T
-    return out
+    inv[keep] = 1.0 / (eigval[keep] + regularization * neq.mean_diagonal)
+    return ((eigvec * inv) @ (eigvec.T @ neq.cross)).T
 
 
 def solve(neq: NormalEquations, regularization: float, rank: int | None,

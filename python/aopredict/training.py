@@ -10,7 +10,7 @@ import scipy.linalg
 
 from .filter import Filter, average
 from .gram import NormalEquations, data_matrix, normal_equations, penalty_weights, row_range
-from .solve import PRIORS, solve, tikhonov_priors, truncated_path
+from .solve import PRIORS, solve, tikhonov_priors
 from .telemetry import join_inputs
 from .tuning import search_lambda
 
@@ -23,12 +23,6 @@ MIN_ROWS_AUTO = 10
 TUNING_OUTPUTS = 100
 #: Search domain (log10) of the other sensors' penalty weight relative to the telemetry's.
 INPUT_WEIGHT_RANGE = (-6.0, 6.0)
-#: ``"auto"`` also tries a truncated SVD (§2.3) when the filter has at most this many
-#: coefficients per output (order·m_in): one eigen-decomposition of the q×q Gram matrix,
-#: 0.5 s at q = 1200 on the 2-core VM, ~40 s at the §5 size (q = 4848).
-RANK_SEARCH_MAX_Q = 2500
-#: Ranks tried (a geometric grid below q).
-RANK_GRID = 16
 
 
 def fit(
@@ -60,10 +54,8 @@ def fit(
         Coefficients of other sensors (``inputs``) are weighted by each sensor's own mean
         power instead, so λ does not depend on their units. ``"auto"`` fits on the oldest
         80% of the rows and scores on the most recent 20%: for each prior it picks λ (then,
-        with inputs, the weight of the sensors' penalty), and without inputs or a given rank,
-        with at most :data:`RANK_SEARCH_MAX_Q` coefficients per output and ``prior="auto"``,
-        the best rank of a truncated SVD (§2.3); it keeps the candidate that scores best and
-        refits it on all the rows. The integrator (:meth:`Filter.identity`) is scored
+        with inputs, the weight of the sensors' penalty), keeps the prior and λ that score
+        best, and refits on all the rows. The integrator (:meth:`Filter.identity`) is scored
         on the same rows: when no fitted filter beats it, ``fit`` returns the identity
         filter (``method="identity"``) with a ``UserWarning`` saying why.
     prior : "auto", "zero" or "integrator"
@@ -124,12 +116,8 @@ def fit(
     fusion = m_in > m_out and rank is None
     if auto:
         split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
-        problem.rank_search = (rank is None and prior == "auto" and m_in == m_out
-                               and q <= RANK_SEARCH_MAX_Q)
         candidates = problem.tune(start, split, stop, n_blocks, priors)
-        _, regularization, input_weight, chosen, found_rank = min(candidates, key=lambda c: c[0])
-        if found_rank is not None:  # a truncated SVD won
-            rank = problem.rank = found_rank
+        _, regularization, input_weight, chosen = min(candidates, key=lambda c: c[0])
         # The choice against the integrator, on the same held-out rows, over every output.
         score, integrator = problem.holdout(start, split, stop, n_blocks, regularization,
                                             input_weight, chosen)
@@ -182,7 +170,6 @@ class _Problem:
     def __init__(self, w, m_out, order, lag, solver, rank):
         self.w, self.m_out, self.order, self.lag = w, m_out, order, lag
         self.solver, self.rank = solver, rank
-        self.rank_search = False  # tune() also tries truncated SVDs (fit sets it)
         self._neqs: dict[tuple[int, int], NormalEquations] = {}
 
     def normal_equations(self, start: int, stop: int) -> NormalEquations:
@@ -223,8 +210,7 @@ class _Problem:
         """For each prior, λ, then the weight of the other sensors' penalty (when there are
         any), that minimise the residual on rows [split, stop) of filters fit before split.
 
-        Returns ``[(residual, λ, input_weight, prior, rank), …]`` (rank None but for the
-        truncated-SVD candidate, with :attr:`rank_search`), every residual summed over the
+        Returns ``[(residual, λ, input_weight, prior), …]``, every residual summed over the
         same rows and predicted values (a subset of them, :func:`_tuning_outputs`)."""
         parts = self.bounds(start, split, n_blocks)
         weights = np.array([b - a for a, b in parts], dtype=float) / (split - start)
@@ -261,8 +247,6 @@ class _Problem:
                                    for p, f in mats.items()}
                 return scores[key][prior]
         candidates = []
-        if self.rank_search and self.solver == "gram" and self.rank is None:
-            candidates.append(self._rank_candidate(neqs, weights, val))
         for prior in priors:
             lam, seen = search_lambda(lambda x: residual(x, 1.0, prior))
             weight, score = 1.0, min(seen.values())  # the residual at the λ returned
@@ -271,21 +255,8 @@ class _Problem:
                 weight, seen = search_lambda(lambda wt: residual(lam, wt, prior), start=0.0,
                                              domain=INPUT_WEIGHT_RANGE)
                 score = min(seen.values())
-            candidates.append((score, lam, weight, prior, None))
+            candidates.append((score, lam, weight, prior))
         return candidates
-
-    def _rank_candidate(self, neqs, weights, val):
-        """The truncated SVD (rank, λ = 0) scoring best on ``val``: one eigen-decomposition
-        per block, every rank of a geometric grid from it."""
-        q = neqs[0].gram.shape[0]
-        # Below q: keeping every singular value is least squares, the λ → 0 end of Tikhonov.
-        ranks = sorted({int(r) for r in np.round(np.geomspace(1, q, RANK_GRID + 1))[:-1]})
-        paths = [truncated_path(n, ranks) for n in neqs]
-        scores = {r: float(np.sum(val.residual_power(sum(wt * p[r] for wt, p in
-                                                        zip(weights, paths)))))
-                  for r in ranks}
-        best = min(scores, key=scores.get)
-        return (scores[best], 0.0, 1.0, "zero", best)
 
     def holdout(self, start, split, stop, n_blocks, regularization, input_weight, prior):
         """Residuals on rows [split, stop), summed over every predicted value, of the filter
