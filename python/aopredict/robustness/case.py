@@ -17,7 +17,7 @@ import numpy as np
 
 from ..filter import Filter
 from ..gram import normal_equations, row_range
-from ..sim.atmosphere import FrozenFlowAtmosphere
+from ..sim.atmosphere import FrozenFlowAtmosphere, scale_to_rms_nm
 from ..sim.loop import AOLoop, OpenLoopIntegrator, PredictiveController
 from ..sim.pupil import Pupil
 from ..stability import check, least_regularised_stable
@@ -53,7 +53,7 @@ def phases_nm(case: RobustnessCase, n_frames: int) -> np.ndarray:
     pupil = Pupil(n_across=case.n_across)
     atmosphere = FrozenFlowAtmosphere(pupil, r0_m=0.2, rate_hz=case.rate_hz, seed=case.seed)
     x = atmosphere.phases_nm(n_frames).astype(np.float32)
-    return x * np.float32(case.input_rms_nm / math.sqrt(np.mean(np.var(x, axis=1))))
+    return scale_to_rms_nm(x, case.input_rms_nm, remove_piston=True).astype(np.float32)
 
 
 def deployed_filter(pol: np.ndarray, case: RobustnessCase,
