@@ -267,7 +267,8 @@ void rtc_step_allocates_nothing(bool dm_ack) {
   auto wfs = ShmWriter::create(loop, "wfs", n, 64);
   RtcConfig cfg;
   cfg.loop = loop, cfg.n_wfs = n, cfg.order = order, cfg.clip = 5.f;
-  cfg.stall_timeout_ms = 1, cfg.stall_action = RtcConfig::StallAction::zero;
+  // 20 ms: a loaded machine (sanitizers, a neighbour) must not turn a bad frame into a stall.
+  cfg.stall_timeout_ms = 20, cfg.stall_action = RtcConfig::StallAction::zero;
   cfg.dm_ack = dm_ack, cfg.pol_delay = dm_ack ? 2.5 : 2.0;
   cfg.watchdog_factor = dm_ack ? 3.0 : 0.0, cfg.watchdog_frames = 2;  // armed after 120 frames
   cfg.probe_rms = dm_ack ? 0.1f : 0.f;
@@ -297,8 +298,8 @@ void rtc_step_allocates_nothing(bool dm_ack) {
       }
       // A stall: timeouts past stall_timeout_ms, then the resume.
       for (int k = 0; k < 5; ++k) {
-        rtc.step(std::chrono::milliseconds(1));
-        std::this_thread::sleep_for(std::chrono::milliseconds(1));
+        rtc.step(std::chrono::milliseconds(5));
+        std::this_thread::sleep_for(std::chrono::milliseconds(5));
       }
       wfs.write(frames[0].data(), n);
       handled += rtc.step(std::chrono::seconds(1));
