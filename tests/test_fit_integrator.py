@@ -127,7 +127,7 @@ def test_eight_seconds_of_training_beat_the_integrator(short_case):
         warnings.simplefilter("error", UserWarning)  # no fallback here
         auto = ao.fit(pol[:n_train], order=ORDER, lag=LAG)
     score = held_out_rms(auto, pol, truth, n_train)
-    assert auto.method in ("tikhonov", "tikhonov-integrator"), auto
+    assert auto.method != "identity", auto
     assert score < 0.6 * integrator, (score, integrator, auto)
 
 

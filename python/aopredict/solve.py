@@ -57,34 +57,53 @@ def tikhonov_priors(neq: NormalEquations, regularization: float, input_weight: f
         return {prior: fallback for prior in priors}
 
 
-def truncated(neq: NormalEquations, rank: int | None, regularization: float) -> np.ndarray:
-    """Filter from the eigen-decomposition of ``DᵀD`` (the SVD of D: eigenvalues are σ²).
+def truncated(neq: NormalEquations, rank: int | None, regularization: float,
+              input_weight: float = 1.0) -> np.ndarray:
+    """Filter from the eigen-decomposition of the scaled ``DᵀD`` (the SVD of D: eigenvalues
+    are σ²).
 
     Keeps the ``rank`` largest singular values (all when None), each damped by the relative
-    Tikhonov λ. Eigenvalues below the float64 resolution are dropped as a pseudo-inverse does.
+    Tikhonov λ. Columns are first scaled by the square root of their penalty weight
+    (:meth:`NormalEquations.penalty`, relative to the telemetry's), so that other sensors
+    count in units of their own power times ``input_weight``: a large weight shrinks a
+    sensor's columns below the kept singular values. Without other sensors no column is
+    scaled. Eigenvalues below the float64 resolution are dropped as a pseudo-inverse does.
     """
-    eigval, eigvec = scipy.linalg.eigh(neq.gram, check_finite=False)
+    return truncated_path(neq, [rank], regularization, input_weight)[rank]
+
+
+def truncated_path(neq: NormalEquations, ranks, regularization: float = 0.0,
+                   input_weight: float = 1.0) -> dict:
+    """:func:`truncated` for several ranks from one eigen-decomposition: ``{rank: matrix}``
+    (a rank above the number of usable singular values keeps them all)."""
+    weights = neq.penalty(input_weight)
+    scale = np.sqrt(weights / weights[0])  # the telemetry's columns are not scaled
+    gram = neq.gram / np.outer(scale, scale)
+    eigval, eigvec = scipy.linalg.eigh(gram, check_finite=False)
     order = np.argsort(eigval)[::-1]
     eigval, eigvec = eigval[order], eigvec[:, order]
     floor = eigval[0] * eigval.size * np.finfo(float).eps
-    keep = eigval > floor
-    if rank is not None:
-        keep[rank:] = False
+    usable = int(np.sum(eigval > floor))
     inv = np.zeros_like(eigval)
-    inv[keep] = 1.0 / (eigval[keep] + regularization * neq.mean_diagonal)
-    return ((eigvec * inv) @ (eigvec.T @ neq.cross)).T
+    inv[:usable] = 1.0 / (eigval[:usable] + regularization * weights[0])
+    projected = eigvec.T @ (neq.cross / scale[:, None])  # (q, m): DᵀP in the eigenbasis
+    out = {}
+    for rank in ranks:
+        k = usable if rank is None else min(int(rank), usable)
+        out[rank] = (eigvec[:, :k] @ (inv[:k, None] * projected[:k])).T / scale
+    return out
 
 
 def solve(neq: NormalEquations, regularization: float, rank: int | None,
           input_weight: float = 1.0, prior: str = "zero") -> np.ndarray:
     """Filter matrix for one λ and rank: Cholesky when untruncated, eigen-decomposition else.
 
-    With a rank, λ is a scalar relative to the mean diagonal (``input_weight`` unused) and
-    the prior must be zero (truncation shrinks toward zero by construction).
+    With a rank, other sensors' columns are scaled by their penalty weight (:func:`truncated`)
+    and the prior must be zero (truncation shrinks toward zero by construction).
     """
     if rank is None:
         return tikhonov(neq, regularization, input_weight, prior)
     if prior != "zero":
         raise ValueError(f"a truncated SVD (rank) shrinks toward zero: prior must be 'zero', "
                          f"got {prior!r}")
-    return truncated(neq, rank, regularization)
+    return truncated(neq, rank, regularization, input_weight)

@@ -10,7 +10,7 @@ import scipy.linalg
 
 from .filter import Filter, average
 from .gram import NormalEquations, data_matrix, normal_equations, penalty_weights, row_range
-from .solve import PRIORS, solve, tikhonov_priors
+from .solve import PRIORS, solve, tikhonov_priors, truncated_path
 from .telemetry import join_inputs
 from .tuning import search_lambda
 
@@ -23,6 +23,18 @@ MIN_ROWS_AUTO = 10
 TUNING_OUTPUTS = 100
 #: Search domain (log10) of the other sensors' penalty weight relative to the telemetry's.
 INPUT_WEIGHT_RANGE = (-6.0, 6.0)
+#: ``"auto"`` also tries a truncated SVD (§2.3) when the filter has at most this many
+#: coefficients per output (order·m_in): one eigen-decomposition of the q×q Gram matrix per
+#: evaluation, about 1 s at q = 1200 and 7 s at q = 2400 on the 2-core VM.
+RANK_SEARCH_MAX_Q = 2500
+#: Ranks tried: every rank up to RANK_ALL (a few lines of vibration or a few layers need
+#: an exact count: 2 states per oscillator), then RANK_GRID steps of a geometric grid below q.
+RANK_ALL = 32
+RANK_GRID = 16
+#: With other sensors, the truncated SVD's own search of their penalty weight (an
+#: eigen-decomposition per weight tried) runs up to this q; above it, the weight that
+#: Tikhonov toward zero chose is used.
+RANK_WEIGHT_SEARCH_MAX_Q = 1500
 
 
 def fit(
@@ -54,8 +66,10 @@ def fit(
         Coefficients of other sensors (``inputs``) are weighted by each sensor's own mean
         power instead, so λ does not depend on their units. ``"auto"`` fits on the oldest
         80% of the rows and scores on the most recent 20%: for each prior it picks λ (then,
-        with inputs, the weight of the sensors' penalty), keeps the prior and λ that score
-        best, and refits on all the rows. The integrator (:meth:`Filter.identity`) is scored
+        with inputs, the weight of the sensors' penalty) and, unless ``rank`` or ``prior`` is
+        given and for at most :data:`RANK_SEARCH_MAX_Q` coefficients per output, the best
+        rank of a truncated SVD (§2.3, with inputs at its own penalty weight); it keeps the
+        candidate that scores best and refits it on all the rows. The integrator (:meth:`Filter.identity`) is scored
         on the same rows: when no fitted filter beats it, ``fit`` returns the identity
         filter (``method="identity"``) with a ``UserWarning`` saying why.
     prior : "auto", "zero" or "integrator"
@@ -65,7 +79,9 @@ def fit(
         ``"auto"``: both are tried with ``regularization="auto"``, zero with a given λ. A
         rank needs ``"zero"`` (or ``"auto"``).
     rank : int, optional
-        Keep only the ``rank`` largest singular values of D (truncated SVD, §2.3).
+        Keep only the ``rank`` largest singular values of D (truncated SVD, §2.3). Other
+        sensors' columns are scaled by their penalty weight first (``input_weight`` 1: each
+        in units of its own power; see :func:`aopredict.solve.truncated`).
     blocks : int, optional
         Fit one filter per block of T/blocks frames and average them (§3.3).
     solver : "gram" or "svd"
@@ -113,11 +129,15 @@ def fit(
 
     problem = _Problem(w, m_out, order, lag, solver, rank)
     input_weight, chosen = 1.0, priors[0]
-    fusion = m_in > m_out and rank is None
+    fusion = m_in > m_out
     if auto:
         split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
+        problem.rank_search = rank is None and prior == "auto" and q <= RANK_SEARCH_MAX_Q
         candidates = problem.tune(start, split, stop, n_blocks, priors)
-        _, regularization, input_weight, chosen = min(candidates, key=lambda c: c[0])
+        _, regularization, input_weight, chosen, found_rank = min(candidates,
+                                                                  key=lambda c: c[0])
+        if found_rank is not None:  # a truncated SVD won
+            rank = problem.rank = found_rank
         # The choice against the integrator, on the same held-out rows, over every output.
         score, integrator = problem.holdout(start, split, stop, n_blocks, regularization,
                                             input_weight, chosen)
@@ -170,6 +190,7 @@ class _Problem:
     def __init__(self, w, m_out, order, lag, solver, rank):
         self.w, self.m_out, self.order, self.lag = w, m_out, order, lag
         self.solver, self.rank = solver, rank
+        self.rank_search = False  # tune() also tries truncated SVDs (fit sets it)
         self._neqs: dict[tuple[int, int], NormalEquations] = {}
 
     def normal_equations(self, start: int, stop: int) -> NormalEquations:
@@ -200,9 +221,8 @@ class _Problem:
 
     def fit_rows(self, start, stop, regularization, input_weight=1.0, prior="zero") -> np.ndarray:
         if self.solver == "svd":
-            weight = input_weight if self.rank is None else None
             return _SvdFit(self.w, self.m_out, self.order, self.lag, start, stop,
-                           weight).matrix(regularization, self.rank, prior)
+                           input_weight).matrix(regularization, self.rank, prior)
         return solve(self.normal_equations(start, stop), regularization, self.rank, input_weight,
                      prior)
 
@@ -210,7 +230,8 @@ class _Problem:
         """For each prior, λ, then the weight of the other sensors' penalty (when there are
         any), that minimise the residual on rows [split, stop) of filters fit before split.
 
-        Returns ``[(residual, λ, input_weight, prior), …]``, every residual summed over the
+        Returns ``[(residual, λ, input_weight, prior, rank), …]`` (rank None but for the
+        truncated-SVD candidate, with :attr:`rank_search`), every residual summed over the
         same rows and predicted values (a subset of them, :func:`_tuning_outputs`)."""
         parts = self.bounds(start, split, n_blocks)
         weights = np.array([b - a for a, b in parts], dtype=float) / (split - start)
@@ -223,11 +244,17 @@ class _Problem:
 
             def residual(lam, input_weight=1.0, prior="zero"):
                 if input_weight not in fits:
-                    weight = input_weight if self.rank is None else None
                     fits[input_weight] = [_SvdFit(self.w, self.m_out, self.order, self.lag, a, b,
-                                                  weight) for a, b in parts]
+                                                  input_weight) for a, b in parts]
                 f = sum(wt * ft.matrix(lam, self.rank, prior)
                         for wt, ft in zip(weights, fits[input_weight]))
+                return float(np.sum((d_val @ f.T - p_val)[:, outputs] ** 2))
+
+            def rank_path(ranks, input_weight):
+                residual(0.0, input_weight)  # the blocks' SVDs at this weight
+                return [{r: ft.matrix(0.0, r) for r in ranks} for ft in fits[input_weight]]
+
+            def held_out(f):
                 return float(np.sum((d_val @ f.T - p_val)[:, outputs] ** 2))
         else:
             neqs = [self.normal_equations(a, b).select_outputs(outputs) for a, b in parts]
@@ -241,22 +268,58 @@ class _Problem:
                         sols = [tikhonov_priors(n, lam, input_weight, priors) for n in neqs]
                         mats = {p: sum(wt * s[p] for wt, s in zip(weights, sols)) for p in priors}
                     else:
-                        mats = {"zero": sum(wt * solve(n, lam, self.rank) for wt, n in
-                                            zip(weights, neqs))}
+                        mats = {"zero": sum(wt * solve(n, lam, self.rank, input_weight)
+                                            for wt, n in zip(weights, neqs))}
                     scores[key] = {p: float(np.sum(val.residual_power(f)))
                                    for p, f in mats.items()}
                 return scores[key][prior]
+
+            def rank_path(ranks, input_weight):
+                return [truncated_path(n, ranks, 0.0, input_weight) for n in neqs]
+
+            def held_out(f):
+                return float(np.sum(val.residual_power(f)))
         candidates = []
         for prior in priors:
             lam, seen = search_lambda(lambda x: residual(x, 1.0, prior))
             weight, score = 1.0, min(seen.values())  # the residual at the λ returned
-            if self.rank is None and m_in > self.m_out:
+            if m_in > self.m_out:
                 # Other sensors: how strongly to regularise them relative to the telemetry.
                 weight, seen = search_lambda(lambda wt: residual(lam, wt, prior), start=0.0,
                                              domain=INPUT_WEIGHT_RANGE)
                 score = min(seen.values())
-            candidates.append((score, lam, weight, prior))
+            candidates.append((score, lam, weight, prior, None))
+        if self.rank_search and self.rank is None:
+            zero = [c for c in candidates if c[3] == "zero"]
+            weight = zero[0][2] if zero else 1.0
+            candidates.append(self._rank_candidate(rank_path, held_out, weights, weight))
         return candidates
+
+    def _rank_candidate(self, rank_path, score, weights, input_weight):
+        """The truncated SVD (rank, λ = 0) scoring best: one decomposition per block gives
+        every rank of a geometric grid (``rank_path(ranks, input_weight)``, per block
+        ``{rank: matrix}``; ``score(matrix)``, the held-out residual). With other sensors,
+        their penalty weight is searched too when q is small, else ``input_weight`` is used."""
+        q = self.order * self.w.shape[1]
+        # Below q: keeping every singular value is least squares, the λ → 0 end of Tikhonov.
+        ranks = rank_grid(q)
+        best = {}  # input weight -> (residual, rank)
+
+        def residual(weight):
+            paths = rank_path(ranks, weight)
+            scores = {r: score(sum(wt * p[r] for wt, p in zip(weights, paths))) for r in ranks}
+            rank = min(scores, key=scores.get)
+            best[weight] = (scores[rank], rank)
+            return scores[rank]
+
+        if self.w.shape[1] > self.m_out and q <= RANK_WEIGHT_SEARCH_MAX_Q:
+            search_lambda(residual, start=float(np.log10(input_weight)),
+                          domain=INPUT_WEIGHT_RANGE)
+        else:
+            residual(input_weight)
+        weight = min(best, key=lambda k: best[k][0])
+        score, rank = best[weight]
+        return (score, 0.0, weight, "zero", rank)
 
     def holdout(self, start, split, stop, n_blocks, regularization, input_weight, prior):
         """Residuals on rows [split, stop), summed over every predicted value, of the filter
@@ -286,13 +349,9 @@ class _SvdFit:
     def __init__(self, w, m_out, order, lag, start, stop, input_weight=1.0):
         d, p = data_matrix(w, m_out, order, lag, start, stop)
         diagonal = np.sum(d**2, axis=0)  # diag(DᵀD)
-        if input_weight is None:  # truncated SVD: a scalar λ on the mean diagonal, unscaled
-            self.telemetry_power = float(diagonal.mean())
-            self.scale = np.ones(d.shape[1])
-        else:
-            weights = penalty_weights(diagonal, order, m_out, input_weight)
-            self.telemetry_power = float(weights[0])
-            self.scale = np.sqrt(weights / self.telemetry_power)
+        weights = penalty_weights(diagonal, order, m_out, input_weight)
+        self.telemetry_power = float(weights[0])
+        self.scale = np.sqrt(weights / self.telemetry_power)
         u, self.s, self.vt = scipy.linalg.svd(d / self.scale, full_matrices=False,
                                               lapack_driver="gesdd")
         self.utp = u.T @ p
@@ -315,6 +374,14 @@ class _SvdFit:
         f0s[:, :m_out] = np.diag(self.scale[:m_out])
         utp = self.utp - s[:, None] * (self.vt @ f0s.T)  # Uᵀ(P − D_s F₀ₛᵀ), as D_s = U S Vᵀ
         return (f0s + ((self.vt.T * gain) @ utp).T) / self.scale
+
+
+def rank_grid(q: int) -> list[int]:
+    """Ranks the truncated-SVD candidate tries for q coefficients per output (below q)."""
+    dense = set(range(1, min(RANK_ALL, q - 1) + 1))
+    if q - 1 > RANK_ALL:
+        dense |= {int(r) for r in np.round(np.geomspace(RANK_ALL, q, RANK_GRID + 1))[:-1]}
+    return sorted(dense) or [q]
 
 
 def _tuning_outputs(m_out: int) -> np.ndarray:
