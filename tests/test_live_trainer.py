@@ -799,3 +799,42 @@ def test_latest_only_decides_the_newest_block_of_a_backlog():
     assert decisions[-1].lam is not None
     eager.add(w[2500:5000])
     np.testing.assert_allclose(lazy.training.gram, eager.training.gram)
+
+
+def _switching(n_before, n_after, m, seed=0):
+    """Oscillators whose frequencies change at frame n_before (a wind change, in miniature)."""
+    first, _ = oscillators(n_before, m, seed=seed)
+    second, _ = oscillators(n_after, m, seed=seed + 50)
+    return np.concatenate([first, second])
+
+
+def _window_trainer(short):
+    return LiveTrainer(4, 4, 1.0, rate_hz=500.0, block_s=1.0, window_blocks=30,
+                       short_window_blocks=short, stability_delay_frames=0.0,
+                       stability_gain=0.0)
+
+
+def test_short_window_tracks_a_change_that_the_full_window_averages_away():
+    """After the dynamics change, the recent blocks alone predict the newest block better
+    than the full window that still holds the old ones: the trainer picks them."""
+    w = _switching(30 * 500, 10 * 500, 4)
+    tracking = feed(_window_trainer(5), w)
+    fixed = feed(_window_trainer(0), w)
+    late = [d for d in tracking[-3:]]
+    assert all(d.window_blocks == 5 for d in late), [d.window_blocks for d in late]
+    assert all(d.window_blocks == 30 for d in fixed[-3:])
+    ours = np.mean([d.residual_rms for d in late])
+    theirs = np.mean([d.residual_rms for d in fixed[-3:]])
+    assert ours < 0.8 * theirs, (ours, theirs)
+
+
+def test_full_window_is_kept_on_stationary_telemetry():
+    w, _ = oscillators(40 * 500, 4, seed=3)
+    late = feed(_window_trainer(5), w)[-10:]
+    assert sum(d.window_blocks == 30 for d in late) >= 5, [d.window_blocks for d in late]
+
+
+def test_short_window_must_be_shorter_than_the_window():
+    with pytest.raises(ValueError, match="short_window_blocks"):
+        LiveTrainer(4, 4, 1.0, window_blocks=10, short_window_blocks=10)
+    assert LiveTrainer(4, 4, 1.0, window_blocks=4).short_window_blocks == 0  # default off

@@ -195,3 +195,26 @@ def test_live_trainer_publishes_a_stabilised_filter():
         assert check(d.filter, 2.0, steps=4000).stable
     final = loop.run_batch(phase[8000:], stabilised[-1].filter)
     assert final.rms_nm(100) < 0.8 * integrator.rms_nm(100)
+
+
+def test_stabilisation_explores_the_other_prior_every_tenth_block():
+    """A remembered prior that still passes is kept between explorations, but every
+    STABILITY_LOWER_EVERY blocks the other prior is searched too: a trainer that once
+    stabilised toward the integrator (stable only where it gains little) is not stuck there."""
+    from aopredict.rtc import trainer as tr
+    pupil = Pupil(n_across=8)
+    phase = FrozenFlowAtmosphere(pupil, r0_m=0.2, rate_hz=1000.0, seed=2).phases_nm(5000)
+    phase *= 2000 / np.sqrt(np.mean(np.var(phase, axis=1)))
+    pol = phase + AOLoop(lag=2.0, noise_nm=1.51, seed=3).noise(phase.shape)
+    trainer = LiveTrainer(pol.shape[1], 6, 2.0, rate_hz=1000.0, block_s=1.0, pol_delay=2.0,
+                          stability_delay_frames=0.0, stability_gain=0.0)
+    trainer.add(pol)
+    trainer.stability_delay_frames = 0.5
+    trainer._stable = ("integrator", 100.0)  # passes: λ = 100 toward the integrator
+    trainer._explored = trainer.n_blocks = 11
+    trainer.n_blocks += tr.STABILITY_LOWER_EVERY - 1
+    assert set(trainer._stabilise()) == {"integrator"}
+    trainer.n_blocks += 3  # not a multiple of anything: counted since the last search
+    found = trainer._stabilise()
+    assert set(found) == set(tr.PRIORS)
+    assert found["zero"][0] is None or found["zero"][2].stable

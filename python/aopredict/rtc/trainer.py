@@ -90,6 +90,11 @@ NOISE_GAIN_MAX = 50.0
 DC_GAIN_MAX = 4.0
 #: Default training window: the most recent seconds of telemetry summed for a solve.
 WINDOW_S = 60.0
+#: Seconds of the short training window tried beside the full one (0: none). When the
+#: turbulence changes (a wind that turns, a layer that appears), the full window mixes the
+#: old and the new, and the recent blocks alone predict better: the window is chosen per
+#: block on the tuning block, as λ and the prior are (issue 9, point 6).
+SHORT_WINDOW_S = 10.0
 #: Default number of training blocks before the first solve (λ tuning needs at least 2).
 MIN_TRAIN_BLOCKS = 3
 #: Default number of recent block filters averaged (§3.3).
@@ -140,6 +145,9 @@ class Decision:
         The candidate (the average of the last ``average`` block filters), if one was solved.
     solve_s : float
         Wall time of tuning, refit and checks, in seconds (0 before a solve).
+    window_blocks : int or None
+        Training blocks the candidate's newest block filter was fit on (the full window or
+        the short one, whichever predicted the tuning block better).
     stability : Stability or None
         The closed-loop stability check of ``filter`` (:mod:`aopredict.stability`), when the
         other checks passed and it was run.
@@ -156,6 +164,7 @@ class Decision:
     filter: Filter | None = None
     solve_s: float = 0.0
     stability: Stability | None = None
+    window_blocks: int | None = None
 
 
 @dataclass
@@ -184,6 +193,10 @@ class LiveTrainer:
     window_blocks : int, optional
         Training blocks summed for a solve (the newest block is held out on top of them);
         default ``round(60 s / block_s)``.
+    short_window_blocks : int, optional
+        A shorter window of the most recent training blocks, tried beside the full one when
+        more blocks than that are held; the one whose fit predicts the tuning block better is
+        kept (:data:`SHORT_WINDOW_S`). Default ``round(10 s / block_s)``; 0: none.
     average : int
         Recent block filters averaged into a candidate (§3.3).
     noise_gain_max : float
@@ -220,8 +233,9 @@ class LiveTrainer:
 
     def __init__(self, m: int, order: int, lag: float, *, rate_hz: float = 1000.0,
                  block_s: float = 1.0, window_blocks: int | None = None,
-                 average: int = AVERAGE, noise_gain_max: float = NOISE_GAIN_MAX,
-                 dc_gain_max: float = DC_GAIN_MAX, min_train_blocks: int = MIN_TRAIN_BLOCKS,
+                 short_window_blocks: int | None = None, average: int = AVERAGE,
+                 noise_gain_max: float = NOISE_GAIN_MAX, dc_gain_max: float = DC_GAIN_MAX,
+                 min_train_blocks: int = MIN_TRAIN_BLOCKS,
                  current: Filter | None = None, pol_delay: float | None = None,
                  loop: str | None = None,
                  stability_delay_frames: float = DELAY_ERROR_FRAMES,
@@ -249,6 +263,16 @@ class LiveTrainer:
         if not dc_gain_max > 0:
             raise ValueError(f"dc_gain_max must be > 0, got {dc_gain_max}")
         self.window_blocks, self.min_train_blocks = int(window_blocks), int(min_train_blocks)
+        if short_window_blocks is None:  # the default, where it fits the window
+            short_window_blocks = int(round(SHORT_WINDOW_S / block_s))
+            if not self.min_train_blocks <= short_window_blocks < self.window_blocks:
+                short_window_blocks = 0
+        if short_window_blocks != 0 and not (
+                self.min_train_blocks <= short_window_blocks < self.window_blocks):
+            raise ValueError(f"short_window_blocks must be 0 or in [min_train_blocks, "
+                             f"window_blocks) = [{self.min_train_blocks}, {self.window_blocks})"
+                             f", got {short_window_blocks}")
+        self.short_window_blocks = int(short_window_blocks)
         self.noise_gain_max, self.dc_gain_max = float(noise_gain_max), float(dc_gain_max)
         if not 0 <= stability_delay_frames < 1 or not 0 <= stability_gain < 1:
             raise ValueError(f"need stability_delay_frames and stability_gain in [0, 1), got "
@@ -263,10 +287,11 @@ class LiveTrainer:
             self.set_current(current)
         self._outputs = _tuning_outputs(self.m)
         self._identity = Filter.identity(self.m, self.order, self.lag).matrix
-        # Each prior's λ search starts at its choice on the last block.
-        self._log_lam = dict.fromkeys(PRIORS, LOG_LAMBDA_START)
+        # Each (window, prior)'s λ search starts at its choice on the last block.
+        self._log_lam = {(w, p): LOG_LAMBDA_START for w in ("full", "short") for p in PRIORS}
         # The prior and λ of the last stabilised filter published (None: none yet).
         self._stable: tuple[str, float] | None = None
+        self._explored = 0  # n_blocks when both priors were last searched
         # The current block: a buffer for the run being received, and the closed runs.
         self._buf = np.empty((self.context + self.block_frames, self.m))
         self._fill = 0  # frames in _buf (carried frames included)
@@ -277,6 +302,10 @@ class LiveTrainer:
         self._sum: NormalEquations | None = None  # the training blocks (all but the newest)
         self._fresh: NormalEquations | None = None  # restarted sum, replaces _sum when full
         self._fresh_blocks = 0
+        self._short: NormalEquations | None = None  # the newest short_window_blocks of _sum
+        self._short_blocks = 0
+        self._short_added = 0  # additions since the short sum was last rebuilt from frames
+        self._window = "full"  # the window of the last candidate ("full" or "short")
         #: Decide only the newest of the blocks one :meth:`add` completes (a trainer that fell
         #: behind catches up instead of solving every block it missed; :func:`run_live`).
         self.latest_only = False
@@ -406,6 +435,31 @@ class LiveTrainer:
             self._sum = _accumulate(self._sum, old.neq, -1.0)
         if self._fresh_blocks == len(self._blocks) - 1:  # covers the whole training window
             self._sum, self._fresh, self._fresh_blocks = self._fresh, None, 0
+        if self.short_window_blocks and len(self._blocks) >= 2:
+            self._push_short()
+
+    def _push_short(self) -> None:
+        """Keep ``_short`` the sum of the newest ``short_window_blocks`` training blocks: add
+        the newest, subtract the one leaving (recomputed from its frames), and rebuild it from
+        the frames every ``short_window_blocks`` additions so round-off does not build up."""
+        k = self.short_window_blocks
+        training = list(self._blocks)[:-1]
+        self._short_added += 1
+        if self._short_added >= k or self._short is None:
+            self._short = _sum_runs([r for b in training[-k:] for r in b.runs], self.m,
+                                    self.order, self.lag)
+            self._short_blocks = min(k, len(training))
+            self._short_added = 0
+            return
+        newest = training[-1]
+        self._short = _accumulate(self._short, newest.neq if newest.neq is not None else
+                                  _sum_runs(newest.runs, self.m, self.order, self.lag))
+        self._short_blocks += 1
+        if self._short_blocks > k:
+            leaving = training[-k - 1]
+            self._short = _accumulate(self._short, _sum_runs(leaving.runs, self.m, self.order,
+                                                             self.lag), -1.0)
+            self._short_blocks = k
 
     def _decide(self, index: int) -> Decision:
         n_train = len(self._blocks) - 1
@@ -414,9 +468,16 @@ class LiveTrainer:
                                           f"training blocks")
         t0 = time.perf_counter()
         check, tune = self._blocks[-1].neq, self._blocks[-2].neq
+        windows = [("full", self._sum, n_train)]
+        if self.short_window_blocks and n_train > self.short_window_blocks \
+                and self._short is not None:
+            windows.append(("short", self._short, self._short_blocks))
         try:
-            lam, prior = self._tune(tune)
-            matrix = solve(self._sum, lam, None, prior=prior)
+            tuned = [(self._tune(tune, total, name), total, blocks)
+                     for name, total, blocks in windows]
+            (_, lam, prior), total, blocks = min(tuned, key=lambda c: c[0][0])
+            self._window = "short" if total is self._short else "full"
+            matrix = solve(total, lam, None, prior=prior)
         except np.linalg.LinAlgError as exc:
             return Decision(index, False, f"solve failed: {exc}",
                             solve_s=time.perf_counter() - t0)
@@ -424,20 +485,23 @@ class LiveTrainer:
             return Decision(index, False, "refused: the solved filter holds NaN or Inf", lam=lam,
                             solve_s=time.perf_counter() - t0)
         method = "tikhonov-integrator" if prior == "integrator" else "tikhonov"
-        self._filters.append(self._make(matrix, regularization=lam, n_train=self._sum.n_rows,
+        self._filters.append(self._make(matrix, regularization=lam, n_train=total.n_rows,
                                         method=method))
         candidate = average_filters(self._filters)
-        return self._judge(index, candidate, check, lam, t0)
+        return replace(self._judge(index, candidate, check, lam, t0), window_blocks=blocks)
 
-    def _tune(self, tune: NormalEquations) -> tuple[float, str]:
-        """The prior (toward zero or toward the integrator, :mod:`aopredict.solve`) and λ
-        minimising the residual on the tuning block of a fit on the blocks before it.
+    def _tune(self, tune: NormalEquations, total: NormalEquations | None = None,
+              window: str = "full") -> tuple[float, float, str]:
+        """The residual, λ and prior (toward zero or toward the integrator,
+        :mod:`aopredict.solve`) minimising the residual on the tuning block of a fit on the
+        blocks of ``total`` (default the full window) before it.
 
-        Each prior's search starts at its λ of the previous block: when λ is steady (the usual
-        case) it ends after two or three evaluations instead of five or six.
+        Each prior's search starts at its λ of the previous block for this window: when λ is
+        steady (the usual case) it ends after two or three evaluations instead of five or six.
         """
         outputs = self._outputs
-        earlier = _difference(self._sum, tune).select_outputs(outputs)
+        total = self._sum if total is None else total
+        earlier = _difference(total, tune).select_outputs(outputs)
         target = tune.select_outputs(outputs)
         best = None
         scores: dict[float, dict[str, float]] = {}  # λ -> {prior: residual}, one factorisation
@@ -452,12 +516,12 @@ class LiveTrainer:
             def residual(lam: float) -> float:
                 return score_all(lam)[prior]
 
-            lam, seen = search_lambda(residual, start=self._log_lam[prior])
-            self._log_lam[prior] = math.log10(lam)
+            lam, seen = search_lambda(residual, start=self._log_lam[window, prior])
+            self._log_lam[window, prior] = math.log10(lam)
             score = min(seen.values())  # the residual at the λ returned
             if best is None or score < best[0]:
                 best = (score, lam, prior)
-        return best[1], best[2]
+        return best
 
     def _judge(self, index, candidate: Filter, check: NormalEquations, lam, t0) -> Decision:
         """The checks (:meth:`_screen`), then closed-loop stability under model error; an
@@ -514,23 +578,32 @@ class LiveTrainer:
         """For each prior, the least-regularised filter that passes the stability check
         (:func:`aopredict.stability.least_regularised_stable`, from that prior's tuned λ):
         ``{prior: (filter or None, λ, its check)}``. The prior published last time is tried
-        first at its λ (every :data:`STABILITY_LOWER_EVERY` blocks √10 below it first); only
-        if that fails are both searched."""
+        first at its λ (every :data:`STABILITY_LOWER_EVERY` blocks √10 below it first); both
+        are searched when that fails, and after :data:`STABILITY_LOWER_EVERY` blocks anyway,
+        so that a prior chosen once (say toward the integrator, where the stable λ leaves
+        little gain) is not kept for good when the other would now do better."""
+        total = self._short if self._window == "short" else self._sum  # the candidate's window
+
         def solve_at(lam, prior):
-            return self._make(solve(self._sum, lam, None, prior=prior), regularization=lam,
-                              n_train=self._sum.n_rows, method=_method_name(lam, None, prior))
+            return self._make(solve(total, lam, None, prior=prior), regularization=lam,
+                              n_train=total.n_rows, method=_method_name(lam, None, prior))
 
         def search(prior, remembered):
             return least_regularised_stable(
-                lambda lam: solve_at(lam, prior), self._log_lam[prior], self.stability,
+                lambda lam: solve_at(lam, prior), self._log_lam[self._window, prior],
+                self.stability,
                 remembered=remembered, bisections=STABILITY_BISECTIONS,
                 lower_first=self.n_blocks % STABILITY_LOWER_EVERY == 0)
 
         if self._stable is None:
+            self._explored = self.n_blocks
             return {prior: search(prior, None) for prior in PRIORS}
         prior, lam = self._stable
         found = {prior: search(prior, lam)}  # its bisection, if the remembered λ fails
-        if found[prior][0] is None or found[prior][1] > lam:
+        # Counted in blocks, not by block index: a trainer behind decides on some blocks only.
+        explore = self.n_blocks - self._explored >= STABILITY_LOWER_EVERY
+        if explore or found[prior][0] is None or found[prior][1] > lam:
+            self._explored = self.n_blocks
             found.update({other: search(other, None) for other in PRIORS if other != prior})
         return found
 
@@ -842,7 +915,8 @@ def _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log) -> tuple
 
 def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
              average: int = AVERAGE, window_s: float = WINDOW_S,
-             noise_gain_max: float = NOISE_GAIN_MAX, dc_gain_max: float = DC_GAIN_MAX,
+             short_window_s: float | None = None, noise_gain_max: float = NOISE_GAIN_MAX,
+             dc_gain_max: float = DC_GAIN_MAX,
              save_dir=None, duration_s: float | None = None,
              log: Callable[[str], None] = print, stop=None, poll_s: float = 0.01, core=None,
              backlog: bool = False, stability_delay_frames: float = DELAY_ERROR_FRAMES,
@@ -863,6 +937,9 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         Block filters averaged into a candidate (§3.3).
     window_s : float
         Seconds of telemetry summed for a solve.
+    short_window_s : float, optional
+        Seconds of the short window tried beside it (:data:`SHORT_WINDOW_S` by default; 0:
+        none).
     noise_gain_max : float
         Largest ΣF² of any output row of a published filter (the daemon refuses filters above
         its own ``noise_gain_max``, default 50: keep this at most that).
@@ -956,6 +1033,8 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     current, current_generation = _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log)
     trainer = LiveTrainer(m_in, order, lag, rate_hz=rate_hz, block_s=interval_s,
                           window_blocks=max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s))),
+                          short_window_blocks=_short_blocks(short_window_s, window_s,
+                                                            interval_s),
                           average=average, noise_gain_max=noise_gain_max,
                           dc_gain_max=dc_gain_max, pol_delay=pol_delay, loop=loop,
                           current=current, stability_delay_frames=stability_delay_frames,
@@ -1033,6 +1112,16 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     counts["breaks"] = trainer.n_breaks
     counts["generation"] = publisher.generation
     return counts
+
+
+def _short_blocks(short_window_s: float | None, window_s: float, interval_s: float):
+    """LiveTrainer's short_window_blocks: None (its default), or 0 when the short window is
+    off or not shorter than the window."""
+    if short_window_s is None:
+        return None
+    blocks = int(round(short_window_s / interval_s))
+    window = max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s)))
+    return blocks if MIN_TRAIN_BLOCKS <= blocks < window else 0
 
 
 def _identifier(status: dict, width: int, n_wfs: int, pol_delay: float, rate_hz: float,
@@ -1115,7 +1204,10 @@ class _Reporter:
         self.in_use.update(filter=filt, generation=generation, since=time.monotonic(), seen=False)
         counts["published"] += 1
         counts["generation"] = generation
-        self.log(f"generation={generation} method={filt.method} lambda={decision.lam:.3g} "
+        window = ("" if decision.window_blocks is None else
+                  f" window_blocks={decision.window_blocks}")
+        self.log(f"generation={generation} method={filt.method} lambda={decision.lam:.3g}"
+                 f"{window} "
                  f"residual_nm={decision.residual_rms:.4g} (in use {decision.current_rms:.4g}) "
                  f"noise_gain={decision.noise_gain:.3g} dc_gain={decision.dc_gain:.3g} "
                  f"solve_s={decision.solve_s:.3f}{self._skipped()}")
@@ -1153,6 +1245,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"block filters averaged into a candidate (default {AVERAGE})")
     parser.add_argument("--window-s", type=float, default=WINDOW_S,
                         help=f"seconds of telemetry per solve (default {WINDOW_S:g})")
+    parser.add_argument("--short-window-s", type=float, default=SHORT_WINDOW_S,
+                        help=f"seconds of the recent telemetry tried as a training window "
+                             f"beside --window-s, kept when it predicts better (changing "
+                             f"turbulence; default {SHORT_WINDOW_S:g}, 0: none)")
     parser.add_argument("--noise-gain-max", type=float, default=NOISE_GAIN_MAX,
                         help=f"largest ΣF² of a published filter row (default "
                              f"{NOISE_GAIN_MAX:g}; the daemon refuses filters above its own "
@@ -1199,6 +1295,7 @@ def main(args: argparse.Namespace) -> int:
         with stop_on_signals() as stop:
             counts = run_live(args.loop, lag=args.lag, interval_s=args.interval_s,
                               average=args.average, window_s=args.window_s,
+                              short_window_s=args.short_window_s,
                               noise_gain_max=args.noise_gain_max,
                               dc_gain_max=args.dc_gain_max, save_dir=args.save_dir,
                               stability_delay_frames=args.stability_delay_frames,
