@@ -1,10 +1,14 @@
-"""`aopredict demo`: Ctrl-C stops plant, daemon and trainer, and leaves no segment behind."""
+"""`aopredict demo`: Ctrl-C stops plant, daemon and trainer and leaves no segment behind; the
+comparison with the integrator under changing turbulence."""
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+
+import numpy as np
+import pytest
 
 
 def processes_naming(loop):
@@ -43,3 +47,30 @@ def test_ctrl_c_stops_everything_and_leaves_nothing(loop, tmp_path):
             "frames", "missed_frames", "truth_frames", "spike_frames", "worst_frame_nm",
             "caught_up_frames", "unacked_frames"} <= set(summary)
     assert summary["frames"] > 1000 and (tmp_path / "demo.png").exists()
+
+
+def test_integrator_reference_is_the_lag_error_of_the_integrator():
+    """On a ramp φ_e(t) = a_e·t without noise the integrator lags by 2 frames: its residual is
+    2·a_e, and the demo's metric is its spread over the elements."""
+    from aopredict.rtc.demo import integrator_reference
+    slopes = np.array([0.0, 1.0, 3.0, -2.0])
+    phase = np.arange(50)[:, None] * slopes[None, :]
+    r = integrator_reference(phase, 2.0, 0.0)
+    np.testing.assert_allclose(r[2:], np.std(2 * slopes), rtol=1e-6)
+
+
+def test_compare_counts_the_span_worse_than_the_integrator():
+    from aopredict.rtc.demo import compare
+    rate, n = 1000.0, 10000
+    steps = np.arange(n)
+    reference = np.full(n, 30.0)
+    live = np.full(n, 10.0)
+    live[4000:5500] = 45.0  # 1.5 s above the integrator
+    out = compare(steps, live, reference, rate, 1000)
+    assert out["worse_than_integrator_s"] == pytest.approx(1.5)
+    assert out["min_gain"] == pytest.approx(30 / 45)
+    assert max(out["gain_per_window"]) == pytest.approx(3.0)
+    assert out["reached_target_s"] == 0.0 and out["min_gain_after_reached"] == out["min_gain"]
+    missing = steps % 7 != 0  # frames the watcher never saw are left out, not counted as 0
+    assert compare(steps[missing], live[missing], reference, rate, 1000)[
+        "worse_than_integrator_s"] == pytest.approx(1.5)

@@ -461,3 +461,37 @@ def test_main_runs_and_unlinks(loop, capsys):
     assert "dm absent" in out and "late_commands=" in out
     assert not os.path.exists(f"/dev/shm/aopredict.{loop}.wfs")
     assert not os.path.exists(f"/dev/shm/aopredict.{loop}.truth")
+
+
+def test_changing_turbulence_options_parse_and_refuse_bad_values():
+    import argparse
+    import math
+    from aopredict.sim.evolving import EvolvingAtmosphere
+    change = plant_mod._wind_change("100,60,90,2")
+    assert (change.start_s, change.duration_s, change.speed_factor) == (100, 60, 2)
+    assert change.rotation_rad == pytest.approx(math.pi / 2)
+    assert plant_mod._boiling("0.3,0.5").time_constant_s == 0.5
+    onset = plant_mod._onset("30,0.2,15,45,5")
+    assert (onset.start_s, onset.ramp_s, onset.layer.speed_mps) == (30, 5, 15)
+    for parse, text in ((plant_mod._wind_change, "1,2,3"), (plant_mod._wind_change, "a,b,c,d"),
+                        (plant_mod._wind_change, "0,-1,90,2"), (plant_mod._boiling, "2,1"),
+                        (plant_mod._boiling, "0.5,0"), (plant_mod._onset, "1,0,10,0")):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse(text)
+    # The plant plays the changing atmosphere: the same sequence as EvolvingAtmosphere's.
+    p = Plant(n_across=6, duration_s=0.2, input_rms_nm=None, seed=4, wind_change=change)
+    atm = EvolvingAtmosphere(p.pupil, seed=4, wind_change=change)
+    np.testing.assert_allclose(p.phases_nm, atm.phases_nm(200), rtol=1e-5, atol=1e-3)
+
+
+def test_plant_plays_a_recorded_phase_file(tmp_path):
+    phase = np.random.default_rng(0).normal(size=(50, 8)).astype(np.float32)
+    np.save(tmp_path / "phase.npy", phase)
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.full((3, 8), np.nan))
+    parser = __import__("argparse").ArgumentParser()
+    plant_mod.add_arguments(parser)
+    args = parser.parse_args(["--loop", "x", "--phases-npy", str(bad)])
+    assert plant_mod.main(args) == 2  # refused before any segment is made
+    p = Plant(phases_nm=np.load(tmp_path / "phase.npy"))
+    assert p.n_frames == 50 and p.n_wfs == 8

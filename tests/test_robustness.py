@@ -32,6 +32,7 @@ def test_run_writes_every_key(tmp_path, monkeypatch):
     monkeypatch.setattr(robustness, "GAINS", np.array([0.6, 1.0, 1.4]))
     monkeypatch.setattr(robustness, "NOISE_NM", (1.51, 15.0))
     monkeypatch.setattr(robustness, "TRAIN_S", (1.0, 3.0))
+    monkeypatch.setattr(robustness, "WIND_RUN_S", 12.0)
     results = robustness.run(tmp_path, case=SMALL)
     saved = json.loads((tmp_path / "results.json").read_text())  # strict JSON
     json.loads((tmp_path / "results_detail.json").read_text())
@@ -47,4 +48,19 @@ def test_run_writes_every_key(tmp_path, monkeypatch):
     assert results["min_gain_short_training"] > 0.95
     assert (tmp_path / "robustness_model_errors.png").stat().st_size > 0
     assert (tmp_path / "robustness_gain.png").stat().st_size > 0
+    assert (tmp_path / "robustness_wind_change.png").stat().st_size > 0
+    assert saved["wind_change_min_gain"] > 0 and saved["wind_change_worse_than_integrator_s"] >= 0
     assert "stable delay error" in (tmp_path / "results.md").read_text()
+
+
+def test_live_trainer_keeps_the_gain_through_a_wind_change():
+    """A small loop (6 elements across, where prediction gains little) through a 90° turn and
+    a doubling of the wind: the live trainer publishes, and its filters never lose to the
+    integrator for more than a second (the gain target is the 5-minute live run of
+    docs/robustness.md)."""
+    from aopredict.robustness import wind
+    r = wind.wind_change(SMALL, 16.0)
+    assert r["change"]["rotation_deg"] == pytest.approx(90.0)
+    assert r["published_blocks"], "nothing published"
+    assert r["gain"] >= 0.99, r["gain"]
+    assert r["worse_than_integrator_s"] <= 1.0, r["worse_than_integrator_s"]

@@ -1,4 +1,5 @@
-"""Sensitivity of the predictive gain to model errors, noise and training length (issue 9).
+"""Sensitivity of the predictive gain to model errors, noise, training length and a wind
+change (issue 9).
 
 ``aopredict robustness --out DIR [--quick]`` runs :func:`run`: figures, ``results.json`` and
 ``results.md``. The loop and the filter it deploys are :mod:`.case`'s; see docs/robustness.md.
@@ -12,13 +13,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import plots, study
+from . import plots, study, wind
 from .case import RobustnessCase
 
 DELAY_ERRORS = np.round(np.arange(-0.7, 0.71, 0.1), 2)
 GAINS = np.round(np.arange(0.5, 1.61, 0.1), 2)
 NOISE_NM = (0.5, 1.51, 5.0, 15.0, 50.0)
 TRAIN_S = (2.0, 4.0, 8.0, 15.0)
+#: Length of the wind-change run (s): the change is its middle 40% (:func:`.wind.scenario`).
+WIND_RUN_S = 90.0
+QUICK_WIND_RUN_S = 40.0
 
 
 def run(out_dir, quick: bool = False, case: RobustnessCase | None = None) -> dict:
@@ -31,7 +35,7 @@ def run(out_dir, quick: bool = False, case: RobustnessCase | None = None) -> dic
     delays = DELAY_ERRORS[::2] if quick else DELAY_ERRORS
     gains = GAINS[::2] if quick else GAINS
     t0 = time.perf_counter()
-    steps = tqdm(total=3, desc="robustness", unit="sweep")
+    steps = tqdm(total=4, desc="robustness", unit="sweep")
     steps.set_postfix_str("delay and gain errors")
     errors = study.model_errors(case, delays, gains)
     steps.update()
@@ -41,9 +45,13 @@ def run(out_dir, quick: bool = False, case: RobustnessCase | None = None) -> dic
     steps.set_postfix_str("training length")
     training = study.training_lengths(case, TRAIN_S[:3] if quick else TRAIN_S)
     steps.update()
+    steps.set_postfix_str("wind change")
+    turning = wind.wind_change(case, QUICK_WIND_RUN_S if quick else WIND_RUN_S)
+    steps.update()
     steps.close()
     plots.model_errors(errors, out)
     plots.gains(noise, training, out)
+    plots.wind_change(turning, out)
     results = {
         "stable_delay_error_frames": study._stable_range(errors["delay"]["values"],
                                                          errors["delay"]["stable"]),
@@ -56,13 +64,13 @@ def run(out_dir, quick: bool = False, case: RobustnessCase | None = None) -> dic
         "gain_by_noise": dict(zip(map(str, noise["noise_nm"]), noise["gain"])),
         "min_gain_short_training": float(min(training["gain"])),
         "gain_by_training_s": dict(zip(map(str, training["train_s"]), training["gain"])),
-        # Changing turbulence is not simulated yet (issue 9, point 6).
-        "wind_change_min_gain": None,
-        "wind_change_worse_than_integrator_s": None,
+        "wind_change_min_gain": turning["min_gain"],
+        "wind_change_worse_than_integrator_s": turning["worse_than_integrator_s"],
+        "wind_change_gain": turning["gain"],
         "runtime_s": time.perf_counter() - t0,
     }
     detail = {"case": case.__dict__, "model_errors": errors, "noise": noise,
-              "training": training}
+              "training": training, "wind_change": turning}
     (out / "results.json").write_text(json.dumps(_json(results), indent=1) + "\n")
     (out / "results_detail.json").write_text(json.dumps(_json(detail), indent=1) + "\n")
     (out / "results.md").write_text(_markdown(results, detail, quick))
@@ -88,6 +96,13 @@ def _nominal_gain(errors: dict) -> float:
     d = errors["delay"]
     k = int(np.argmin(np.abs(np.asarray(d["values"]))))
     return float(d["integrator_rms_nm"][k] / d["predictive_rms_nm"][k])
+
+
+def _change(w: dict) -> str:
+    c = w["change"]
+    return (f"{c['rotation_deg']:.0f}° and ×{c['speed_factor']:g} from {c['start_s']:g} s over "
+            f"{c['duration_s']:g} s of a {w['duration_s']:g} s run; the live trainer deciding "
+            f"every {w['decide_every_s']:g} s")
 
 
 def _markdown(results: dict, detail: dict, quick: bool) -> str:
@@ -117,8 +132,14 @@ def _markdown(results: dict, detail: dict, quick: bool) -> str:
         f"`unchecked_gain_at_nominal` |",
         f"| smallest gain over the training lengths | {results['min_gain_short_training']:.2f} "
         f"| `min_gain_short_training` |",
-        "| gain after a wind change | not measured (changing turbulence not simulated yet) "
-        "| `wind_change_min_gain` |",
+        f"| wind change ({_change(detail['wind_change'])}): smallest gain over "
+        f"{wind.GAIN_WINDOW_S:g} s windows | {results['wind_change_min_gain']:.2f} | "
+        f"`wind_change_min_gain` |",
+        f"| wind change: longest span worse than the integrator | "
+        f"{results['wind_change_worse_than_integrator_s']:.1f} s | "
+        f"`wind_change_worse_than_integrator_s` |",
+        f"| wind change: gain over the run | {results['wind_change_gain']:.2f} | "
+        f"`wind_change_gain` |",
         "",
         "| noise [nm] | gain |", "|---|---|",
     ]

@@ -52,3 +52,24 @@ def gains(noise: dict, training: dict, out: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def wind_change(result: dict, out: Path) -> Path:
+    """True residual of the retraining predictive loop and of the integrator through the
+    wind change."""
+    fig, ax = plt.subplots(figsize=(10, 3.8))
+    ax.semilogy(result["t_s"], result["integrator_rms_nm"], lw=0.8, label="integrator")
+    ax.semilogy(result["t_s"], result["predictive_rms_nm"], lw=0.8,
+                label=f"predictive, live trainer deciding every {result['decide_every_s']:g} s")
+    c = result["change"]
+    ax.axvspan(c["start_s"], c["start_s"] + c["duration_s"], color="0.9",
+               label=f"wind turns {c['rotation_deg']:.0f}°, speed ×{c['speed_factor']:g}")
+    ax.axvline(result["first_filter_s"], color="k", ls=":", label="first trained filter")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("true residual RMS [nm], 0.1 s windows")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "robustness_wind_change.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -5,6 +5,11 @@ The plant (frozen-flow atmosphere, WFS noise, 2-frame DM lag) drives the daemon 
 telemetry); the live trainer publishes filters as soon as they beat the one in use.
 The demo watches the plant's true residual and the daemon's status, prints one
 status line, and writes ``demo.png`` and ``demo.json``.
+
+With changing turbulence (``--wind-change``, ``--boiling``, ``--layer-onset``), the demo
+generates the open-loop phase itself and gives it to the plant, so that it can also run the
+integrator offline on the same phase (:func:`integrator_reference`): the summary then compares
+the live predictive loop with the integrator window by window (issue 9, point 6).
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .._core import ShmReader
+from ..sim.loop import AOLoop
 from ..sim.pupil import Pupil
 from .config import LoopConfig, daemon_command
 from .shm_tool import remove_loop
@@ -28,6 +34,12 @@ from .status import STATUS_FIELDS, read_status
 SETTLE_S = 2.0
 #: The predictive level is measured over this many final seconds.
 FINAL_S = 20.0
+#: Windows (s) of the comparison with the integrator under changing turbulence: the span
+#: worse than the integrator is counted in WINDOW_S, the gain over GAIN_WINDOW_S.
+WINDOW_S = 0.1
+GAIN_WINDOW_S = 1.0
+#: Gain the changing-turbulence summary counts from (issue 9's 5-minute target: 3×).
+TARGET_GAIN = 3.0
 
 
 def _python(*args: str) -> list[str]:
@@ -79,6 +91,7 @@ class _Watch:
         self.telemetry = _open(loop, "telemetry", 30.0)
         _open(loop, "status", 30.0)  # the daemon is up
         self.t_ns: list[np.ndarray] = []
+        self.steps: list[np.ndarray] = []
         self.rms_nm: list[np.ndarray] = []
         self.first_filter_ns: int | None = None
         self._truth_next = self._tele_next = 1
@@ -90,6 +103,7 @@ class _Watch:
         if len(frames):
             self._truth_next = int(meta[-1, 0]) + 1
             self.t_ns.append(meta[:, 1].astype(np.int64))
+            self.steps.append(meta[:, 3].astype(np.int64))  # the plant's step index
             self.rms_nm.append(np.sqrt(np.var(frames.astype(np.float64), axis=1)))
         frames, meta = self.telemetry.read_range(self._tele_next, self.telemetry.frame_counter)
         if len(meta):
@@ -104,12 +118,60 @@ class _Watch:
         return np.concatenate(self.t_ns), np.concatenate(self.rms_nm)
 
 
+def integrator_reference(phase_nm: np.ndarray, lag: float, noise_nm: float,
+                         seed: int = 0) -> np.ndarray:
+    """Per-frame true residual (nm, piston removed, as the demo measures the live loop) of
+    the unity-gain integrator on POL, ``u(t) = φ(t) + n(t)``, closed on ``phase_nm``: with
+    exact POL its commands do not depend on its past, so this is the live loop's integrator
+    up to the noise realisation."""
+    loop = AOLoop(lag=lag, noise_nm=noise_nm, seed=seed)
+    phase = np.asarray(phase_nm, dtype=np.float32)
+    residual = phase - loop.applied(phase + loop.noise(phase.shape))
+    return np.sqrt(np.var(residual.astype(np.float64), axis=1))
+
+
+def compare(steps: np.ndarray, live_rms: np.ndarray, reference: np.ndarray, rate_hz: float,
+            from_step: int) -> dict:
+    """The live loop against the integrator reference, both per frame, from ``from_step``:
+    the smallest gain over GAIN_WINDOW_S windows and the longest span (s) of WINDOW_S
+    windows where the live residual is above the integrator's."""
+    keep = (steps >= from_step) & (steps < len(reference))
+    per = max(1, int(round(WINDOW_S * rate_hz)))
+    window = (steps[keep] - from_step) // per
+    n = int(window.max()) + 1 if np.any(keep) else 0
+    live = np.zeros(n)
+    ref = np.zeros(n)
+    count = np.bincount(window, minlength=n)
+    np.add.at(live, window, live_rms[keep] ** 2)
+    np.add.at(ref, window, reference[steps[keep]] ** 2)
+    full = count > 0.5 * per  # windows that most frames reached
+    live, ref = np.sqrt(live[full] / count[full]), np.sqrt(ref[full] / count[full])
+    worse = best = 0
+    for above in live > ref:
+        worse = worse + 1 if above else 0
+        best = max(best, worse)
+    g = max(1, int(round(GAIN_WINDOW_S / WINDOW_S)))
+    k = len(live) // g * g
+    gains = (np.sqrt(np.mean(ref[:k].reshape(-1, g) ** 2, 1))
+             / np.sqrt(np.mean(live[:k].reshape(-1, g) ** 2, 1)))
+    reached = np.flatnonzero(gains >= TARGET_GAIN)
+    settled = gains[reached[0]:] if len(reached) else gains[:0]
+    return {"min_gain": float(gains.min()) if len(gains) else None,
+            # From the first window at TARGET_GAIN on (the loop has converged).
+            "target_gain": TARGET_GAIN,
+            "reached_target_s": float(reached[0] * GAIN_WINDOW_S) if len(reached) else None,
+            "min_gain_after_reached": float(settled.min()) if len(settled) else None,
+            "gain": float(np.sqrt(np.mean(ref**2) / np.mean(live**2))) if len(live) else None,
+            "worse_than_integrator_s": best * WINDOW_S,
+            "gain_per_window": gains.tolist()}
+
+
 def _level(t_s: np.ndarray, rms: np.ndarray, lo: float, hi: float) -> float:
     sel = (t_s >= lo) & (t_s < hi)
     return float(np.sqrt(np.mean(rms[sel] ** 2))) if np.any(sel) else float("nan")
 
 
-def _plot(path: Path, t_s, rms, first_s, levels) -> None:
+def _plot(path: Path, t_s, rms, first_s, levels, reference=None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -119,6 +181,12 @@ def _plot(path: Path, t_s, rms, first_s, levels) -> None:
     n = len(t_s) // 100 * 100
     ax.plot(t_s[:n].reshape(-1, 100).mean(1), np.sqrt((rms[:n].reshape(-1, 100) ** 2).mean(1)),
             lw=1, label="true residual (0.1 s RMS)")
+    if reference is not None:  # the integrator closed offline on the same phase
+        ref_t, ref = reference  # at the wall time each step was seen live (the plant slips)
+        k = len(ref) // 100 * 100
+        ax.plot(ref_t[:k].reshape(-1, 100).mean(1),
+                np.sqrt((ref[:k].reshape(-1, 100) ** 2).mean(1)), lw=0.8, color="C1",
+                alpha=0.7, label="integrator on the same phase (offline)")
     if first_s is not None:
         ax.axvline(first_s, color="k", ls=":", label=f"first trained filter ({first_s:.1f} s)")
     ax.axhline(levels[0], color="C1", ls="--", label=f"integrator {levels[0]:.1f} nm")
@@ -134,11 +202,26 @@ def _plot(path: Path, t_s, rms, first_s, levels) -> None:
 
 
 def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_dir=".",
-        quiet: bool = False) -> dict:
-    """Run the demo; returns the summary written to ``demo.json``."""
+        quiet: bool = False, wind_change=None, boiling=None, onsets=()) -> dict:
+    """Run the demo; returns the summary written to ``demo.json`` (``wind_change``,
+    ``boiling``, ``onsets``: changing turbulence, :mod:`aopredict.sim.evolving`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    n_wfs = Pupil(n_across=n_across).n_elements
+    pupil = Pupil(n_across=n_across)
+    n_wfs = pupil.n_elements
+    changing = wind_change is not None or boiling is not None or bool(onsets)
+    plant_args = ["--duration-s", str(duration_s + 30)]
+    reference = None
+    if changing:
+        from .plant import frozen_flow_nm
+        if not quiet:
+            print("generating the changing atmosphere ...", flush=True)
+        phase = frozen_flow_nm(pupil, duration_s + 30, 1000.0, wind_change=wind_change,
+                               boiling=boiling, onsets=onsets)
+        np.save(out_dir / "demo_phase.npy", phase)
+        plant_args = ["--phases-npy", str(out_dir / "demo_phase.npy")]
+        reference = integrator_reference(phase, 2.0, 1.51, seed=11)
+        del phase
     # SCHED_FIFO for the daemon where permitted (it warns otherwise): on two shared cores
     # the trainer's solves must never delay a frame. The plant's tag is its step index, so
     # with frame_clock "tag" the daemon sees any frame the plant's camera dropped.
@@ -150,8 +233,8 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
     watch, t0_ns = None, None
     try:
         procs["plant"] = subprocess.Popen(
-            _python("plant", "--loop", loop, "--n-across", str(n_across),
-                    "--duration-s", str(duration_s + 30), "--quiet"),
+            _python("plant", "--loop", loop, "--n-across", str(n_across), *plant_args,
+                    "--quiet"),
             stdout=logs["plant"], stderr=subprocess.STDOUT, preexec_fn=_niced(-10))
         procs["rtc"] = subprocess.Popen(daemon_command(config),
                                         stdout=logs["rtc"], stderr=subprocess.STDOUT)
@@ -200,6 +283,7 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
     if watch is None or t0_ns is None:
         raise RuntimeError("stopped before the first WFS frame")
     t, rms = watch.series()
+    steps = np.concatenate(watch.steps) if watch.steps else np.zeros(0, np.int64)
     t_s = (t - t0_ns) * 1e-9
     first_s = None if watch.first_filter_ns is None else (watch.first_filter_ns - t0_ns) * 1e-9
     end_s = float(t_s[-1])
@@ -229,8 +313,23 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
         "duration_s": end_s,
         "exit_codes": codes,
     }
+    if reference is not None and first_s is not None:
+        first_step = int(steps[np.searchsorted(t, watch.first_filter_ns)]) if np.any(
+            t >= watch.first_filter_ns) else len(reference)
+        summary["against_integrator"] = compare(steps, rms, reference, 1000.0, first_step)
+        summary["changes"] = {
+            "wind_change": None if wind_change is None else vars(wind_change),
+            "boiling": None if boiling is None else vars(boiling),
+            "onsets": [{"start_s": o.start_s, "ramp_s": o.ramp_s, **vars(o.layer)}
+                       for o in onsets]}
+        (out_dir / "demo_phase.npy").unlink(missing_ok=True)
     (out_dir / "demo.json").write_text(json.dumps(summary, indent=2))
-    _plot(out_dir / "demo.png", t_s, rms, first_s, (integrator, predictive))
+    shown = None
+    if reference is not None and len(steps) > 1:
+        order = np.argsort(steps)
+        seen = np.arange(int(steps.max()) + 1)
+        shown = (np.interp(seen, steps[order], t_s[order]), reference[seen])
+    _plot(out_dir / "demo.png", t_s, rms, first_s, (integrator, predictive), shown)
     return summary
 
 
@@ -241,13 +340,19 @@ def add_arguments(parser) -> None:
                         help="WFS elements across the pupil (12: 100 elements)")
     parser.add_argument("--out", default=".", help="where demo.png and demo.json go")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
-
+    from .plant import add_turbulence_arguments
+    # Changing turbulence: the summary then compares the live loop with the integrator.
+    add_turbulence_arguments(parser)
 
 def main(args) -> int:
-    summary = run(args.loop, args.duration_s, args.n_across, args.out, args.quiet)
+    summary = run(args.loop, args.duration_s, args.n_across, args.out, args.quiet,
+                  args.wind_change, args.boiling, args.layer_onset)
     print(json.dumps({k: summary[k] for k in ("first_filter_s", "integrator_residual_nm",
                                               "predictive_residual_nm", "gain", "frames",
                                               "missed_frames", "spike_frames",
                                               "worst_frame_nm")}, indent=2))
+    if "against_integrator" in summary:
+        cmp = summary["against_integrator"]
+        print(json.dumps({k: cmp[k] for k in ("min_gain", "gain", "worse_than_integrator_s")}))
     print(f"wrote {Path(args.out) / 'demo.png'} and {Path(args.out) / 'demo.json'}")
     return 0

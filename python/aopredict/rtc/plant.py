@@ -46,7 +46,8 @@ import time
 
 import numpy as np
 
-from ..sim.atmosphere import PAPER_PROFILE, FrozenFlowAtmosphere, rms_nm, scale_to_rms_nm
+from ..sim.atmosphere import PAPER_PROFILE, FrozenFlowAtmosphere, Layer, rms_nm, scale_to_rms_nm
+from ..sim.evolving import Boiling, EvolvingAtmosphere, LayerOnset, WindChange
 from ..sim.pupil import Pupil
 from .config import add_group_argument, apply_group
 from .signals import stop_on_signals
@@ -108,6 +109,9 @@ class Plant:
     stroke_nm : float, optional
         The DM's stroke: each actuator applies at most ±``stroke_nm`` of its command (it
         saturates); None: no limit.
+    wind_change, boiling, onsets : optional
+        Changing turbulence (:mod:`aopredict.sim.evolving`): with any of them the atmosphere
+        is an :class:`~aopredict.sim.evolving.EvolvingAtmosphere` instead of exact frozen flow.
 
     Attributes
     ----------
@@ -138,7 +142,8 @@ class Plant:
                  lag: float = 2.0, noise_nm: float = 1.51, input_rms_nm: float | None = 2000.0,
                  r0_m: float = 0.2, seed: int = 1, duration_s: float = 60.0,
                  phases_nm: np.ndarray | None = None, drop_fraction: float = 0.0,
-                 stroke_nm: float | None = None):
+                 stroke_nm: float | None = None, wind_change: WindChange | None = None,
+                 boiling: Boiling | None = None, onsets=()):
         if not (np.isfinite(lag) and lag >= 1):
             raise ValueError(f"lag must be ≥ 1 frame, got {lag}")
         if isinstance(drop_fraction, bool) or not (
@@ -158,7 +163,7 @@ class Plant:
         if phases_nm is None:
             self.pupil = Pupil(n_across=n_across)
             self.phases_nm = frozen_flow_nm(self.pupil, duration_s, rate_hz, r0_m, seed,
-                                            input_rms_nm)
+                                            input_rms_nm, wind_change, boiling, onsets)
         else:
             self.pupil = None
             self.phases_nm = np.ascontiguousarray(phases_nm, dtype=np.float32)
@@ -302,8 +307,11 @@ class Plant:
 
 def frozen_flow_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
                    r0_m: float = 0.2, seed: int = 1,
-                   input_rms_nm: float | None = 2000.0) -> np.ndarray:
-    """The paper's §5 open-loop phase: one continuous frozen-flow run (table 1 profile).
+                   input_rms_nm: float | None = 2000.0, wind_change: WindChange | None = None,
+                   boiling: Boiling | None = None, onsets=()) -> np.ndarray:
+    """The paper's §5 open-loop phase: one continuous frozen-flow run (table 1 profile), or,
+    with ``wind_change``, ``boiling`` or ``onsets``, the same profile changing during the run
+    (:class:`~aopredict.sim.evolving.EvolvingAtmosphere`).
 
     Parameters
     ----------
@@ -331,8 +339,13 @@ def frozen_flow_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
     n_frames = int(round(duration_s * rate_hz))
     if n_frames < 1:
         raise ValueError(f"duration_s · rate_hz must be ≥ 1 frame, got {duration_s}, {rate_hz}")
-    atmosphere = FrozenFlowAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
-                                      seed=seed)
+    if wind_change is None and boiling is None and not onsets:
+        atmosphere = FrozenFlowAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
+                                          seed=seed)
+    else:
+        atmosphere = EvolvingAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
+                                        seed=seed, wind_change=wind_change, boiling=boiling,
+                                        onsets=onsets)
     phase = atmosphere.phases_nm(n_frames, dtype=np.float32)
     if input_rms_nm is not None:
         phase = scale_to_rms_nm(phase, input_rms_nm, remove_piston=True).astype(np.float32)
@@ -644,20 +657,84 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stroke-nm", type=float, default=None,
                         help="the DM's stroke: it applies at most ± this per actuator (default: "
                              "no limit)")
+    add_turbulence_arguments(parser)
+    parser.add_argument("--phases-npy", default=None, metavar="PATH",
+                        help="play this open-loop phase instead of the atmosphere: a .npy "
+                             "array (n_frames, n_wfs) in nm, used as given (the run is its "
+                             "length; --duration-s and the atmosphere options are ignored)")
     parser.add_argument("--quiet", action="store_true", help="no status lines")
     parser.add_argument("--unlink", action="store_true",
                         help="remove the plant's wfs and truth segments at exit")
     add_group_argument(parser)
 
 
+def _numbers(text: str, n_min: int, n_max: int, what: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if not n_min <= len(values) <= n_max:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return values
+
+
+def _checked(make, text: str):
+    try:
+        return make()
+    except (ValueError, TypeError) as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+
+
+def _wind_change(text: str) -> WindChange:
+    start, duration, rotation_deg, factor = _numbers(
+        text, 4, 4, "START_S,DURATION_S,ROTATION_DEG,SPEED_FACTOR")
+    return _checked(lambda: WindChange(start, duration, np.radians(rotation_deg), factor), text)
+
+
+def _boiling(text: str) -> Boiling:
+    fraction, tau = _numbers(text, 2, 2, "FRACTION,TAU_S")
+    return _checked(lambda: Boiling(fraction, tau), text)
+
+
+def _onset(text: str) -> LayerOnset:
+    v = _numbers(text, 4, 5, "START_S,CN2_FRACTION,SPEED_MPS,DIRECTION_DEG[,RAMP_S]")
+    return _checked(lambda: LayerOnset(Layer(v[1], v[2], float(np.radians(v[3])), 30.0), v[0],
+                                       v[4] if len(v) == 5 else 0.0), text)
+
+
+def add_turbulence_arguments(parser: argparse.ArgumentParser) -> None:
+    """The changing-turbulence options (:mod:`aopredict.sim.evolving`), shared with
+    ``aopredict demo``."""
+    parser.add_argument("--wind-change", type=_wind_change, default=None,
+                        metavar="START_S,DURATION_S,ROTATION_DEG,SPEED_FACTOR",
+                        help="every layer's wind turns by ROTATION_DEG and its speed is "
+                             "multiplied by SPEED_FACTOR, linearly from START_S over DURATION_S")
+    parser.add_argument("--boiling", type=_boiling, default=None, metavar="FRACTION,TAU_S",
+                        help="a FRACTION of each layer's power renewed with time constant TAU_S")
+    parser.add_argument("--layer-onset", type=_onset, action="append", default=[],
+                        metavar="START_S,CN2_FRACTION,SPEED_MPS,DIRECTION_DEG[,RAMP_S]",
+                        help="a layer (outer scale 30 m) appearing at START_S, ramped over "
+                             "RAMP_S (default 0); CN2_FRACTION relative to the table 1 profile; "
+                             "repeatable")
+
+
 def main(args: argparse.Namespace) -> int:
     """``aopredict plant``: build the plant, run it until done or SIGINT/SIGTERM."""
     apply_group(args.group)
+    phases = None
+    if args.phases_npy is not None:
+        phases = np.load(args.phases_npy, allow_pickle=False)
+        if phases.ndim != 2 or not np.all(np.isfinite(phases)):
+            print(f"aopredict plant: {args.phases_npy}: expected a finite (n_frames, n_wfs) "
+                  f"array, got shape {phases.shape}", file=sys.stderr)
+            return 2
     with stop_on_signals() as stop:
         plant = Plant(loop=args.loop, n_across=args.n_across, rate_hz=args.rate_hz,
                       lag=args.lag, noise_nm=args.noise_nm, input_rms_nm=args.input_rms_nm,
                       r0_m=args.r0_m, seed=args.seed, duration_s=args.duration_s,
-                      drop_fraction=args.drop_fraction, stroke_nm=args.stroke_nm)
+                      drop_fraction=args.drop_fraction, stroke_nm=args.stroke_nm,
+                      wind_change=args.wind_change, boiling=args.boiling,
+                      onsets=args.layer_onset, phases_nm=phases)
         if not args.quiet:
             print(f"plant {args.loop}: {plant.n_wfs} elements, {plant.n_frames} frames at "
                   f"{plant.rate_hz:g} Hz, lag {plant.lag:g}, drop fraction "
