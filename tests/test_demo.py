@@ -60,7 +60,7 @@ def test_integrator_reference_is_the_lag_error_of_the_integrator():
 
 
 def test_compare_counts_the_span_worse_than_the_integrator():
-    from aopredict.rtc.demo import compare
+    from aopredict.robustness.wind import compare
     rate, n = 1000.0, 10000
     steps = np.arange(n)
     reference = np.full(n, 30.0)

@@ -67,6 +67,9 @@ def run(out_dir, quick: bool = False, case: RobustnessCase | None = None) -> dic
         "wind_change_min_gain": turning["min_gain"],
         "wind_change_worse_than_integrator_s": turning["worse_than_integrator_s"],
         "wind_change_gain": turning["gain"],
+        # Once the loop has converged: from the first 1 s window at 3× the integrator on.
+        "wind_change_reached_3x_s": turning["reached_target_s"],
+        "wind_change_min_gain_after_3x": turning["min_gain_after_reached"],
         "runtime_s": time.perf_counter() - t0,
     }
     detail = {"case": case.__dict__, "model_errors": errors, "noise": noise,
@@ -96,6 +99,10 @@ def _nominal_gain(errors: dict) -> float:
     d = errors["delay"]
     k = int(np.argmin(np.abs(np.asarray(d["values"]))))
     return float(d["integrator_rms_nm"][k] / d["predictive_rms_nm"][k])
+
+
+def _maybe(value, fmt: str) -> str:
+    return "never" if value is None else format(value, fmt)
 
 
 def _change(w: dict) -> str:
@@ -140,6 +147,10 @@ def _markdown(results: dict, detail: dict, quick: bool) -> str:
         f"`wind_change_worse_than_integrator_s` |",
         f"| wind change: gain over the run | {results['wind_change_gain']:.2f} | "
         f"`wind_change_gain` |",
+        f"| wind change: s from the first filter to a 3× window, smallest gain from there | "
+        f"{_maybe(results['wind_change_reached_3x_s'], '.0f')} s, "
+        f"{_maybe(results['wind_change_min_gain_after_3x'], '.2f')} | "
+        f"`wind_change_reached_3x_s`, `wind_change_min_gain_after_3x` |",
         "",
         "| noise [nm] | gain |", "|---|---|",
     ]

@@ -7,7 +7,8 @@ the live trainer itself (:class:`~aopredict.rtc.trainer.LiveTrainer`, its defaul
 as a trainer that takes about that long per decision does live; each filter it publishes is
 applied from the next such period on. With exact POL the POL frames ``φ + n`` do not depend
 on the controller, so one pass gives every filter's commands. The integrator runs on the same
-frames; the gain is the ratio of their true residuals.
+frames; the gain is the ratio of their true residuals (:func:`compare`, which the live
+``aopredict demo`` uses too).
 """
 from __future__ import annotations
 
@@ -27,10 +28,12 @@ from .case import RobustnessCase
 #: Blocks (1 s each) per trainer decision: the live trainer's decisions take ~2 s at 100
 #: elements on the 2-core VM (docs/rtc.md).
 DECIDE_EVERY = 2
-#: Windows of the residual series (s): the "worse than the integrator" span is counted in
-#: these, the minimum gain over windows of GAIN_WINDOW_S.
+#: Windows (s) of the comparison with the integrator: the span worse than the integrator is
+#: counted in WINDOW_S, the gain over GAIN_WINDOW_S.
 WINDOW_S = 0.1
 GAIN_WINDOW_S = 1.0
+#: Gain the summary counts from once reached (issue 9's 5-minute target: 3×).
+TARGET_GAIN = 3.0
 
 
 def scenario(duration_s: float) -> WindChange:
@@ -74,15 +77,11 @@ def wind_change(case: RobustnessCase, duration_s: float, change: WindChange | No
         if first is not None:
             command[b:c] = Predictor(current).run(np.ascontiguousarray(pol[b - history:c]))[
                 history:]
-    predictive = _window_rms(phase - loop.applied(command), rate)
-    integrator = _window_rms(phase - loop.applied(pol), rate)
-    t_s = (np.arange(len(predictive)) + 0.5) * WINDOW_S
+    live = _frame_rms(phase - loop.applied(command))
+    integrator = _frame_rms(phase - loop.applied(pol))
     first = n if first is None else first
-    after = t_s >= first / rate
-    per = int(round(GAIN_WINDOW_S / WINDOW_S))
-    k = (np.count_nonzero(after) // per) * per
-    p1 = np.sqrt(np.mean(predictive[after][:k].reshape(-1, per) ** 2, axis=1))
-    i1 = np.sqrt(np.mean(integrator[after][:k].reshape(-1, per) ** 2, axis=1))
+    per = int(round(WINDOW_S * rate))
+    k = n // per * per
     return {
         "duration_s": duration_s, "decide_every_s": chunk / rate,
         "window_s": trainer.window_blocks * trainer.block_frames / rate,
@@ -90,27 +89,50 @@ def wind_change(case: RobustnessCase, duration_s: float, change: WindChange | No
                    "rotation_deg": math.degrees(change.rotation_rad),
                    "speed_factor": change.speed_factor},
         "first_filter_s": first / rate, "published_blocks": published,
-        "t_s": t_s.tolist(), "predictive_rms_nm": predictive.tolist(),
-        "integrator_rms_nm": integrator.tolist(),
-        "min_gain": float(np.min(i1 / p1)) if k else None,
-        "gain": float(np.sqrt(np.mean(integrator[after] ** 2) / np.mean(predictive[after] ** 2)))
-        if k else None,
-        "worse_than_integrator_s": _longest(predictive[after] > integrator[after]) * WINDOW_S,
+        "t_s": ((np.arange(k // per) + 0.5) * WINDOW_S).tolist(),
+        "predictive_rms_nm": np.sqrt(np.mean(live[:k].reshape(-1, per) ** 2, 1)).tolist(),
+        "integrator_rms_nm": np.sqrt(np.mean(integrator[:k].reshape(-1, per) ** 2, 1)).tolist(),
+        **compare(np.arange(n), live, integrator, rate, first),
     }
 
 
-def _window_rms(residual: np.ndarray, rate: float) -> np.ndarray:
-    """RMS (nm) over elements and each WINDOW_S of frames."""
-    per = int(round(WINDOW_S * rate))
-    k = len(residual) // per * per
-    r = residual[:k].astype(np.float64).reshape(-1, per * residual.shape[1])
-    return np.sqrt(np.mean(r**2, axis=1))
+def _frame_rms(residual: np.ndarray) -> np.ndarray:
+    """Per-frame RMS over the elements, piston removed (nm): the demo's measure of the live
+    loop's true residual."""
+    return np.sqrt(np.var(residual.astype(np.float64), axis=1))
 
 
-def _longest(mask: np.ndarray) -> int:
-    """Longest run of True."""
-    best = run = 0
-    for m in mask:
-        run = run + 1 if m else 0
-        best = max(best, run)
-    return best
+def compare(steps: np.ndarray, live_rms: np.ndarray, reference: np.ndarray, rate_hz: float,
+            from_step: int) -> dict:
+    """The live loop against the integrator reference, both per frame, from ``from_step``:
+    the smallest gain over GAIN_WINDOW_S windows and the longest span (s) of WINDOW_S
+    windows where the live residual is above the integrator's."""
+    keep = (steps >= from_step) & (steps < len(reference))
+    per = max(1, int(round(WINDOW_S * rate_hz)))
+    window = (steps[keep] - from_step) // per
+    n = int(window.max()) + 1 if np.any(keep) else 0
+    live = np.zeros(n)
+    ref = np.zeros(n)
+    count = np.bincount(window, minlength=n)
+    np.add.at(live, window, live_rms[keep] ** 2)
+    np.add.at(ref, window, reference[steps[keep]] ** 2)
+    full = count > 0.5 * per  # windows that most frames reached
+    live, ref = np.sqrt(live[full] / count[full]), np.sqrt(ref[full] / count[full])
+    worse = best = 0
+    for above in live > ref:
+        worse = worse + 1 if above else 0
+        best = max(best, worse)
+    g = max(1, int(round(GAIN_WINDOW_S / WINDOW_S)))
+    k = len(live) // g * g
+    gains = (np.sqrt(np.mean(ref[:k].reshape(-1, g) ** 2, 1))
+             / np.sqrt(np.mean(live[:k].reshape(-1, g) ** 2, 1)))
+    reached = np.flatnonzero(gains >= TARGET_GAIN)
+    settled = gains[reached[0]:] if len(reached) else gains[:0]
+    return {"min_gain": float(gains.min()) if len(gains) else None,
+            # From the first window at TARGET_GAIN on (the loop has converged).
+            "target_gain": TARGET_GAIN,
+            "reached_target_s": float(reached[0] * GAIN_WINDOW_S) if len(reached) else None,
+            "min_gain_after_reached": float(settled.min()) if len(settled) else None,
+            "gain": float(np.sqrt(np.mean(ref**2) / np.mean(live**2))) if len(live) else None,
+            "worse_than_integrator_s": best * WINDOW_S,
+            "gain_per_window": gains.tolist()}

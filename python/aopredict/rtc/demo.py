@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .._core import ShmReader
+from ..robustness.wind import compare
 from ..sim.loop import AOLoop
 from ..sim.pupil import Pupil
 from .config import LoopConfig, daemon_command
@@ -34,12 +35,6 @@ from .status import STATUS_FIELDS, read_status
 SETTLE_S = 2.0
 #: The predictive level is measured over this many final seconds.
 FINAL_S = 20.0
-#: Windows (s) of the comparison with the integrator under changing turbulence: the span
-#: worse than the integrator is counted in WINDOW_S, the gain over GAIN_WINDOW_S.
-WINDOW_S = 0.1
-GAIN_WINDOW_S = 1.0
-#: Gain the changing-turbulence summary counts from (issue 9's 5-minute target: 3×).
-TARGET_GAIN = 3.0
 
 
 def _python(*args: str) -> list[str]:
@@ -128,42 +123,6 @@ def integrator_reference(phase_nm: np.ndarray, lag: float, noise_nm: float,
     phase = np.asarray(phase_nm, dtype=np.float32)
     residual = phase - loop.applied(phase + loop.noise(phase.shape))
     return np.sqrt(np.var(residual.astype(np.float64), axis=1))
-
-
-def compare(steps: np.ndarray, live_rms: np.ndarray, reference: np.ndarray, rate_hz: float,
-            from_step: int) -> dict:
-    """The live loop against the integrator reference, both per frame, from ``from_step``:
-    the smallest gain over GAIN_WINDOW_S windows and the longest span (s) of WINDOW_S
-    windows where the live residual is above the integrator's."""
-    keep = (steps >= from_step) & (steps < len(reference))
-    per = max(1, int(round(WINDOW_S * rate_hz)))
-    window = (steps[keep] - from_step) // per
-    n = int(window.max()) + 1 if np.any(keep) else 0
-    live = np.zeros(n)
-    ref = np.zeros(n)
-    count = np.bincount(window, minlength=n)
-    np.add.at(live, window, live_rms[keep] ** 2)
-    np.add.at(ref, window, reference[steps[keep]] ** 2)
-    full = count > 0.5 * per  # windows that most frames reached
-    live, ref = np.sqrt(live[full] / count[full]), np.sqrt(ref[full] / count[full])
-    worse = best = 0
-    for above in live > ref:
-        worse = worse + 1 if above else 0
-        best = max(best, worse)
-    g = max(1, int(round(GAIN_WINDOW_S / WINDOW_S)))
-    k = len(live) // g * g
-    gains = (np.sqrt(np.mean(ref[:k].reshape(-1, g) ** 2, 1))
-             / np.sqrt(np.mean(live[:k].reshape(-1, g) ** 2, 1)))
-    reached = np.flatnonzero(gains >= TARGET_GAIN)
-    settled = gains[reached[0]:] if len(reached) else gains[:0]
-    return {"min_gain": float(gains.min()) if len(gains) else None,
-            # From the first window at TARGET_GAIN on (the loop has converged).
-            "target_gain": TARGET_GAIN,
-            "reached_target_s": float(reached[0] * GAIN_WINDOW_S) if len(reached) else None,
-            "min_gain_after_reached": float(settled.min()) if len(settled) else None,
-            "gain": float(np.sqrt(np.mean(ref**2) / np.mean(live**2))) if len(live) else None,
-            "worse_than_integrator_s": best * WINDOW_S,
-            "gain_per_window": gains.tolist()}
 
 
 def _level(t_s: np.ndarray, rms: np.ndarray, lo: float, hi: float) -> float:
