@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 
 import aopredict as ao
-from aopredict.gram import normal_equations, row_range
+from aopredict.gram import data_matrix, normal_equations, row_range
 from aopredict.solve import truncated, truncated_path
 
 
@@ -21,13 +21,36 @@ def latent_oscillators(n_frames, m, k, noise, seed=0):
     return clean + noise * clean.std() * rng.standard_normal(clean.shape), clean
 
 
-def test_truncated_path_is_truncated_at_each_rank():
+def test_truncated_path_matches_an_explicit_svd_of_the_scaled_data_matrix():
+    """Every rank of the path, with another sensor and λ > 0, against numpy's SVD of D with
+    each column divided by the square root of its penalty weight (an independent route)."""
     w, _ = latent_oscillators(800, 6, 2, 0.3)
-    start, stop = row_range(len(w), 3, 1.0)
-    neq = normal_equations(w, 6, 3, 1.0, start, stop)
-    path = truncated_path(neq, [1, 4, 18, None], 1e-3)
+    acc = 1e3 * np.random.default_rng(5).standard_normal((800, 2))  # other units, other power
+    joined = np.hstack([w, acc])
+    order, lag, lam, weight = 3, 1.0, 1e-3, 0.1
+    start, stop = row_range(len(joined), order, lag)
+    neq = normal_equations(joined, 6, order, lag, start, stop)
+    path = truncated_path(neq, [1, 4, 18, None], lam, weight)
+    d, p = data_matrix(joined, 6, order, lag, start, stop)
+    penalty = neq.penalty(weight)
+    scale = np.sqrt(penalty / penalty[0])
+    u, sv, vt = np.linalg.svd(d / scale, full_matrices=False)
     for rank in (1, 4, 18, None):
-        np.testing.assert_allclose(path[rank], truncated(neq, rank, 1e-3), atol=1e-10)
+        k = len(sv) if rank is None else rank
+        gain = sv[:k] / (sv[:k] ** 2 + lam * penalty[0])
+        expected = ((vt[:k].T * gain) @ (u[:, :k].T @ p)).T / scale
+        np.testing.assert_allclose(path[rank], expected, rtol=1e-6, atol=1e-9 * np.abs(
+            expected).max())
+    np.testing.assert_allclose(truncated(neq, 4, lam, weight), path[4])
+
+
+def test_a_sensor_without_power_is_not_scaled_to_nan():
+    w, _ = latent_oscillators(600, 4, 1, 0.3)
+    dead = np.zeros((600, 1))
+    for solver in ("gram", "svd"):
+        filt = ao.fit(w, inputs=dead, order=3, lag=1, rank=3, regularization=0.0,
+                      solver=solver)
+        assert np.isfinite(filt.matrix).all(), solver
 
 
 def test_auto_finds_the_state_dimension_of_a_low_rank_process():

@@ -838,3 +838,22 @@ def test_short_window_must_be_shorter_than_the_window():
     with pytest.raises(ValueError, match="short_window_blocks"):
         LiveTrainer(4, 4, 1.0, window_blocks=10, short_window_blocks=10)
     assert LiveTrainer(4, 4, 1.0, window_blocks=4).short_window_blocks == 0  # default off
+
+
+def test_short_window_sum_is_the_sum_of_its_blocks():
+    """Through blocks leaving the full window, rebuilds and a sequence break, the short
+    window's running sum stays the sum of the newest short_window_blocks training blocks."""
+    trainer = LiveTrainer(3, 3, 1.0, rate_hz=200.0, block_s=1.0, window_blocks=8,
+                          short_window_blocks=3, stability_delay_frames=0.0, stability_gain=0.0)
+    w = ar1(200 * 23, 3, 0.9, seed=2)
+    for k, start in enumerate(range(0, len(w), 200)):
+        trainer.add(w[start:start + 200])
+        if k == 11:
+            trainer.break_sequence()
+        blocks = trainer.block_normal_equations()[:-1]  # training blocks, oldest first
+        if k >= 2:
+            expected = blocks[-3:]
+            total = expected[0]
+            for neq in expected[1:]:
+                total = total + neq
+            assert_neq_close(trainer._short, total, rtol=1e-9)

@@ -77,7 +77,10 @@ def truncated_path(neq: NormalEquations, ranks, regularization: float = 0.0,
     """:func:`truncated` for several ranks from one eigen-decomposition: ``{rank: matrix}``
     (a rank above the number of usable singular values keeps them all)."""
     weights = neq.penalty(input_weight)
-    scale = np.sqrt(weights / weights[0])  # the telemetry's columns are not scaled
+    if not weights[0] > 0:
+        raise np.linalg.LinAlgError("the telemetry has no power: nothing to decompose")
+    # The telemetry's columns are not scaled; a sensor without power (all zeros) neither.
+    scale = np.sqrt(np.where(weights > 0, weights, weights[0]) / weights[0])
     gram = neq.gram / np.outer(scale, scale)
     eigval, eigvec = scipy.linalg.eigh(gram, check_finite=False)
     order = np.argsort(eigval)[::-1]

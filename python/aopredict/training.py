@@ -80,8 +80,9 @@ def fit(
         rank needs ``"zero"`` (or ``"auto"``).
     rank : int, optional
         Keep only the ``rank`` largest singular values of D (truncated SVD, §2.3). Other
-        sensors' columns are scaled by their penalty weight first (``input_weight`` 1: each
-        in units of its own power; see :func:`aopredict.solve.truncated`).
+        sensors' columns are scaled by their penalty weight first (each in units of its own
+        power times the input weight: 1 with a given λ, searched with ``"auto"``; see
+        :func:`aopredict.solve.truncated`).
     blocks : int, optional
         Fit one filter per block of T/blocks frames and average them (§3.3).
     solver : "gram" or "svd"
@@ -351,7 +352,9 @@ class _SvdFit:
         diagonal = np.sum(d**2, axis=0)  # diag(DᵀD)
         weights = penalty_weights(diagonal, order, m_out, input_weight)
         self.telemetry_power = float(weights[0])
-        self.scale = np.sqrt(weights / self.telemetry_power)
+        # As solve.truncated: a sensor without power (all zeros) is not scaled.
+        self.scale = np.sqrt(np.where(weights > 0, weights, self.telemetry_power)
+                             / self.telemetry_power)
         u, self.s, self.vt = scipy.linalg.svd(d / self.scale, full_matrices=False,
                                               lapack_driver="gesdd")
         self.utp = u.T @ p

@@ -140,12 +140,12 @@ def _markdown(results: dict, detail: dict, quick: bool) -> str:
         f"| smallest gain over the training lengths | {results['min_gain_short_training']:.2f} "
         f"| `min_gain_short_training` |",
         f"| wind change ({_change(detail['wind_change'])}): smallest gain over "
-        f"{wind.GAIN_WINDOW_S:g} s windows | {results['wind_change_min_gain']:.2f} | "
+        f"{wind.GAIN_WINDOW_S:g} s windows | {_maybe(results['wind_change_min_gain'], '.2f')} | "
         f"`wind_change_min_gain` |",
         f"| wind change: longest span worse than the integrator | "
         f"{results['wind_change_worse_than_integrator_s']:.1f} s | "
         f"`wind_change_worse_than_integrator_s` |",
-        f"| wind change: gain over the run | {results['wind_change_gain']:.2f} | "
+        f"| wind change: gain over the run | {_maybe(results['wind_change_gain'], '.2f')} | "
         f"`wind_change_gain` |",
         f"| wind change: s from the first filter to a 3× window, smallest gain from there | "
         f"{_maybe(results['wind_change_reached_3x_s'], '.0f')} s, "

@@ -5,7 +5,7 @@ WindChange`). The live system is emulated without shared memory: the POL telemet
 the live trainer itself (:class:`~aopredict.rtc.trainer.LiveTrainer`, its defaults: 60 s and
 10 s windows, stability check) ``DECIDE_EVERY`` blocks at a time, deciding on the newest only
 as a trainer that takes about that long per decision does live; each filter it publishes is
-applied from the next such period on. With exact POL the POL frames ``φ + n`` do not depend
+applied one period after the frames it was decided on (the decision's own time). With exact POL the POL frames ``φ + n`` do not depend
 on the controller, so one pass gives every filter's commands. The integrator runs on the same
 frames; the gain is the ratio of their true residuals (:func:`compare`, which the live
 ``aopredict demo`` uses too).
@@ -65,17 +65,20 @@ def wind_change(case: RobustnessCase, duration_s: float, change: WindChange | No
     current = Filter.identity(m, case.order, case.lag)
     command = pol.copy()  # the identity filter's commands (the integrator)
     history = case.order - 1
-    first, published = None, []
-    for a in range(0, n - chunk, chunk):
+    first, published, pending = None, [], []
+    for a in range(0, n, chunk):
+        if pending and pending[0][0] <= a:  # a filter whose decision is done is in use
+            current = pending.pop(0)[1]
+            first = a if first is None else first
+        # The decision on the frames up to a + chunk takes the next period: its filter is in
+        # use from a + 2·chunk on, as that of a live trainer deciding every period would be.
         for decision in trainer.add(pol[a:a + chunk]):
             if decision.published:
-                current = decision.filter
+                pending.append((a + 2 * chunk, decision.filter))
                 published.append(decision.block)
-        b, c = a + chunk, min(a + 2 * chunk, n)
-        if published and first is None:
-            first = b
         if first is not None:
-            command[b:c] = Predictor(current).run(np.ascontiguousarray(pol[b - history:c]))[
+            b = min(a + chunk, n)
+            command[a:b] = Predictor(current).run(np.ascontiguousarray(pol[a - history:b]))[
                 history:]
     live = _frame_rms(phase - loop.applied(command))
     integrator = _frame_rms(phase - loop.applied(pol))
@@ -116,16 +119,20 @@ def compare(steps: np.ndarray, live_rms: np.ndarray, reference: np.ndarray, rate
     count = np.bincount(window, minlength=n)
     np.add.at(live, window, live_rms[keep] ** 2)
     np.add.at(ref, window, reference[steps[keep]] ** 2)
-    full = count > 0.5 * per  # windows that most frames reached
+    full = count > 0.5 * per  # windows that most frames reached; the others are gaps
+    index = np.flatnonzero(full)
     live, ref = np.sqrt(live[full] / count[full]), np.sqrt(ref[full] / count[full])
     worse = best = 0
-    for above in live > ref:
-        worse = worse + 1 if above else 0
+    for i, above in enumerate(live > ref):
+        contiguous = i > 0 and index[i] == index[i - 1] + 1
+        worse = (worse + 1 if contiguous else 1) if above else 0
         best = max(best, worse)
+    # Gain windows of g consecutive 0.1 s windows, only those with none missing.
     g = max(1, int(round(GAIN_WINDOW_S / WINDOW_S)))
-    k = len(live) // g * g
-    gains = (np.sqrt(np.mean(ref[:k].reshape(-1, g) ** 2, 1))
-             / np.sqrt(np.mean(live[:k].reshape(-1, g) ** 2, 1)))
+    group = index // g
+    groups = [k for k in np.unique(group) if np.count_nonzero(group == k) == g]
+    gains = np.array([np.sqrt(np.mean(ref[group == k] ** 2) / np.mean(live[group == k] ** 2))
+                      for k in groups])
     reached = np.flatnonzero(gains >= TARGET_GAIN)
     settled = gains[reached[0]:] if len(reached) else gains[:0]
     return {"min_gain": float(gains.min()) if len(gains) else None,

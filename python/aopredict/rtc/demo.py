@@ -237,6 +237,7 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
         for f in logs.values():
             f.close()
         remove_loop(loop)
+        (out_dir / "demo_phase.npy").unlink(missing_ok=True)  # the plant has it in memory
     if not quiet:
         print()
     if watch is None or t0_ns is None:
@@ -281,7 +282,6 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
             "boiling": None if boiling is None else vars(boiling),
             "onsets": [{"start_s": o.start_s, "ramp_s": o.ramp_s, **vars(o.layer)}
                        for o in onsets]}
-        (out_dir / "demo_phase.npy").unlink(missing_ok=True)
     (out_dir / "demo.json").write_text(json.dumps(summary, indent=2))
     shown = None
     if reference is not None and len(steps) > 1:

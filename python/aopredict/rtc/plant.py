@@ -348,7 +348,11 @@ def frozen_flow_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
                                         onsets=onsets)
     phase = atmosphere.phases_nm(n_frames, dtype=np.float32)
     if input_rms_nm is not None:
-        phase = scale_to_rms_nm(phase, input_rms_nm, remove_piston=True).astype(np.float32)
+        # Scaled on the frames before the first layer appears: an onset adds turbulence.
+        before = min([int(o.start_s * rate_hz) for o in onsets] + [n_frames])
+        reference = phase[:before] if before >= 1 else phase
+        factor = input_rms_nm / rms_nm(reference, remove_piston=True)
+        phase = (phase * np.float32(factor)).astype(np.float32)
     return phase
 
 

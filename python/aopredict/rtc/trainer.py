@@ -292,6 +292,7 @@ class LiveTrainer:
         # The prior and λ of the last stabilised filter published (None: none yet).
         self._stable: tuple[str, float] | None = None
         self._explored = 0  # n_blocks when both priors were last searched
+        self._lowered = 0  # n_blocks when a λ √10 below the remembered one was last tried
         # The current block: a buffer for the run being received, and the closed runs.
         self._buf = np.empty((self.context + self.block_frames, self.m))
         self._fill = 0  # frames in _buf (carried frames included)
@@ -472,9 +473,15 @@ class LiveTrainer:
         if self.short_window_blocks and n_train > self.short_window_blocks \
                 and self._short is not None:
             windows.append(("short", self._short, self._short_blocks))
+        tuned, failure = [], None
+        for name, total, blocks in windows:  # a window that fails leaves the other
+            try:
+                tuned.append((self._tune(tune, total, name), total, blocks))
+            except np.linalg.LinAlgError as exc:
+                failure = exc
         try:
-            tuned = [(self._tune(tune, total, name), total, blocks)
-                     for name, total, blocks in windows]
+            if not tuned:
+                raise failure
             (_, lam, prior), total, blocks = min(tuned, key=lambda c: c[0][0])
             self._window = "short" if total is self._short else "full"
             matrix = solve(total, lam, None, prior=prior)
@@ -583,6 +590,10 @@ class LiveTrainer:
         so that a prior chosen once (say toward the integrator, where the stable λ leaves
         little gain) is not kept for good when the other would now do better."""
         total = self._short if self._window == "short" else self._sum  # the candidate's window
+        # Counted in blocks, not by block index: a trainer behind decides on some blocks only.
+        lower_first = self.n_blocks - self._lowered >= STABILITY_LOWER_EVERY
+        if lower_first:
+            self._lowered = self.n_blocks
 
         def solve_at(lam, prior):
             return self._make(solve(total, lam, None, prior=prior), regularization=lam,
@@ -593,14 +604,13 @@ class LiveTrainer:
                 lambda lam: solve_at(lam, prior), self._log_lam[self._window, prior],
                 self.stability,
                 remembered=remembered, bisections=STABILITY_BISECTIONS,
-                lower_first=self.n_blocks % STABILITY_LOWER_EVERY == 0)
+                lower_first=lower_first)
 
         if self._stable is None:
             self._explored = self.n_blocks
             return {prior: search(prior, None) for prior in PRIORS}
         prior, lam = self._stable
         found = {prior: search(prior, lam)}  # its bisection, if the remembered λ fails
-        # Counted in blocks, not by block index: a trainer behind decides on some blocks only.
         explore = self.n_blocks - self._explored >= STABILITY_LOWER_EVERY
         if explore or found[prior][0] is None or found[prior][1] > lam:
             self._explored = self.n_blocks
@@ -1119,9 +1129,14 @@ def _short_blocks(short_window_s: float | None, window_s: float, interval_s: flo
     off or not shorter than the window."""
     if short_window_s is None:
         return None
+    if not (math.isfinite(short_window_s) and short_window_s >= 0):
+        raise ValueError(f"short_window_s must be a finite number ≥ 0, got {short_window_s!r}")
     blocks = int(round(short_window_s / interval_s))
     window = max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s)))
-    return blocks if MIN_TRAIN_BLOCKS <= blocks < window else 0
+    if blocks and not MIN_TRAIN_BLOCKS <= blocks < window:
+        raise ValueError(f"short_window_s = {short_window_s:g} s is {blocks} blocks: it must be "
+                         f"0 or {MIN_TRAIN_BLOCKS}–{window - 1} blocks (shorter than window_s)")
+    return blocks
 
 
 def _identifier(status: dict, width: int, n_wfs: int, pol_delay: float, rate_hz: float,

@@ -102,6 +102,10 @@ class LayerOnset:
         _finite(self.start_s, "start_s", 0.0)
         _finite(self.ramp_s, "ramp_s", 0.0)
         _finite(self.layer.cn2_fraction, "cn2_fraction", 0.0, strict=True)
+        _finite(self.layer.speed_mps, "speed_mps", 0.0)
+        _finite(self.layer.direction_rad, "direction_rad")
+        if not self.layer.outer_scale_m > 0:  # inf (Kolmogorov) is allowed
+            raise ValueError(f"outer_scale_m must be > 0, got {self.layer.outer_scale_m!r}")
 
     def envelope(self, t_s: np.ndarray) -> np.ndarray:
         t = np.asarray(t_s, dtype=float) - self.start_s
@@ -170,6 +174,8 @@ class EvolvingAtmosphere:
         self.element_average = bool(element_average)
         self.max_frequency_per_m = float(max_frequency_per_m or 3.0 / self.pupil.pitch_m)
         total = fractions.sum()
+        for la in self.layers:
+            LayerOnset(la, 0.0)  # the same checks of speed, direction and outer scale
         all_layers = self.layers + tuple(o.layer for o in self.onsets)
         self.layer_r0_m = np.array([self.r0_m * (la.cn2_fraction / total) ** (-3 / 5)
                                     for la in all_layers])
@@ -181,6 +187,9 @@ class EvolvingAtmosphere:
             rng = np.random.default_rng(key)
             largest = 4.0 * max(la.outer_scale_m if math.isfinite(la.outer_scale_m) else 0.0,
                                 extent)
+            if not self.max_frequency_per_m > 1.0 / largest:
+                raise ValueError(f"max_frequency_per_m must exceed 1/{largest:g} m, got "
+                                 f"{self.max_frequency_per_m!r}")
             self._waves.append(self._layer_waves(la, r0, 1.0 / largest, int(radial_cells),
                                                  int(angular_cells), rng))
 
