@@ -74,3 +74,9 @@ def test_compare_counts_the_span_worse_than_the_integrator():
     missing = steps % 7 != 0  # frames the watcher never saw are left out, not counted as 0
     assert compare(steps[missing], live[missing], reference, rate, 1000)[
         "worse_than_integrator_s"] == pytest.approx(1.5)
+    # A gap of 2 s (the watcher lost them): no span across it, times still in seconds.
+    seen = (steps < 2000) | (steps >= 4000)
+    slow = np.where(steps < 5000, 45.0, 10.0)  # above the integrator until 5 s
+    gapped = compare(steps[seen], slow[seen], reference, rate, 1000)
+    assert gapped["worse_than_integrator_s"] == pytest.approx(1.0)  # 4–5 s, not 1–5 s
+    assert gapped["reached_target_s"] == pytest.approx(4.0)  # the window at 5 s from 1 s

@@ -108,8 +108,10 @@ def _frame_rms(residual: np.ndarray) -> np.ndarray:
 def compare(steps: np.ndarray, live_rms: np.ndarray, reference: np.ndarray, rate_hz: float,
             from_step: int) -> dict:
     """The live loop against the integrator reference, both per frame, from ``from_step``:
-    the smallest gain over GAIN_WINDOW_S windows and the longest span (s) of WINDOW_S
-    windows where the live residual is above the integrator's."""
+    the smallest gain over GAIN_WINDOW_S windows, the first of them at TARGET_GAIN (s after
+    ``from_step``) and the smallest gain from there, and the longest span (s) of WINDOW_S
+    windows where the live residual is above the integrator's. Windows that most frames did
+    not reach are gaps: no span runs across one, and no gain window holds one."""
     keep = (steps >= from_step) & (steps < len(reference))
     per = max(1, int(round(WINDOW_S * rate_hz)))
     window = (steps[keep] - from_step) // per
@@ -138,7 +140,8 @@ def compare(steps: np.ndarray, live_rms: np.ndarray, reference: np.ndarray, rate
     return {"min_gain": float(gains.min()) if len(gains) else None,
             # From the first window at TARGET_GAIN on (the loop has converged).
             "target_gain": TARGET_GAIN,
-            "reached_target_s": float(reached[0] * GAIN_WINDOW_S) if len(reached) else None,
+            "reached_target_s": float(groups[reached[0]] * GAIN_WINDOW_S) if len(reached)
+            else None,
             "min_gain_after_reached": float(settled.min()) if len(settled) else None,
             "gain": float(np.sqrt(np.mean(ref**2) / np.mean(live**2))) if len(live) else None,
             "worse_than_integrator_s": best * WINDOW_S,
