@@ -18,6 +18,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -166,6 +167,10 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
     ``boiling``, ``onsets``: changing turbulence, :mod:`aopredict.sim.evolving`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C stops everything even when the demo inherited SIGINT ignored (a background
+        # job of a non-interactive shell): the children stop on it, and so must the demo.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     pupil = Pupil(n_across=n_across)
     n_wfs = pupil.n_elements
     changing = wind_change is not None or boiling is not None or bool(onsets)
