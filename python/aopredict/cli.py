@@ -80,6 +80,12 @@ def main(argv=None) -> int:
     _hook(train, "trainer")
     _hook(sub.add_parser("shm", help="list, show or remove shared-memory segments"), "shm_tool")
 
+    from . import offline
+    offline.add_fit_arguments(sub.add_parser(
+        "fit", help="train a filter from telemetry files (FITS, .npy, AOT)"))
+    offline.add_evaluate_arguments(sub.add_parser(
+        "evaluate", help="integrator against predictive filter on telemetry files"))
+
     paper = sub.add_parser("paper", help="reproduce every result of Guyon & Males (2017)")
     paper.add_argument("--out", required=True, help="output directory for figures and results")
     paper.add_argument("--quick", action="store_true", help="shorter sequences, every step")

@@ -1,6 +1,6 @@
 """Exceptions raised by aopredict."""
 
-__all__ = ["FilterError"]
+__all__ = ["FilterError", "TelemetryFileError"]
 
 
 class FilterError(ValueError):
@@ -9,3 +9,9 @@ class FilterError(ValueError):
     A subclass of `ValueError`, so that callers that validate any input with
     ``except ValueError`` also catch it.
     """
+
+
+class TelemetryFileError(ValueError):
+    """A telemetry file is unreadable, malformed, or holds values that cannot be frames.
+
+    The message names the file and the field (an HDU, an AOT attribute, the mask)."""

@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import scipy.linalg
+from tqdm.auto import tqdm
 
 from .filter import Filter, average
 from .gram import NormalEquations, data_matrix, normal_equations, penalty_weights, row_range
@@ -48,6 +49,7 @@ def fit(
     rank: int | None = None,
     blocks: int | None = None,
     solver: str = "gram",
+    progress: bool = False,
 ) -> Filter:
     """Train a predictive filter on telemetry.
 
@@ -129,12 +131,17 @@ def fit(
         )
 
     problem = _Problem(w, m_out, order, lag, solver, rank)
+    bar = tqdm(desc="fit", unit="solve", disable=not (progress and auto), leave=False)
+    problem.tick = bar.update
     input_weight, chosen = 1.0, priors[0]
     fusion = m_in > m_out
     if auto:
         split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
         problem.rank_search = rank is None and prior == "auto" and q <= RANK_SEARCH_MAX_Q
-        candidates = problem.tune(start, split, stop, n_blocks, priors)
+        try:
+            candidates = problem.tune(start, split, stop, n_blocks, priors)
+        finally:
+            bar.close()
         _, regularization, input_weight, chosen, found_rank = min(candidates,
                                                                   key=lambda c: c[0])
         if found_rank is not None:  # a truncated SVD won
@@ -192,6 +199,7 @@ class _Problem:
         self.w, self.m_out, self.order, self.lag = w, m_out, order, lag
         self.solver, self.rank = solver, rank
         self.rank_search = False  # tune() also tries truncated SVDs (fit sets it)
+        self.tick = lambda: None  # called once per solve of the search (a progress bar)
         self._neqs: dict[tuple[int, int], NormalEquations] = {}
 
     def normal_equations(self, start: int, stop: int) -> NormalEquations:
@@ -244,6 +252,7 @@ class _Problem:
             fits = {}
 
             def residual(lam, input_weight=1.0, prior="zero"):
+                self.tick()
                 if input_weight not in fits:
                     fits[input_weight] = [_SvdFit(self.w, self.m_out, self.order, self.lag, a, b,
                                                   input_weight) for a, b in parts]
@@ -265,6 +274,7 @@ class _Problem:
             def residual(lam, input_weight=1.0, prior="zero"):
                 key = (lam, input_weight)
                 if key not in scores:
+                    self.tick()
                     if self.rank is None:
                         sols = [tikhonov_priors(n, lam, input_weight, priors) for n in neqs]
                         mats = {p: sum(wt * s[p] for wt, s in zip(weights, sols)) for p in priors}
@@ -276,6 +286,7 @@ class _Problem:
                 return scores[key][prior]
 
             def rank_path(ranks, input_weight):
+                self.tick()
                 return [truncated_path(n, ranks, 0.0, input_weight) for n in neqs]
 
             def held_out(f):

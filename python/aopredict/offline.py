@@ -1,0 +1,203 @@
+"""``aopredict fit`` and ``aopredict evaluate``: train and score filters on telemetry files.
+
+Neither touches a running loop: they read files (FITS cubes, ``.npy``, AOT) and write a filter
+file, or ``evaluate.json`` and ``evaluate.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+
+import numpy as np
+
+from . import telemetry_files
+from .errors import FilterError, TelemetryFileError
+from .evaluation import evaluate
+from .filter import Filter
+from .training import fit
+
+__all__ = ["add_fit_arguments", "add_evaluate_arguments", "fit_main", "evaluate_main"]
+
+#: Default fraction of the frames ``evaluate --order/--lag`` holds out (the most recent).
+HOLDOUT_FRACTION = 0.25
+
+
+def _files_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("telemetry", nargs="+", metavar="TELEMETRY",
+                   help="FITS cubes, .npy arrays or AOT files, consecutive pieces of one "
+                        "sequence (POL for cubes; AOT: rebuilt from measurements and commands)")
+    p.add_argument("--inputs", nargs="+", metavar="FILE",
+                   help="other sensors' cubes, one per telemetry file (sensor fusion, §3.5)")
+    p.add_argument("--time-axis", type=int, default=0,
+                   help="numpy axis of time in cubes (default 0: the last FITS axis)")
+    p.add_argument("--hdu", default=None,
+                   help="FITS extension of the cube (default: the first with data)")
+    p.add_argument("--mask", default=None,
+                   help="FITS or .npy boolean map of one frame: the valid values")
+    p.add_argument("--loop", type=int, default=None, help="AOT: control loop index")
+    p.add_argument("--delay", type=float, default=None,
+                   help="AOT: command-to-WFS delay [frames] for POL (default: the file's)")
+    p.add_argument("--im-sign", type=float, choices=(1.0, -1.0), default=1.0,
+                   help="AOT: +1 when the IM is the WFS response to a command (the standard), "
+                        "-1 for s = phi - IM u")
+    p.add_argument("--rate-hz", type=float, default=None,
+                   help="frame rate (default: the file's, when it states one)")
+
+
+def _fit_arguments(p: argparse.ArgumentParser, required: bool) -> None:
+    p.add_argument("--order", type=int, required=required, help="frames in the history")
+    p.add_argument("--lag", type=float, required=required,
+                   help="frames ahead to predict (fractional allowed)")
+    p.add_argument("--regularization", default="auto",
+                   help='"auto" (default) or Tikhonov lambda relative to mean diag(DtD)')
+    p.add_argument("--prior", default="auto", choices=("auto", "zero", "integrator"))
+    p.add_argument("--rank", type=int, default=None, help="truncated SVD rank")
+    p.add_argument("--solver", default="gram", choices=("gram", "svd"))
+
+
+def add_fit_arguments(p: argparse.ArgumentParser) -> None:
+    _files_arguments(p)
+    _fit_arguments(p, required=True)
+    p.add_argument("-o", "--output", required=True, help="filter FITS file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=fit_main)
+
+
+def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
+    _files_arguments(p)
+    p.add_argument("--filter", default=None,
+                   help="a trained filter file: scored on every frame")
+    _fit_arguments(p, required=False)
+    p.add_argument("--holdout", type=float, default=HOLDOUT_FRACTION,
+                   help="with --order/--lag: train on the oldest frames and score on this "
+                        f"most recent fraction (default {HOLDOUT_FRACTION})")
+    p.add_argument("--out", default=".", help="directory for evaluate.json and evaluate.png")
+    p.set_defaults(func=evaluate_main)
+
+
+def _mask(path):
+    if path is None:
+        return None
+    try:
+        if str(path).lower().endswith(".npy"):
+            mask = np.load(path, allow_pickle=False)
+        else:
+            from astropy.io import fits
+            mask = fits.getdata(path)
+    except (OSError, ValueError, TypeError) as exc:
+        raise TelemetryFileError(f"{path}: mask: not readable ({exc})") from None
+    mask = np.asarray(mask)
+    if mask.dtype != bool:
+        if not np.isin(mask, (0, 1)).all():
+            raise TelemetryFileError(f"{path}: mask: must hold only 0 and 1 (or booleans)")
+        mask = mask.astype(bool)
+    return mask
+
+
+def _read(args):
+    """(frames, inputs or None, Telemetry) from the command line's files."""
+    hdu = args.hdu
+    if hdu is not None and hdu.lstrip("-").isdigit():
+        hdu = int(hdu)
+    tel = telemetry_files.load(args.telemetry, time_axis=args.time_axis, hdu=hdu,
+                               mask=_mask(args.mask), loop=args.loop, delay=args.delay,
+                               im_sign=args.im_sign)
+    inputs = None
+    if args.inputs:
+        if len(args.inputs) != len(args.telemetry):
+            raise TelemetryFileError(f"--inputs: {len(args.inputs)} files for "
+                                     f"{len(args.telemetry)} telemetry files")
+        inputs = telemetry_files.load(args.inputs, time_axis=args.time_axis).frames
+        if len(inputs) != len(tel.frames):
+            raise TelemetryFileError(f"--inputs: {len(inputs)} frames, the telemetry has "
+                                     f"{len(tel.frames)}")
+    if args.rate_hz is not None:
+        tel.rate_hz = args.rate_hz
+    return tel.frames, inputs, tel
+
+
+def _regularization(value):
+    if value == "auto":
+        return value
+    try:
+        return float(value)
+    except ValueError:
+        raise ValueError(f'--regularization must be "auto" or a number, got {value!r}') from None
+
+
+def _train(frames, inputs, args) -> Filter:
+    t0 = time.perf_counter()
+    print(f"fitting order {args.order}, lag {args.lag:g} on {len(frames)} frames of "
+          f"{frames.shape[1]} values{'' if inputs is None else f' + {inputs.shape[1]} inputs'}",
+          file=sys.stderr, flush=True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        filt = fit(frames, order=args.order, lag=args.lag, inputs=inputs,
+                   regularization=_regularization(args.regularization), prior=args.prior,
+                   rank=args.rank, solver=args.solver, progress=True)
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    print(f"fit took {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return filt
+
+
+def _describe(filt: Filter) -> str:
+    parts = [f"method {filt.method}", f"order {filt.order}", f"lag {filt.lag:g}"]
+    if filt.method not in ("identity", "least-squares", "truncated-svd"):
+        parts.append(f"lambda {filt.regularization:.3g}")
+    if filt.rank is not None:
+        parts.append(f"rank {filt.rank}")
+    if filt.input_weight is not None:
+        parts.append(f"input weight {filt.input_weight:.3g}")
+    parts.append(f"{filt.n_train} training rows")
+    return ", ".join(parts)
+
+
+def _with_delay(filt: Filter, delay) -> Filter:
+    if delay is None:
+        return filt
+    return Filter(filt.matrix, filt.order, filt.lag, regularization=filt.regularization,
+                  rank=filt.rank, n_train=filt.n_train, method=filt.method,
+                  input_weight=filt.input_weight, pol_delay=delay)
+
+
+def fit_main(args) -> int:
+    try:
+        frames, inputs, tel = _read(args)
+        filt = _with_delay(_train(frames, inputs, args), tel.pol_delay)
+        filt.save(args.output, overwrite=args.overwrite)
+    except (TelemetryFileError, FilterError, ValueError, OSError) as exc:
+        print(f"aopredict fit: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.output}: {_describe(filt)}")
+    return 0
+
+
+def evaluate_main(args) -> int:
+    try:
+        if (args.filter is None) == (args.order is None or args.lag is None):
+            raise ValueError("give either --filter FILE or both --order and --lag")
+        frames, inputs, tel = _read(args)
+        if args.filter is not None:
+            filt = Filter.load(args.filter)
+            test, test_inputs, how = frames, inputs, f"filter {args.filter}, every frame"
+        else:
+            if not 0 < args.holdout < 1:
+                raise ValueError(f"--holdout must be in (0, 1), got {args.holdout}")
+            split = len(frames) - int(round(args.holdout * len(frames)))
+            filt = _train(frames[:split], None if inputs is None else inputs[:split], args)
+            test = frames[split:]
+            test_inputs = None if inputs is None else inputs[split:]
+            how = f"trained on frames [0, {split}), scored on [{split}, {len(frames)})"
+        result = evaluate(test, filt, inputs=test_inputs, rate_hz=tel.rate_hz)
+        paths = result.save(args.out)
+    except (TelemetryFileError, FilterError, ValueError, OSError) as exc:
+        print(f"aopredict evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(f"{how}: {_describe(filt)}")
+    print(f"integrator RMS {result.integrator_rms:.5g}, predictive RMS "
+          f"{result.predictive_rms:.5g}, gain {result.gain:.3g}x over {result.n_frames} frames")
+    print(f"wrote {', '.join(paths)}")
+    return 0
