@@ -49,7 +49,7 @@ def test_files_are_joined_in_order(tmp_path):
     w = np.random.default_rng(2).standard_normal((30, 6))
     np.save(tmp_path / "a.npy", w[:10])
     fits.writeto(tmp_path / "b.fits", w[10:])
-    tel = telemetry_files.load([tmp_path / "a.npy", tmp_path / "b.fits"], progress=False)
+    tel = telemetry_files.load([tmp_path / "a.npy", tmp_path / "b.fits"])
     np.testing.assert_array_equal(tel.frames, w)
     assert tel.rate_hz is None and tel.pol_delay is None
 
@@ -87,7 +87,7 @@ def test_bad_cubes_are_refused_naming_file_and_field(tmp_path, case, field):
     elif case == "time_axis":
         fits.writeto(path, np.ones((4, 5)))
     with pytest.raises(TelemetryFileError, match=field) as info:
-        telemetry_files.load(path, progress=False, time_axis=3 if case == "time_axis" else 0)
+        telemetry_files.load(path, time_axis=3 if case == "time_axis" else 0)
     assert str(path) in str(info.value)
 
 
@@ -95,9 +95,9 @@ def test_mismatched_widths_and_missing_files_are_refused(tmp_path):
     np.save(tmp_path / "a.npy", np.ones((10, 3)))
     np.save(tmp_path / "b.npy", np.ones((10, 4)))
     with pytest.raises(TelemetryFileError, match="4 values per frame"):
-        telemetry_files.load([tmp_path / "a.npy", tmp_path / "b.npy"], progress=False)
+        telemetry_files.load([tmp_path / "a.npy", tmp_path / "b.npy"])
     with pytest.raises(TelemetryFileError, match="no such file"):
-        telemetry_files.load([tmp_path / "a.npy", tmp_path / "c.npy"], progress=False)
+        telemetry_files.load([tmp_path / "a.npy", tmp_path / "c.npy"])
     with pytest.raises(TelemetryFileError, match="selects no value"):
         telemetry_files.read_cube(tmp_path / "a.npy", mask=np.zeros(3, bool))
 
@@ -121,18 +121,23 @@ def _closed_loop(n_frames=3000, n_sub=8, n_act=5, delay=2.3, seed=3):
     return w, s, u, im
 
 
-def _write_aot(path, s, u, im, *, delay=2.3, closed=True, framerate=1000.0, drop=None):
+def _write_aot(path, s, u, im, *, delay=2.3, closed=True, framerate=1000.0, drop=None,
+               im_axes=(1, 0, 2), frame_numbers=None):
     n_frames, d_sv = s.shape
     n_sub = d_sv // 2
     tel = aotpy.MainTelescope(uid="tel")
     src = aotpy.NaturalGuideStar(uid="ngs")
+    times = [None, None]
+    if frame_numbers:
+        times = [aotpy.Time(uid=f"t{k}", frame_numbers=list(range(f0, f0 + n_frames)))
+                 for k, f0 in enumerate(frame_numbers)]
     wfs = aotpy.ShackHartmann(
         uid="wfs", source=src, n_valid_subapertures=n_sub,
-        measurements=aotpy.Image("slopes", s.reshape(n_frames, 2, n_sub)))
+        measurements=aotpy.Image("slopes", s.reshape(n_frames, 2, n_sub), time=times[0]))
     dm = aotpy.DeformableMirror(uid="dm", telescope=tel, n_valid_actuators=u.shape[1])
-    fields = dict(commands=aotpy.Image("cmd", u),
+    fields = dict(commands=aotpy.Image("cmd", u, time=times[1]),
                   interaction_matrix=aotpy.Image(
-                      "im", np.transpose(im.reshape(2, n_sub, -1), (1, 0, 2)).copy()),
+                      "im", np.transpose(im.reshape(2, n_sub, -1), im_axes).copy()),
                   framerate=framerate, delay=delay, closed=closed)
     if drop:
         fields[drop] = None
@@ -142,33 +147,64 @@ def _write_aot(path, s, u, im, *, delay=2.3, closed=True, framerate=1000.0, drop
 
 
 def test_aot_pol_recovers_the_open_loop_measurements(tmp_path):
-    w, s, u, im = _closed_loop()
+    w, s, u, im = _closed_loop(n_frames=4000)
+    # A recording that starts with the loop running: the commands before it are unknown.
+    w, s, u = w[1000:], s[1000:], u[1000:]
     _write_aot(tmp_path / "t.fits", s, u, im)
     assert telemetry_files.is_aot(tmp_path / "t.fits")
-    tel = telemetry_files.load(tmp_path / "t.fits", progress=False)
-    assert tel.rate_hz == 1000.0 and tel.pol_delay == 2.3
+    tel = telemetry_files.load(tmp_path / "t.fits")
+    assert tel.rate_hz == 1000.0 and tel.pol_delay == 2.3 and "3 frames dropped" in tel.source
     scale = np.abs(w).max()
-    np.testing.assert_allclose(tel.frames, w, atol=1e-5 * scale)
+    np.testing.assert_allclose(tel.frames, w[3:], atol=1e-5 * scale)
     # A delay wrong by half a frame does not recover it; the other IM sign does not either.
-    wrong = telemetry_files.load(tmp_path / "t.fits", delay=2.8, progress=False).frames
-    assert np.abs(wrong - w).max() > 1e-2 * scale
-    flipped = telemetry_files.load(tmp_path / "t.fits", im_sign=-1.0, progress=False).frames
-    assert np.abs(flipped - w).max() > 1e-2 * scale
+    wrong = telemetry_files.load(tmp_path / "t.fits", delay=2.8).frames
+    assert np.abs(wrong - w[3:]).max() > 1e-2 * scale
+    flipped = telemetry_files.load(tmp_path / "t.fits", im_sign=-1.0).frames
+    assert np.abs(flipped - w[3:]).max() > 1e-2 * scale
+
+
+def test_aot_loop_state_must_be_known(tmp_path):
+    w, s, u, im = _closed_loop(n_frames=400)
+    _write_aot(tmp_path / "t.fits", s, u, im)
+    with fits.open(tmp_path / "t.fits") as hdus:  # the STATUS cell left empty
+        hdus["AOT_LOOPS"].data["STATUS"][0] = ""
+        hdus.writeto(tmp_path / "t.fits", overwrite=True)
+    with pytest.raises(TelemetryFileError, match="closed: the file does not say"):
+        telemetry_files.load(tmp_path / "t.fits")
+    np.testing.assert_allclose(telemetry_files.load(tmp_path / "t.fits", closed=True).frames,
+                               w[3:], atol=1e-5 * np.abs(w).max())
+
+
+def test_aot_interaction_matrix_in_another_axis_order_is_refused(tmp_path):
+    w, s, u, im = _closed_loop(n_frames=200)
+    _write_aot(tmp_path / "t.fits", s, u, im, im_axes=(0, 1, 2))  # (d, s_v, a_v)
+    with pytest.raises(TelemetryFileError, match=r"interaction_matrix: shape \(2, 8, 5\)"):
+        telemetry_files.load(tmp_path / "t.fits")
+
+
+def test_aot_rows_of_different_frames_are_refused(tmp_path):
+    w, s, u, im = _closed_loop(n_frames=200)
+    _write_aot(tmp_path / "t.fits", s, u, im, frame_numbers=(100, 99))
+    with pytest.raises(TelemetryFileError, match="frame numbers differ"):
+        telemetry_files.load(tmp_path / "t.fits")
+    _write_aot(tmp_path / "t.fits", s, u, im, frame_numbers=(100, 100))
+    assert len(telemetry_files.load(tmp_path / "t.fits").frames) == 197
 
 
 def test_aot_open_loop_is_read_as_is(tmp_path):
     w, s, u, im = _closed_loop(n_frames=400)
     _write_aot(tmp_path / "t.fits", w, u, im, closed=False)
-    np.testing.assert_allclose(telemetry_files.load(tmp_path / "t.fits", progress=False).frames,
-                               w, rtol=1e-12)
+    np.testing.assert_allclose(telemetry_files.load(tmp_path / "t.fits").frames, w, rtol=1e-12)
 
 
-def test_aot_without_delay_warns_and_identifies(tmp_path):
+def test_aot_without_delay_is_refused_with_a_hint(tmp_path):
+    """Closed-loop data without a probe cannot verify a delay: the user must give it."""
     w, s, u, im = _closed_loop(n_frames=4000, delay=2.0)
     _write_aot(tmp_path / "t.fits", s, u, im, delay=None)
-    with pytest.warns(UserWarning, match="states no delay"):
-        tel = telemetry_files.load(tmp_path / "t.fits", progress=False)
-    assert tel.pol_delay >= 1.0
+    with pytest.raises(TelemetryFileError, match="delay: not stated.*give --delay"):
+        telemetry_files.load(tmp_path / "t.fits")
+    tel = telemetry_files.load(tmp_path / "t.fits", delay=2.0)
+    np.testing.assert_allclose(tel.frames, w[3:], atol=1e-5 * np.abs(w).max())
 
 
 @pytest.mark.parametrize("drop, field", [("commands", "commands: missing"),
@@ -177,7 +213,7 @@ def test_aot_missing_fields_are_named(tmp_path, drop, field):
     w, s, u, im = _closed_loop(n_frames=200)
     _write_aot(tmp_path / "t.fits", s, u, im, drop=drop)
     with pytest.raises(TelemetryFileError, match=field):
-        telemetry_files.load(tmp_path / "t.fits", progress=False)
+        telemetry_files.load(tmp_path / "t.fits")
 
 
 def test_aot_nan_in_commands_is_refused(tmp_path):
@@ -185,7 +221,7 @@ def test_aot_nan_in_commands_is_refused(tmp_path):
     u[50, 2] = np.nan
     _write_aot(tmp_path / "t.fits", s, u, im)
     with pytest.raises(TelemetryFileError, match="commands: frame 50 holds NaN"):
-        telemetry_files.load(tmp_path / "t.fits", progress=False)
+        telemetry_files.load(tmp_path / "t.fits")
 
 
 # --- evaluation ---
@@ -248,6 +284,29 @@ def test_fit_command_on_aot_records_the_delay(tmp_path):
     assert ao.Filter.load(tmp_path / "f.fits").pol_delay == pytest.approx(2.3)
 
 
+def test_evaluate_perfect_prediction_writes_valid_json(tmp_path):
+    ramp = np.outer(np.arange(500.0), [1.0, 2.0])
+    filt = ao.Filter(np.array([[2.0, 0, -1.0, 0], [0, 2.0, 0, -1.0]]), 2, 1.0)  # exact on a ramp
+    r = evaluate(ramp, filt)
+    assert r.predictive_rms == 0 and r.gain == np.inf
+    r.save(tmp_path)
+    data = json.loads((tmp_path / "evaluate.json").read_text())
+    assert data["gain"] is None and data["gain_per_mode"] == [None, None]
+
+
+def test_evaluate_blocks_give_the_whole_answer():
+    """Scored in blocks of modes: the same as one product over all of them."""
+    w = _ar2(3000, 70, seed=9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        filt = ao.fit(w[:2000], order=3, lag=1.5)
+    r = evaluate(w[2000:], filt)
+    pred = filt.predict(w[2000:])[2:-2]
+    future = 0.5 * w[2000 + 3:-1] + 0.5 * w[2000 + 4:]
+    np.testing.assert_allclose(r.predictive_rms_per_mode, np.sqrt(np.mean((future - pred) ** 2, 0)),
+                               rtol=1e-10)
+
+
 def test_evaluate_command_writes_json_and_png(tmp_path, capsys):
     w = _ar2(8000, 3, seed=7)
     np.save(tmp_path / "t.npy", w)
@@ -277,3 +336,15 @@ def test_commands_refuse_bad_files_with_status_2(tmp_path, capsys):
     assert not (tmp_path / "f.fits").exists()
     assert cli.main(["evaluate", str(tmp_path / "t.npy")]) == 2
     assert "either --filter" in capsys.readouterr().err
+    np.save(tmp_path / "ok.npy", _ar2(1000, 3))
+    assert cli.main(["evaluate", str(tmp_path / "ok.npy"), "--order", "4", "--lag", "1",
+                     "--holdout", "0.01"]) == 2
+    assert "keeps 10 frames to score" in capsys.readouterr().err
+    np.save(tmp_path / "transposed.npy", _ar2(1000, 3).T)
+    assert cli.main(["fit", str(tmp_path / "transposed.npy"), "--order", "2", "--lag", "1",
+                     "-o", str(tmp_path / "f.fits")]) == 2
+    assert "is time the first axis" in capsys.readouterr().err
+    (tmp_path / "exists.fits").write_bytes(b"")
+    assert cli.main(["fit", str(tmp_path / "ok.npy"), "--order", "2", "--lag", "1",
+                     "-o", str(tmp_path / "exists.fits")]) == 2
+    assert "give --overwrite" in capsys.readouterr().err

@@ -24,6 +24,8 @@ __all__ = ["Evaluation", "evaluate"]
 
 #: Welch segment length [frames] of the temporal PSDs (shorter sequences use their length).
 PSD_SEGMENT_FRAMES = 1024
+#: Predicted values scored at a time (memory: a few arrays of T × this many values).
+MODES_PER_BLOCK = 32
 
 
 @dataclasses.dataclass
@@ -70,20 +72,24 @@ class Evaluation:
     n_train: int | None
 
     def summary(self) -> dict:
-        """The scalar results and the per-mode gains, JSON-ready."""
+        """The scalar results and the per-mode gains, JSON-ready (an infinite gain, a
+        perfect prediction, is None)."""
+        def finite(x):
+            return float(x) if np.isfinite(x) else None
         return {
             "integrator_rms": self.integrator_rms, "predictive_rms": self.predictive_rms,
-            "gain": self.gain, "n_frames": self.n_frames, "order": self.order,
+            "gain": finite(self.gain), "n_frames": self.n_frames, "order": self.order,
             "lag": self.lag, "method": self.method, "rate_hz": self.rate_hz,
-            "n_train": self.n_train, "gain_per_mode": self.gain_per_mode.tolist(),
+            "n_train": self.n_train, "gain_per_mode": [finite(g) for g in self.gain_per_mode],
         }
 
-    def save(self, directory, *, title: str = "") -> list[str]:
-        """Write ``evaluate.json`` and ``evaluate.png`` into ``directory``; return the paths."""
+    def save(self, directory, *, title: str = "", extra: dict | None = None) -> list[str]:
+        """Write ``evaluate.json`` (with ``extra`` keys) and ``evaluate.png`` into
+        ``directory``; return the paths."""
         os.makedirs(directory, exist_ok=True)
         paths = [os.path.join(directory, "evaluate.json"), os.path.join(directory, "evaluate.png")]
         with open(paths[0], "w") as f:
-            json.dump(self.summary(), f, indent=1)
+            json.dump({**self.summary(), **(extra or {})}, f, indent=1, allow_nan=False)
         self.plot(paths[1], title=title)
         return paths
 
@@ -146,29 +152,37 @@ def evaluate(telemetry, filt: Filter, *, inputs=None, rate_hz: float | None = No
     if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz}")
     i, f = split_lag(filt.lag)
-    future = (1.0 - f) * w[start + i:stop + i, :m_out]
-    if f > 0:
-        future += f * w[start + i + 1:stop + i + 1, :m_out]
-    predictive = future - filt.predict(w[:, :m_out], None if filt.m_extra == 0
-                                       else w[:, m_out:])[start:stop]
-    integrator = future - w[start:stop, :m_out]
-    rms_i = np.sqrt(np.mean(integrator ** 2, axis=0))
-    rms_p = np.sqrt(np.mean(predictive ** 2, axis=0))
+    fs = 1.0 if rate_hz is None else float(rate_hz)
+    nperseg = min(PSD_SEGMENT_FRAMES, stop - start)
+    blocks = filt.blocks()  # (m_out, order, m_in)
+    sum_i, sum_p = np.zeros(m_out), np.zeros(m_out)
+    psd_w = psd_i = psd_p = 0.0
+    # A few outputs at a time: memory of a few (T, MODES_PER_BLOCK) arrays, not of (T, m_out).
+    for a in range(0, m_out, MODES_PER_BLOCK):
+        b = min(m_out, a + MODES_PER_BLOCK)
+        future = (1.0 - f) * w[start + i:stop + i, a:b]
+        if f > 0:
+            future += f * w[start + i + 1:stop + i + 1, a:b]
+        predictive = future.copy()
+        for j in range(filt.order):
+            predictive -= w[start - j:stop - j] @ blocks[a:b, j, :].T
+        integrator = future - w[start:stop, a:b]
+        sum_i[a:b] = np.sum(integrator ** 2, axis=0)
+        sum_p[a:b] = np.sum(predictive ** 2, axis=0)
+        freq, p = scipy.signal.welch(w[start:stop, a:b], fs=fs, nperseg=nperseg, axis=0)
+        psd_w = psd_w + p.sum(axis=1)
+        psd_i = psd_i + scipy.signal.welch(integrator, fs=fs, nperseg=nperseg, axis=0)[1].sum(axis=1)
+        psd_p = psd_p + scipy.signal.welch(predictive, fs=fs, nperseg=nperseg, axis=0)[1].sum(axis=1)
+    n_rows = stop - start
+    rms_i, rms_p = np.sqrt(sum_i / n_rows), np.sqrt(sum_p / n_rows)
     total_i, total_p = float(np.sqrt(np.mean(rms_i ** 2))), float(np.sqrt(np.mean(rms_p ** 2)))
     with np.errstate(divide="ignore", invalid="ignore"):
         per_mode = np.where(rms_p > 0, rms_i / rms_p, np.where(rms_i > 0, np.inf, 1.0))
-    fs = 1.0 if rate_hz is None else float(rate_hz)
-    nperseg = min(PSD_SEGMENT_FRAMES, stop - start)
-
-    def psd(x):
-        freq, p = scipy.signal.welch(x, fs=fs, nperseg=nperseg, axis=0)
-        return freq, p.mean(axis=1)
-
-    freq, psd_w = psd(w[start:stop, :m_out])
+    psd_w, psd_i, psd_p = psd_w / m_out, psd_i / m_out, psd_p / m_out
     return Evaluation(
         integrator_rms=total_i, predictive_rms=total_p,
         gain=total_i / total_p if total_p > 0 else float("inf"),
         integrator_rms_per_mode=rms_i, predictive_rms_per_mode=rms_p, gain_per_mode=per_mode,
-        frequency=freq, psd_telemetry=psd_w, psd_integrator=psd(integrator)[1],
-        psd_predictive=psd(predictive)[1], n_frames=stop - start, order=filt.order,
+        frequency=freq, psd_telemetry=psd_w, psd_integrator=psd_i,
+        psd_predictive=psd_p, n_frames=n_rows, order=filt.order,
         lag=float(filt.lag), method=filt.method, rate_hz=rate_hz, n_train=filt.n_train)

@@ -6,6 +6,7 @@ file, or ``evaluate.json`` and ``evaluate.png``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
@@ -22,6 +23,11 @@ __all__ = ["add_fit_arguments", "add_evaluate_arguments", "fit_main", "evaluate_
 
 #: Default fraction of the frames ``evaluate --order/--lag`` holds out (the most recent).
 HOLDOUT_FRACTION = 0.25
+#: Fewest predictions ``evaluate`` scores.
+MIN_SCORED = 100
+#: A filter's POL delay and the one the telemetry was rebuilt with may differ by this many
+#: frames before ``evaluate`` warns.
+DELAY_TOLERANCE_FRAMES = 0.2
 
 
 def _files_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,6 +45,8 @@ def _files_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop", type=int, default=None, help="AOT: control loop index")
     p.add_argument("--delay", type=float, default=None,
                    help="AOT: command-to-WFS delay [frames] for POL (default: the file's)")
+    p.add_argument("--loop-state", choices=("closed", "open"), default=None,
+                   help="AOT: whether the loop was closed, for files that do not say")
     p.add_argument("--im-sign", type=float, choices=(1.0, -1.0), default=1.0,
                    help="AOT: +1 when the IM is the WFS response to a command (the standard), "
                         "-1 for s = phi - IM u")
@@ -101,18 +109,30 @@ def _read(args):
     hdu = args.hdu
     if hdu is not None and hdu.lstrip("-").isdigit():
         hdu = int(hdu)
+    closed = None if args.loop_state is None else args.loop_state == "closed"
     tel = telemetry_files.load(args.telemetry, time_axis=args.time_axis, hdu=hdu,
                                mask=_mask(args.mask), loop=args.loop, delay=args.delay,
-                               im_sign=args.im_sign)
+                               im_sign=args.im_sign, closed=closed, progress=True)
+    if len(tel.frames) < tel.frames.shape[1]:
+        raise TelemetryFileError(
+            f"{args.telemetry[0]}: {len(tel.frames)} frames of {tel.frames.shape[1]} values: "
+            f"fewer frames than values per frame; is time the first axis? (--time-axis)")
     inputs = None
     if args.inputs:
         if len(args.inputs) != len(args.telemetry):
             raise TelemetryFileError(f"--inputs: {len(args.inputs)} files for "
                                      f"{len(args.telemetry)} telemetry files")
-        inputs = telemetry_files.load(args.inputs, time_axis=args.time_axis).frames
-        if len(inputs) != len(tel.frames):
-            raise TelemetryFileError(f"--inputs: {len(inputs)} frames, the telemetry has "
-                                     f"{len(tel.frames)}")
+        if telemetry_files.is_aot(args.telemetry[0]):
+            raise TelemetryFileError("--inputs: the frames an AOT file keeps after its delay "
+                                     "cannot be matched to an input cube")
+        pieces = [telemetry_files.load(p, time_axis=args.time_axis).frames for p in args.inputs]
+        for path, tpath, piece in zip(args.inputs, args.telemetry, pieces):
+            n_tel = len(telemetry_files.load(tpath, time_axis=args.time_axis, hdu=hdu,
+                                             mask=_mask(args.mask)).frames)
+            if len(piece) != n_tel:
+                raise TelemetryFileError(f"{path}: {len(piece)} frames, its telemetry file "
+                                         f"{tpath} has {n_tel}")
+        inputs = np.concatenate(pieces) if len(pieces) > 1 else pieces[0]
     if args.rate_hz is not None:
         tel.rate_hz = args.rate_hz
     return tel.frames, inputs, tel
@@ -144,14 +164,17 @@ def _train(frames, inputs, args) -> Filter:
 
 
 def _describe(filt: Filter) -> str:
-    parts = [f"method {filt.method}", f"order {filt.order}", f"lag {filt.lag:g}"]
+    parts = [f"method {filt.method or 'unrecorded'}", f"order {filt.order}", f"lag {filt.lag:g}"]
     if filt.method not in ("identity", "least-squares", "truncated-svd"):
         parts.append(f"lambda {filt.regularization:.3g}")
     if filt.rank is not None:
         parts.append(f"rank {filt.rank}")
     if filt.input_weight is not None:
         parts.append(f"input weight {filt.input_weight:.3g}")
-    parts.append(f"{filt.n_train} training rows")
+    if filt.n_train:
+        parts.append(f"{filt.n_train} training rows")
+    if filt.pol_delay is not None:
+        parts.append(f"POL delay {filt.pol_delay:g} frames")
     return ", ".join(parts)
 
 
@@ -165,7 +188,11 @@ def _with_delay(filt: Filter, delay) -> Filter:
 
 def fit_main(args) -> int:
     try:
+        if os.path.exists(args.output) and not args.overwrite:
+            raise ValueError(f"{args.output} exists: give --overwrite to replace it")
         frames, inputs, tel = _read(args)
+        print(f"telemetry: {len(frames)} frames of {frames.shape[1]} values ({tel.source})",
+              file=sys.stderr)
         filt = _with_delay(_train(frames, inputs, args), tel.pol_delay)
         filt.save(args.output, overwrite=args.overwrite)
     except (TelemetryFileError, FilterError, ValueError, OSError) as exc:
@@ -179,20 +206,37 @@ def evaluate_main(args) -> int:
     try:
         if (args.filter is None) == (args.order is None or args.lag is None):
             raise ValueError("give either --filter FILE or both --order and --lag")
-        frames, inputs, tel = _read(args)
         if args.filter is not None:
-            filt = Filter.load(args.filter)
+            filt = Filter.load(args.filter)  # before the files: a bad filter costs no read
+        frames, inputs, tel = _read(args)
+        print(f"telemetry: {len(frames)} frames of {frames.shape[1]} values ({tel.source})",
+              file=sys.stderr)
+        if args.filter is not None:
+            if filt.m_extra and inputs is None:
+                raise ValueError(f"{args.filter} takes {filt.m_extra} other sensors' values per "
+                                 f"frame: give them with --inputs")
+            if (filt.pol_delay is not None and tel.pol_delay is not None
+                    and abs(filt.pol_delay - tel.pol_delay) > DELAY_TOLERANCE_FRAMES):
+                print(f"warning: {args.filter} was trained for a POL delay of "
+                      f"{filt.pol_delay:g} frames, the telemetry was rebuilt with "
+                      f"{tel.pol_delay:g}", file=sys.stderr)
             test, test_inputs, how = frames, inputs, f"filter {args.filter}, every frame"
         else:
             if not 0 < args.holdout < 1:
                 raise ValueError(f"--holdout must be in (0, 1), got {args.holdout}")
             split = len(frames) - int(round(args.holdout * len(frames)))
+            need = args.order + int(np.ceil(args.lag)) + MIN_SCORED
+            if len(frames) - split < need:
+                raise ValueError(f"--holdout {args.holdout} keeps {len(frames) - split} frames to "
+                                 f"score; order {args.order} and lag {args.lag:g} need at least "
+                                 f"{need}")
             filt = _train(frames[:split], None if inputs is None else inputs[:split], args)
             test = frames[split:]
             test_inputs = None if inputs is None else inputs[split:]
             how = f"trained on frames [0, {split}), scored on [{split}, {len(frames)})"
         result = evaluate(test, filt, inputs=test_inputs, rate_hz=tel.rate_hz)
-        paths = result.save(args.out)
+        paths = result.save(args.out, extra={"source": tel.source, "pol_delay": tel.pol_delay,
+                                             "files": tel.paths})
     except (TelemetryFileError, FilterError, ValueError, OSError) as exc:
         print(f"aopredict evaluate: {exc}", file=sys.stderr)
         return 2

@@ -25,7 +25,7 @@ from .errors import TelemetryFileError
 __all__ = ["Telemetry", "aot_pol", "is_aot", "load", "read_cube"]
 
 #: Suffixes read as FITS (AOT files are FITS too).
-FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz")
+FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fz", ".fits.gz", ".fit.gz", ".fits.bz2")
 #: The primary-header keyword that marks an AOT file.
 AOT_KEYWORD = "AOT-VERS"
 
@@ -174,15 +174,18 @@ def _image(path, owner, name, value, ndim):
 
 
 def aot_pol(path, *, loop: int | None = None, delay: float | None = None,
-            im_sign: float = 1.0):
+            im_sign: float = 1.0, closed: bool | None = None):
     """Pseudo-open-loop measurements of one control loop of an AOT file.
 
     The AOT interaction matrix is the WFS response to each actuator, so a closed loop
     measures ``s(t) = w(t) + im_sign·IM·u_applied(t)`` and POL is ``w = s − im_sign·IM·u_applied``,
     ``u_applied(t)`` being the command ``delay`` frames before ``t`` (interpolated between
-    frames; :class:`aopredict.PolReconstructor`). Measurements ``(t, d, s_v)`` and the IM
-    ``(s_v, d, a_v)`` are flattened alike into ``d·s_v`` values. An open loop
-    (``closed = False``) gives the measurements unchanged.
+    frames; :class:`aopredict.PolReconstructor`), ``commands[t]`` the command computed from
+    ``measurements[t]``. Measurements ``(t, d, s_v)`` and the IM ``(s_v, d, a_v)`` are
+    flattened alike into ``d·s_v`` values. The first ``floor(delay) + 1`` frames are dropped:
+    the commands applied during them were sent before the recording began. An open loop gives
+    the measurements unchanged. Constant offsets (``ref_commands``, ``ref_measurements``) are
+    kept: a constant is predicted exactly by any filter that passes the integrator's DC gain.
 
     Parameters
     ----------
@@ -190,16 +193,18 @@ def aot_pol(path, *, loop: int | None = None, delay: float | None = None,
     loop : int, optional
         Index among the file's control loops; needed when it has several.
     delay : float, optional
-        Command-to-measurement delay [frames, ≥ 1]; default the file's ``delay``. When the
-        file states none it is identified from the data (:func:`aopredict.identify`), with a
-        ``UserWarning``: without a probe that estimate is not verified.
+        Command-to-measurement delay [frames, ≥ 1]; default the file's ``delay``. A closed
+        loop whose file states none is refused: closed-loop data without a probe cannot
+        verify a delay (:func:`aopredict.identify`'s estimate is given in the message).
     im_sign : float
         +1 for the AOT definition above; −1 for files whose IM follows the other sign
         (aopredict's own ``s = φ − IM·u``).
+    closed : bool, optional
+        Whether the loop was closed, when the file does not say (its ``closed`` is unset).
 
     Returns
     -------
-    (frames (T, d·s_v), rate_hz or None, delay or None)
+    (frames (T', d·s_v), rate_hz or None, delay or None, frames dropped)
     """
     try:
         import aotpy
@@ -223,46 +228,67 @@ def aot_pol(path, *, loop: int | None = None, delay: float | None = None,
         _fail(path, "loops", f"no control loop {loop}: the file has {len(loops)}")
     lp = loops[loop]
     name = f"loop {lp.uid!r}"
-    s = _image(path, f"{name}.input_sensor", "measurements", lp.input_sensor.measurements, 3)
-    n_frames = s.shape[0]
-    s = _finite_frames(path, f"{name}.input_sensor.measurements", s.reshape(n_frames, -1))
+    s3 = _image(path, f"{name}.input_sensor", "measurements", lp.input_sensor.measurements, 3)
+    n_frames, d, s_v = s3.shape
+    s = _finite_frames(path, f"{name}.input_sensor.measurements", s3.reshape(n_frames, -1))
     rate = None if lp.framerate is None else float(lp.framerate)
     if rate is not None and not (np.isfinite(rate) and rate > 0):
         _fail(path, f"{name}.framerate", f"must be finite and > 0, got {rate}")
-    if not lp.closed:
-        return s, rate, None
+    state = lp.closed if lp.closed is not None else closed
+    if state is None:
+        _fail(path, f"{name}.closed", "the file does not say whether the loop was closed: give "
+                                      "--loop-state closed or open")
+    if not state:
+        return s, rate, None, 0
     u = _image(path, name, "commands", lp.commands, 2)
     if u.shape[0] != n_frames:
         _fail(path, f"{name}.commands", f"{u.shape[0]} frames, measurements have {n_frames}")
+    _same_frames(path, name, lp.input_sensor.measurements, lp.commands)
     u = _finite_frames(path, f"{name}.commands", u)
     im = _image(path, name, "interaction_matrix", lp.interaction_matrix, 3)
-    d_sv = s.shape[1]
-    if im.shape[2] != u.shape[1] or im.shape[0] * im.shape[1] != d_sv:
-        _fail(path, f"{name}.interaction_matrix", f"shape {im.shape} does not map "
-                                                  f"{u.shape[1]} commands to {d_sv} measurements")
-    im = np.ascontiguousarray(np.transpose(im, (1, 0, 2)).reshape(d_sv, u.shape[1]))
+    if im.shape != (s_v, d, u.shape[1]):
+        _fail(path, f"{name}.interaction_matrix",
+              f"shape {im.shape}, expected (s_v, d, a_v) = {(s_v, d, u.shape[1])} for "
+              f"measurements {s3.shape} and commands {u.shape}")
+    im = np.ascontiguousarray(np.transpose(im, (1, 0, 2)).reshape(d * s_v, u.shape[1]))
     im = _finite_frames(path, f"{name}.interaction_matrix", im)
     if delay is None and lp.delay is not None:
         delay = float(lp.delay)
         if not (np.isfinite(delay) and delay >= 1):
-            _fail(path, f"{name}.delay", f"must be ≥ 1 frame for POL, got {delay}")
+            _fail(path, f"{name}.delay", f"{delay} frames: POL needs a delay of at least 1 frame "
+                                         f"(give --delay to override)")
     if delay is None:
         from .identification import identify
-        found = identify(s, -im_sign * u, interaction_matrix=im)  # s = w − IM·(−im_sign·u)
-        delay = max(1.0, float(found.delay_frames))
-        warnings.warn(f"{path}: {name} states no delay; using {delay:.2f} frames identified "
-                      f"from the data without a probe, which is not verified: give --delay "
-                      f"if you know it", UserWarning, stacklevel=2)
+        try:
+            hint = (f"; aopredict.identify suggests {identify(s, -im_sign * u, interaction_matrix=im).delay_frames:.2f} "
+                    f"frames, which closed-loop data without a probe cannot verify")
+        except ValueError:
+            hint = ""
+        _fail(path, f"{name}.delay", f"not stated{hint}: give --delay FRAMES")
+    drop = int(np.floor(delay)) + 1
+    if n_frames <= drop:
+        _fail(path, f"{name}.input_sensor.measurements", f"{n_frames} frames, fewer than the "
+                                                         f"{drop} the delay needs before POL")
     from .realtime import PolReconstructor
-    pol = PolReconstructor(d_sv, float(delay), np.ascontiguousarray(-im_sign * im, np.float32))
+    pol = PolReconstructor(d * s_v, float(delay), np.ascontiguousarray(-im_sign * im, np.float32))
     previous = np.zeros_like(u, dtype=np.float32)
     previous[1:] = u[:-1]
     frames = pol.run(np.ascontiguousarray(s, np.float32), previous).astype(np.float64)
-    return frames, rate, float(delay)
+    return frames[drop:], rate, float(delay), drop
+
+
+def _same_frames(path, name, measurements, commands):
+    """Refuse measurements and commands that state different frame numbers."""
+    numbers = [list(getattr(getattr(img, "time", None), "frame_numbers", None) or [])
+               for img in (measurements, commands)]
+    if all(numbers) and numbers[0] != numbers[1]:
+        _fail(path, f"{name}.commands.time", "frame numbers differ from the measurements': the "
+                                             "rows are not the same frames")
 
 
 def load(paths, *, time_axis: int = 0, hdu=None, mask=None, loop: int | None = None,
-         delay: float | None = None, im_sign: float = 1.0, progress: bool = True) -> Telemetry:
+         delay: float | None = None, im_sign: float = 1.0, closed: bool | None = None,
+         progress: bool = False) -> Telemetry:
     """Read telemetry files into one sequence of frames.
 
     Every file must be of the same kind (cubes, or AOT) and frame width; they are joined in
@@ -276,19 +302,24 @@ def load(paths, *, time_axis: int = 0, hdu=None, mask=None, loop: int | None = N
     paths = [os.fspath(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
     if not paths:
         raise TelemetryFileError("no telemetry file given")
-    parts, rates, delays = [], set(), set()
+    parts, rates, delays, dropped = [], set(), set(), 0
+    for path in paths:
+        if not os.path.isfile(path):
+            _fail(path, "file", "no such file")
     kinds = {is_aot(p) for p in paths}
     if len(kinds) > 1:
         raise TelemetryFileError("telemetry files mix AOT files and plain cubes: give one kind")
     aot = kinds.pop()
-    for path in tqdm(paths, desc="reading telemetry", unit="file", disable=not progress,
-                     leave=False):
-        if not os.path.isfile(path):
-            _fail(path, "file", "no such file")
+    if aot and (time_axis != 0 or hdu is not None or mask is not None):
+        raise TelemetryFileError("time axis, HDU and mask apply to cubes, not to AOT files")
+    for path in tqdm(paths, desc="reading telemetry", unit="file",
+                     disable=None if progress else True, leave=False):
         if aot:
-            frames, rate, used = aot_pol(path, loop=loop, delay=delay, im_sign=im_sign)
+            frames, rate, used, drop = aot_pol(path, loop=loop, delay=delay, im_sign=im_sign,
+                                               closed=closed)
             rates.add(rate)
             delays.add(used)
+            dropped += drop
         else:
             frames = read_cube(path, time_axis=time_axis, hdu=hdu, mask=mask)
         if parts and frames.shape[1] != parts[0].shape[1]:
@@ -300,6 +331,8 @@ def load(paths, *, time_axis: int = 0, hdu=None, mask=None, loop: int | None = N
     frames = parts[0] if len(parts) == 1 else np.concatenate(parts)
     rate = rates.pop() if rates else None
     used = delays.pop() if len(delays) == 1 else None
-    source = ("AOT pseudo-open loop" + ("" if used is None else f", delay {used:g} frames")
+    source = ("AOT " + ("open loop" if used is None and not dropped else
+                        "pseudo-open loop" + ("" if used is None else f", delay {used:g} frames")
+                        + f", {dropped} frames dropped (the first of each file)")
               if aot else "cube")
     return Telemetry(frames, rate, used, source, paths)

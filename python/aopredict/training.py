@@ -131,7 +131,7 @@ def fit(
         )
 
     problem = _Problem(w, m_out, order, lag, solver, rank)
-    bar = tqdm(desc="fit", unit="solve", disable=not (progress and auto), leave=False)
+    bar = tqdm(desc="fit", unit="solve", disable=None if progress and auto else True, leave=False)
     problem.tick = bar.update
     input_weight, chosen = 1.0, priors[0]
     fusion = m_in > m_out
