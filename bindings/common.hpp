@@ -32,5 +32,7 @@ inline void check_matrix(const Array& a, py::ssize_t rows, py::ssize_t cols, con
 
 // Registers the shared-memory streams and the filter channel (shm.cpp).
 void bind_shm(py::module_& mod);
+// Registers the ImageStreamIO streams (isio.cpp).
+void bind_isio(py::module_& mod);
 
 }  // namespace aopredict_bind

@@ -231,4 +231,5 @@ interaction_matrix : array (m, n_act) or None for the identity (n_act = m).)")
           "of a C++ Predictor on synthetic frames; for benchmarks.");
 
   bind_shm(mod);
+  bind_isio(mod);
 }

@@ -9,6 +9,7 @@ add_library(aopredict_core STATIC
   src/filter_channel.cpp
   src/npy.cpp
   src/frame_stream.cpp
+  src/isio.cpp
   src/command_history.cpp
   src/rtc.cpp
 )

@@ -41,6 +41,8 @@ const char* kUsage =
     "                     [--catch-up-frames N] [--dm-stroke S] [--watchdog-factor X]\n"
     "                     [--probe-rms P] [--probe-seed N]\n"
     "                     [--watchdog-frames N]\n"
+    "                     [--wfs-isio NAME] [--dm-isio NAME] [--wfs-index IDX.npy --wfs-frame-size N]\n"
+    "                     [--isio-owners UID,...] [--isio-groups GID,...] [--isio-world-writable 0|1]\n"
     "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
     "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
@@ -86,6 +88,27 @@ std::vector<float> matrix(const std::map<std::string, std::string>& a, const std
     usage_error("--" + k + " " + it->second + ": shape (" + std::to_string(m.rows) + ", " + std::to_string(m.cols) +
                 "), expected (" + std::to_string(rows) + ", " + std::to_string(cols) + ")");
   return m.data;
+}
+
+// "1000,1001" -> {1000, 1001}; absent: none.
+template <class Id>
+std::vector<Id> ids(const std::map<std::string, std::string>& a, const std::string& k) {
+  std::vector<Id> out;
+  const auto it = a.find(k);
+  if (it == a.end() || it->second.empty()) return out;
+  std::size_t start = 0;
+  while (start <= it->second.size()) {
+    const std::size_t comma = std::min(it->second.find(',', start), it->second.size());
+    const std::string item = it->second.substr(start, comma - start);
+    char* end = nullptr;
+    errno = 0;
+    const long v = std::strtol(item.c_str(), &end, 10);
+    if (errno || item.empty() || *end || v < 0 || v > 0x7fffffffL)
+      usage_error("--" + k + ": not a list of numeric ids: '" + it->second + "'");
+    out.push_back(Id(v));
+    start = comma + 1;
+  }
+  return out;
 }
 
 // RT throttling (sched_rt_runtime_us < period) stops a SCHED_FIFO task for the
@@ -144,7 +167,9 @@ int main(int argc, char** argv) {
                                 "filter-poll-us", "duration-s", "group", "frame-clock", "stall-timeout-ms",
                                 "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
                                 "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke",
-                                "watchdog-factor", "watchdog-frames", "probe-rms", "probe-seed"};
+                                "watchdog-factor", "watchdog-frames", "probe-rms", "probe-seed", "wfs-isio",
+                                "dm-isio", "wfs-index", "wfs-frame-size", "isio-owners", "isio-groups",
+                                "isio-world-writable"};
   for (const auto& kv : a) {
     bool ok = false;
     for (const char* k : known) ok = ok || kv.first == k;
@@ -199,6 +224,25 @@ int main(int argc, char** argv) {
     cfg.cm = matrix(a, "cm", n_act, cfg.n_wfs);
   } catch (const aopredict::NpyError& e) {
     usage_error(e.what());
+  }
+  if (a.count("wfs-isio")) cfg.wfs_isio = a["wfs-isio"];
+  if (a.count("dm-isio")) cfg.dm_isio = a["dm-isio"];
+  cfg.isio_policy.owners = ids<uid_t>(a, "isio-owners");
+  cfg.isio_policy.groups = ids<gid_t>(a, "isio-groups");
+  cfg.isio_policy.world_writable = integer(a, "isio-world-writable", 1, 0, 1) == 1;
+  if (a.count("wfs-index")) {
+    cfg.wfs_frame_size = std::uint64_t(integer(a, "wfs-frame-size", 0, 1, max_n));
+    std::vector<float> index;
+    try {
+      index = matrix(a, "wfs-index", 1, cfg.n_wfs);
+    } catch (const aopredict::NpyError& e) {
+      usage_error(e.what());
+    }
+    for (float v : index) {
+      if (!(v >= 0 && v < float(cfg.wfs_frame_size) && v == std::floor(v)))
+        usage_error("--wfs-index: entries must be integers in [0, wfs-frame-size)");
+      cfg.wfs_index.push_back(std::uint32_t(v));
+    }
   }
   const double duration_s = number(a, "duration-s", 0);
 

@@ -1,6 +1,8 @@
 // The real-time controller: per-frame path, filter hand-over, status.
 #include "aopredict/rtc.hpp"
 
+#include "aopredict/isio.hpp"
+
 #include <pthread.h>
 #include <sched.h>
 #include <unistd.h>
@@ -73,6 +75,11 @@ RtcConfig checked(RtcConfig c) {
           "filter must be (n_wfs, order*n_wfs)");
   require(finite_all(c.im) && finite_all(c.cm) && finite_all(c.filter), "matrices must be finite");
   require(c.telemetry_slots >= 2, "telemetry needs >= 2 slots");
+  require(c.wfs_index.empty() || (c.wfs_index.size() == n && !c.wfs_isio.empty()),
+          "wfs_index needs an ImageStreamIO WFS stream and n_wfs entries");
+  for (std::size_t i = 0; i < c.wfs_index.size(); ++i)
+    require(c.wfs_index[i] < c.wfs_frame_size && (i == 0 || c.wfs_index[i] > c.wfs_index[i - 1]),
+            "wfs_index must increase and stay below the frame size");
   require(c.filter_poll_us >= 0 && c.status_period_ms >= 1, "bad helper periods");
   require(c.stall_timeout_ms >= 1, "stall_timeout_ms must be >= 1");
   require(std::isfinite(c.trainer_max_age_s) && c.trainer_max_age_s >= 0, "trainer_max_age_s must be >= 0");
@@ -110,8 +117,15 @@ std::uint64_t ms_to_ns(int ms) { return std::uint64_t(ms) * 1000000ull; }
 Rtc::Streams Rtc::shm_streams(RtcConfig cfg) {
   cfg = checked(std::move(cfg));
   Streams s{cfg, nullptr, nullptr, nullptr};
-  s.wfs = std::make_unique<ShmFrameSource>(cfg.loop, cfg.wfs_stream, std::uint32_t(cfg.n_wfs));
-  s.dm = std::make_unique<ShmFrameSink>(cfg.loop, "dm", std::uint32_t(cfg.n_act), kDmSlots);
+  if (cfg.wfs_isio.empty())
+    s.wfs = std::make_unique<ShmFrameSource>(cfg.loop, cfg.wfs_stream, std::uint32_t(cfg.n_wfs));
+  else
+    s.wfs = std::make_unique<isio::IsioFrameSource>(cfg.wfs_isio, std::uint32_t(cfg.n_wfs), cfg.isio_policy,
+                                                    cfg.wfs_index, cfg.wfs_frame_size);
+  if (cfg.dm_isio.empty())
+    s.dm = std::make_unique<ShmFrameSink>(cfg.loop, "dm", std::uint32_t(cfg.n_act), kDmSlots);
+  else
+    s.dm = std::make_unique<isio::IsioFrameSink>(cfg.dm_isio, std::uint32_t(cfg.n_act), cfg.isio_policy);
   s.telemetry = std::make_unique<ShmFrameSink>(cfg.loop, "telemetry", telemetry_n(cfg), cfg.telemetry_slots);
   return s;
 }

@@ -8,6 +8,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cerrno>
 #include <cstdio>
@@ -120,6 +121,23 @@ std::string check_owner(const struct stat& st) {
 
 }  // namespace
 
+std::string check_file_owner(const struct stat& st, const FileOwnerPolicy& policy) {
+  if (!S_ISREG(st.st_mode)) return "not a regular file";
+  const bool owner_ok = st.st_uid == geteuid() ||
+                        std::find(policy.owners.begin(), policy.owners.end(), st.st_uid) != policy.owners.end() ||
+                        std::find(policy.groups.begin(), policy.groups.end(), st.st_gid) != policy.groups.end();
+  if (!owner_ok)
+    return "owned by uid " + std::to_string(st.st_uid) + " (group " + std::to_string(st.st_gid) +
+           "), neither this process's uid " + std::to_string(geteuid()) +
+           " nor an accepted owner or group (refused: configure the accepted owners)";
+  if ((st.st_mode & 0002) && !policy.world_writable) {
+    char m[16];
+    std::snprintf(m, sizeof m, "%04o", unsigned(st.st_mode & 07777));
+    return std::string("mode ") + m + " lets any user write it, and world-writable files are refused";
+  }
+  return "";
+}
+
 void set_shm_group(long gid) noexcept { g_group.store(gid < 0 ? -1 : gid, std::memory_order_relaxed); }
 long shm_group() noexcept { return g_group.load(std::memory_order_relaxed); }
 unsigned shm_mode() noexcept { return shm_group() >= 0 ? 0660u : 0600u; }
@@ -134,7 +152,7 @@ ShmMapping::ShmMapping(std::string name, void* base, std::size_t size, int fd, d
       guard_(guard_add(base, size)) {}
 
 ShmMapping::ShmMapping(ShmMapping&& o) noexcept
-    : name_(std::move(o.name_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_),
+    : name_(std::move(o.name_)), path_(std::move(o.path_)), base_(std::exchange(o.base_, nullptr)), size_(o.size_),
       fd_(std::exchange(o.fd_, -1)), dev_(o.dev_), ino_(o.ino_), writable_(o.writable_),
       guard_(std::exchange(o.guard_, -1)) {}
 
@@ -154,7 +172,12 @@ std::pair<dev_t, ino_t> shm_segment_id(const std::string& name) noexcept {
   return {st.st_dev, st.st_ino};
 }
 
-bool ShmMapping::replaced() const noexcept { return shm_segment_id(name_) != std::make_pair(dev_, ino_); }
+bool ShmMapping::replaced() const noexcept {
+  if (path_.empty()) return shm_segment_id(name_) != std::make_pair(dev_, ino_);
+  struct stat st {};
+  if (::stat(path_.c_str(), &st) != 0) return true;
+  return std::make_pair(st.st_dev, st.st_ino) != std::make_pair(dev_, ino_);
+}
 
 ShmMapping ShmMapping::create(const std::string& name, std::uint64_t size) {
   const std::string path = "/" + name;
@@ -204,6 +227,33 @@ ShmMapping ShmMapping::open(const std::string& name, std::uint64_t min_size, Acc
   if (base == MAP_FAILED) fail(std::string("cannot map: ") + std::strerror(errno));
   if (access != Access::writer) ::close(fd);
   return ShmMapping(name, base, std::size_t(size), access == Access::writer ? fd : -1, st.st_dev, st.st_ino, rw);
+}
+
+ShmMapping ShmMapping::open_file(const std::string& path, std::uint64_t min_size, Access access,
+                                 const FileOwnerPolicy& policy, const HeaderCheck& check) {
+  const bool rw = access != Access::read_only;
+  const int fd = ::open(path.c_str(), (rw ? O_RDWR : O_RDONLY) | O_CLOEXEC | O_NONBLOCK | O_NOFOLLOW);
+  if (fd < 0) throw ShmError("cannot open " + path + ": " + std::strerror(errno));
+  const auto fail = [&](const std::string& why) {
+    ::close(fd);
+    throw ShmError(path + ": " + why);
+  };
+  struct stat st {};
+  if (fstat(fd, &st) != 0) fail(std::string("cannot stat: ") + std::strerror(errno));
+  if (const std::string why = check_file_owner(st, policy); !why.empty()) fail(why);
+  const std::uint64_t size = std::uint64_t(st.st_size);
+  if (size < min_size) fail("file too small for a header (" + std::to_string(size) + " bytes)");
+  if (check) {
+    std::vector<unsigned char> head(min_size);
+    if (pread(fd, head.data(), head.size(), 0) != ssize_t(head.size())) fail("cannot read the header");
+    if (const std::string why = check(head.data(), size); !why.empty()) fail(why);
+  }
+  void* base = mmap(nullptr, size, rw ? PROT_READ | PROT_WRITE : PROT_READ, MAP_SHARED, fd, 0);
+  if (base == MAP_FAILED) fail(std::string("cannot map: ") + std::strerror(errno));
+  ::close(fd);
+  ShmMapping m(path, base, std::size_t(size), -1, st.st_dev, st.st_ino, rw);
+  m.path_ = path;
+  return m;
 }
 
 void ShmMapping::lock_writer(std::size_t holder_pid_offset) {

@@ -63,6 +63,15 @@ struct RtcConfig {
   std::vector<float> cm;      // (n_act, n_wfs) row-major; empty: identity
   std::vector<float> filter;  // (n_wfs, order*n_wfs) row-major; empty: identity (unity-gain integrator)
   std::string wfs_stream = "wfs";
+  // ImageStreamIO streams instead of aopredict's own (docs/design.md,
+  // "ImageStreamIO streams"): the WFS read from, and the DM written to,
+  // <name>.im.shm; "" for aopredict's.
+  std::string wfs_isio, dm_isio;
+  // Which values of the WFS stream's frame are the loop's n_wfs (a 2-D slope
+  // map or image through its valid mask), with the frame's size; empty: all.
+  std::vector<std::uint32_t> wfs_index;
+  std::uint64_t wfs_frame_size = 0;
+  FileOwnerPolicy isio_policy;  // who may own the ImageStreamIO files
   std::uint32_t telemetry_slots = 8192;
   int filter_poll_us = 1000;  // helper thread's polling period; 0: yield between polls
   int status_period_ms = 100;

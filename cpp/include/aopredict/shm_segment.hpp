@@ -17,6 +17,7 @@
 //  * if another process truncates a mapped segment, the SIGBUS guard maps
 //    zero pages over the mapping and marks it faulted: the owner's next call
 //    sees a bad header and returns an error, and the process keeps running.
+#include <sys/stat.h>
 #include <sys/types.h>
 
 #include <cstddef>
@@ -25,6 +26,7 @@
 #include <stdexcept>
 #include <string>
 #include <utility>
+#include <vector>
 
 namespace aopredict {
 
@@ -48,6 +50,19 @@ long shm_group() noexcept;
 // The mode created segments get and the widest one accepted at open.
 unsigned shm_mode() noexcept;
 
+// Who may own a stream file that another framework created (ImageStreamIO
+// streams: any directory, mode 0666, often another user's; docs/design.md,
+// "Threat model"). A file is accepted when this process's effective uid, one
+// of `owners`, or (by its group) one of `groups` owns it, and, unless
+// `world_writable`, when its mode lets no other user write.
+struct FileOwnerPolicy {
+  std::vector<uid_t> owners;
+  std::vector<gid_t> groups;
+  bool world_writable = true;  // ImageStreamIO creates its files 0666
+};
+// "" when `st` is acceptable under `policy`, else why not.
+std::string check_file_owner(const struct stat& st, const FileOwnerPolicy& policy);
+
 // The mapping of one named segment: unmapped (and its lock released) on
 // destruction; move-only.
 class ShmMapping {
@@ -65,6 +80,11 @@ class ShmMapping {
   // header, and maps all of it. Throws ShmError with the reason.
   static ShmMapping open(const std::string& name, std::uint64_t min_size, Access access,
                          const HeaderCheck& check = nullptr);
+  // Opens the file at `path` (any directory) as open() does, with the
+  // owner check of `policy` instead of the segments' own. No writer lock:
+  // another framework's files have their own conventions.
+  static ShmMapping open_file(const std::string& path, std::uint64_t min_size, Access access,
+                              const FileOwnerPolicy& policy, const HeaderCheck& check = nullptr);
   // Takes the writer lock (Access::writer mappings). Throws ShmBusyError if
   // another writer holds it: `holder_pid_offset` is where the header keeps
   // the writer's pid, for the message.
@@ -82,8 +102,8 @@ class ShmMapping {
   // True once another process truncated the segment under this mapping (the
   // mapping now holds zeros). Lock-free, no syscall.
   bool faulted() const noexcept;
-  // True if /dev/shm/<name> is gone or is another segment (removed and
-  // re-created). One stat(2): not for the per-frame path.
+  // True if /dev/shm/<name> (or the file open_file mapped) is gone or is
+  // another one (removed and re-created). One stat(2): not per frame.
   bool replaced() const noexcept;
   dev_t dev() const noexcept { return dev_; }
   ino_t ino() const noexcept { return ino_; }
@@ -91,6 +111,7 @@ class ShmMapping {
  private:
   ShmMapping(std::string name, void* base, std::size_t size, int fd, dev_t dev, ino_t ino, bool writable);
   std::string name_;
+  std::string path_;  // set by open_file: the file's path (name_ is then the path too)
   void* base_ = nullptr;
   std::size_t size_ = 0;
   int fd_ = -1;  // kept open by a writer (its lock)

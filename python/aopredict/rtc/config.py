@@ -34,6 +34,15 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     probe_rms = 0.0          # > 0: a white +-probe_rms pseudo-random probe on every command,
     probe_seed = 1           # recorded in telemetry, for aopredict.identify (delay and gain)
 
+    [streams]                # optional: ImageStreamIO streams (docs/design.md)
+    wfs = "isio:NAME"        # read WFS frames from <MILK_SHM_DIR>/NAME.im.shm (default:
+                             # "aopredict", the loop's own aopredict.<loop>.wfs)
+    dm = "isio:NAME"         # write DM commands to NAME.im.shm (default "aopredict")
+    wfs_mask = "mask.fits"   # booleans of the WFS frame's shape: the n_wfs valid values
+    isio_owners = []         # users (names or uids) besides this one whose files are accepted
+    isio_groups = []         # groups (names or gids) whose files are accepted
+    isio_world_writable = true  # accept files any user may write (the library makes them 0666)
+
     [matrices]
     interaction = "im.fits"  # (n_wfs, n_act); default identity
     control = "cm.fits"      # (n_act, n_wfs); default identity
@@ -73,6 +82,7 @@ _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_cl
               "dm_ack", "catch_up_frames", "dm_stroke", "watchdog_factor", "watchdog_frames",
               "probe_rms", "probe_seed"}
 _MATRIX_KEYS = {"interaction", "control", "filter"}
+_STREAM_KEYS = {"wfs", "dm", "wfs_mask", "isio_owners", "isio_groups", "isio_world_writable"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,6 +118,12 @@ class LoopConfig:
     interaction: Path | None = None
     control: Path | None = None
     filter: Path | None = None
+    wfs_isio: str | None = None
+    dm_isio: str | None = None
+    wfs_mask: Path | None = None
+    isio_owners: tuple = ()
+    isio_groups: tuple = ()
+    isio_world_writable: bool = True
 
     def __post_init__(self):
         if not self.name or not all(c.isalnum() or c in "_-" for c in self.name) or len(self.name) > 64:
@@ -128,6 +144,23 @@ class LoopConfig:
         if self.wait not in ("futex", "spin"):
             raise ValueError(f'loop.wait must be "futex" or "spin", got {self.wait!r}')
         self._check_daemon_settings()
+        self._check_streams()
+
+    def _check_streams(self) -> None:
+        """Refuse a bad ImageStreamIO stream setting, by key."""
+        for key in ("wfs_isio", "dm_isio"):
+            name = getattr(self, key)
+            if name is not None and not (isinstance(name, str) and 0 < len(name) < 80
+                                         and "/" not in name and name.strip() == name):
+                raise ValueError(f'streams.{key[:-5]} must be "isio:NAME" with NAME 1-79 '
+                                 f"characters without '/', got {name!r}")
+        if self.wfs_mask is not None and self.wfs_isio is None:
+            raise ValueError("streams.wfs_mask needs an ImageStreamIO WFS stream (wfs = \"isio:NAME\")")
+        if not isinstance(self.isio_world_writable, bool):
+            raise ValueError(f"streams.isio_world_writable must be true or false, "
+                             f"got {self.isio_world_writable!r}")
+        _user_ids(self.isio_owners)
+        _group_ids(self.isio_groups)
 
     def _check_daemon_settings(self) -> None:
         """Refuse a bad group, stall, filter-acceptance or frame-clock setting, by key."""
@@ -205,6 +238,60 @@ def _group_id(group: str | int | None) -> int | None:
         raise ValueError(f"loop.group: no group with gid {group}") from None
 
 
+def _user_ids(users) -> list[int]:
+    """uids of user names or uids; ValueError naming an unknown one."""
+    import pwd
+
+    out = []
+    for user in users:
+        if isinstance(user, str):
+            try:
+                out.append(pwd.getpwnam(user).pw_uid)
+            except KeyError:
+                raise ValueError(f"streams.isio_owners: no user named {user!r}") from None
+        elif _is_int(user) and user >= 0:
+            out.append(user)
+        else:
+            raise ValueError(f"streams.isio_owners: a user name or uid >= 0, got {user!r}")
+    return out
+
+
+def _group_ids(groups) -> list[int]:
+    out = []
+    for group in groups:
+        try:
+            out.append(_group_id(group))
+        except ValueError as err:
+            raise ValueError(f"streams.isio_groups: {err}") from None
+    return out
+
+
+def _stream_setting(value, key: str) -> str | None:
+    """The ISIO name of a [streams] wfs/dm value; None for aopredict's own stream."""
+    if value == "aopredict":
+        return None
+    if isinstance(value, str) and value.startswith("isio:"):
+        return value[5:]
+    raise ValueError(f'streams.{key} must be "aopredict" or "isio:NAME", got {value!r}')
+
+
+def _mask_indices(path: Path, n_wfs: int) -> tuple[np.ndarray, int]:
+    """(indices of the True values in C order, frame size) of a mask file."""
+    from astropy.io import fits
+
+    try:
+        mask = np.load(path, allow_pickle=False) if path.suffix == ".npy" else fits.getdata(path)
+    except (OSError, ValueError, TypeError) as err:
+        raise ValueError(f"streams.wfs_mask {path}: not readable ({err})") from None
+    mask = np.asarray(mask)
+    if mask.dtype != bool and not np.isin(mask, (0, 1)).all():
+        raise ValueError(f"streams.wfs_mask {path}: must hold booleans (or 0 and 1)")
+    index = np.flatnonzero(mask.astype(bool).ravel())
+    if len(index) != n_wfs:
+        raise ValueError(f"streams.wfs_mask {path}: {len(index)} valid values, loop.n_wfs is {n_wfs}")
+    return index, mask.size
+
+
 def add_group_argument(parser) -> None:
     """``--group``: the loop's shm group, for the processes beside the daemon (plant, trainer)."""
     parser.add_argument("--group", default=None,
@@ -242,11 +329,13 @@ def load_config(path) -> LoopConfig:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{path}: not valid TOML: {err}") from None
-    unknown = set(doc) - {"loop", "matrices"}
+    unknown = set(doc) - {"loop", "matrices", "streams"}
     if unknown:
         raise ValueError(f"{path}: unknown table(s) {sorted(unknown)}")
     loop, matrices = dict(doc.get("loop", {})), dict(doc.get("matrices", {}))
-    for table, keys, allowed in (("loop", loop, _LOOP_KEYS), ("matrices", matrices, _MATRIX_KEYS)):
+    streams = dict(doc.get("streams", {}))
+    for table, keys, allowed in (("loop", loop, _LOOP_KEYS), ("matrices", matrices, _MATRIX_KEYS),
+                                 ("streams", streams, _STREAM_KEYS)):
         extra = set(keys) - allowed
         if extra:
             raise ValueError(f"{path}: unknown key(s) in [{table}]: {sorted(extra)}")
@@ -257,7 +346,21 @@ def load_config(path) -> LoopConfig:
     for key, file in files.items():
         if not file.is_file():
             raise ValueError(f"{path}: [matrices] {key} = {str(file)!r} does not exist")
-    return LoopConfig(**loop, **files)
+    extra = {"wfs_isio": _stream_setting(streams.get("wfs", "aopredict"), "wfs"),
+             "dm_isio": _stream_setting(streams.get("dm", "aopredict"), "dm")}
+    if "wfs_mask" in streams:
+        mask = (path.parent / streams["wfs_mask"]).resolve()
+        if not mask.is_file():
+            raise ValueError(f"{path}: [streams] wfs_mask = {str(mask)!r} does not exist")
+        extra["wfs_mask"] = mask
+    for key in ("isio_owners", "isio_groups"):
+        if key in streams:
+            if not isinstance(streams[key], list):
+                raise ValueError(f"{path}: [streams] {key} must be a list")
+            extra[key] = tuple(streams[key])
+    if "isio_world_writable" in streams:
+        extra["isio_world_writable"] = streams["isio_world_writable"]
+    return LoopConfig(**loop, **files, **extra)
 
 
 def _fits_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
@@ -386,6 +489,18 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
         "cm": config.control and _fits_matrix(config.control, (a, n), "control matrix"),
         "filter": config.filter and _filter_matrix(config),
     }
+    if config.wfs_isio is not None:
+        argv += ["--wfs-isio", config.wfs_isio]
+    if config.dm_isio is not None:
+        argv += ["--dm-isio", config.dm_isio]
+    if config.wfs_isio is not None or config.dm_isio is not None:
+        argv += ["--isio-owners", ",".join(map(str, _user_ids(config.isio_owners))),
+                 "--isio-groups", ",".join(map(str, _group_ids(config.isio_groups))),
+                 "--isio-world-writable", "1" if config.isio_world_writable else "0"]
+    if config.wfs_mask is not None:
+        index, frame_size = _mask_indices(config.wfs_mask, n)
+        matrices["wfs-index"] = index.astype(np.float32).reshape(1, -1)
+        argv += ["--wfs-frame-size", str(frame_size)]
     matrices = {flag: matrix for flag, matrix in matrices.items() if matrix is not None}
     if matrices:
         directory = Path(tempfile.mkdtemp(prefix="aopredict-", dir=workdir))  # 0700, new

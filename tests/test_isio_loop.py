@@ -1,0 +1,180 @@
+"""The daemon in a closed loop through ImageStreamIO streams: with aopredict's own ISIO
+implementation as the plant, and (when AOPREDICT_ISIO_SOURCE names a checkout of
+milk-org/ImageStreamIO) with a C plant linked to the real library."""
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from aopredict import _core
+from aopredict.rtc.config import LoopConfig, daemon_command, load_config
+from aopredict.rtc.status import read_status
+
+HERE = pathlib.Path(__file__).parent
+
+
+def _disturbance(n_frames, n, seed=0):
+    """Slow sinusoids, one phase per value: the integrator leaves φ(t+1) − φ(t)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames)[:, None]
+    period = rng.uniform(150, 300, n)
+    return (100 * np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi, n))).astype(np.float32)
+
+
+def _start(config, tmp_path, env):
+    daemon = subprocess.Popen(daemon_command(config, tmp_path), stderr=subprocess.PIPE, text=True,
+                              env=env)
+    return daemon
+
+
+def _stop(daemon):
+    daemon.send_signal(signal.SIGTERM)
+    _, err = daemon.communicate(timeout=10)
+    assert daemon.returncode == 0, err
+    return err
+
+
+def _plant(wfs, dm, phi, frame_of, mask=None, timeout_s=0.5):
+    """Write φ(t) − u per frame, wait for the daemon's command; the residuals (T, n)."""
+    residuals = []
+    u = np.zeros(phi.shape[1], np.float32)
+    for t in range(len(phi)):
+        s = phi[t] - u
+        frame = frame_of(s)
+        wfs.write(frame)
+        deadline = time.monotonic() + timeout_s
+        while dm.cnt0 < t + 1 and time.monotonic() < deadline:
+            dm.wait(0.05)
+        assert dm.cnt0 >= t + 1, f"no command for WFS frame {t}"
+        u = dm.read()
+        residuals.append(s)
+    return np.array(residuals)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_closed_loop_through_isio_streams(loop, tmp_path, monkeypatch, masked):
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    monkeypatch.setenv("MILK_SHM_DIR", str(shm))
+    n, n_frames = 20, 600
+    if masked:  # a 2-D WFS frame, 6 x 5, of which 20 values are valid; NaN elsewhere
+        mask = np.zeros((6, 5), bool)
+        mask.ravel()[np.random.default_rng(1).choice(30, n, replace=False)] = True
+        np.save(tmp_path / "mask.npy", mask)
+        wfs = _core.IsioStream.create(f"{loop}_wfs", [5, 6], 9)
+
+        def frame_of(s):
+            full = np.full(30, np.nan, np.float32)
+            full[mask.ravel()] = s
+            return full
+    else:
+        wfs = _core.IsioStream.create(f"{loop}_wfs", [n], 9)
+
+        def frame_of(s):
+            return s
+    dm_w = _core.IsioStream.create(f"{loop}_dm", [n], 9)
+    dm = _core.IsioStream.open(f"{loop}_dm")
+    assert dm.claim_semaphore() >= 0
+    toml = tmp_path / "loop.toml"
+    toml.write_text(f'[loop]\nname = "{loop}"\nn_wfs = {n}\ncommand_clip = 1000.0\n'
+                    f'lag = 1.0\npol_delay = 1.0\n'
+                    f'[streams]\nwfs = "isio:{loop}_wfs"\ndm = "isio:{loop}_dm"\n'
+                    + ('wfs_mask = "mask.npy"\n' if masked else ""))
+    config = load_config(toml)
+    assert config.wfs_isio == f"{loop}_wfs" and config.dm_isio == f"{loop}_dm"
+    daemon = _start(config, tmp_path, dict(os.environ))
+    try:
+        for _ in range(500):  # the daemon claims a WFS semaphore once it runs
+            if read_status(loop) is not None:
+                break
+            assert daemon.poll() is None, daemon.communicate()[1]
+            time.sleep(0.01)
+        raw = pathlib.Path(wfs.path).read_bytes()
+        off = wfs.layout["offsets"]["semReadPID"]
+        assert daemon.pid in np.frombuffer(raw[off:off + 40], np.int32)
+        phi = _disturbance(n_frames, n)
+        residuals = _plant(wfs, dm, phi, frame_of)
+    finally:
+        err = _stop(daemon)
+    settled = residuals[n_frames // 2:]
+    rms_open, rms_closed = float(np.std(phi)), float(np.sqrt(np.mean(settled ** 2)))
+    # The unity integrator with a 1-frame delay leaves φ(t) − φ(t − 1): a few percent here.
+    step = float(np.sqrt(np.mean(np.diff(phi[n_frames // 2 - 1:], axis=0) ** 2)))
+    assert rms_closed < 0.1 * rms_open
+    assert rms_closed == pytest.approx(step, rel=0.2)
+    assert dm_w.cnt0 == n_frames
+    assert f"stopped after {n_frames} frames (missed 0 in 0 gaps" in err and "bad 0," in err
+
+
+def test_isio_config_refusals(tmp_path):
+    base = '[loop]\nname = "x"\nn_wfs = 4\ncommand_clip = 1.0\n'
+    cases = {
+        '[streams]\nwfs = "cacao:wfs"\n': "must be \"aopredict\" or \"isio:NAME\"",
+        '[streams]\nwfs_mask = "m.npy"\n': "does not exist",
+        '[streams]\nisio_owners = ["no-such-user-xyz"]\nwfs = "isio:w"\n': "no user named",
+        '[streams]\nisio_owners = "root"\n': "must be a list",
+        '[streams]\nfoo = 1\n': "unknown key",
+        '[streams]\nwfs = "isio:a/b"\n': "without '/'",
+    }
+    for extra, reason in cases.items():
+        (tmp_path / "c.toml").write_text(base + extra)
+        with pytest.raises(ValueError, match=reason):
+            load_config(tmp_path / "c.toml")
+    np.save(tmp_path / "m.npy", np.ones((2, 3), bool))
+    (tmp_path / "c.toml").write_text(base + '[streams]\nwfs = "isio:w"\nwfs_mask = "m.npy"\n')
+    with pytest.raises(ValueError, match="6 valid values, loop.n_wfs is 4"):
+        daemon_command(load_config(tmp_path / "c.toml"), tmp_path)
+    with pytest.raises(ValueError, match="wfs_mask needs an ImageStreamIO"):
+        LoopConfig(name="x", n_wfs=4, command_clip=1.0, wfs_mask=tmp_path / "m.npy")
+
+
+def _build_real_library(source: pathlib.Path, build: pathlib.Path) -> pathlib.Path:
+    subprocess.run(["cmake", "-S", str(source), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release"],
+                   check=True, capture_output=True)
+    subprocess.run(["cmake", "--build", str(build), "-j2"], check=True, capture_output=True)
+    lib = next(build.glob("libImageStreamIO.so*"))
+    return lib.parent
+
+
+@pytest.mark.skipif(not os.environ.get("AOPREDICT_ISIO_SOURCE"),
+                    reason="AOPREDICT_ISIO_SOURCE does not name an ImageStreamIO checkout")
+def test_closed_loop_with_the_real_library_as_plant(loop, tmp_path):
+    source = pathlib.Path(os.environ["AOPREDICT_ISIO_SOURCE"])
+    libdir = _build_real_library(source, tmp_path / "isio-build")
+    plant = tmp_path / "isio_plant"
+    subprocess.run([shutil.which("cc") or "cc", "-O2", f"-I{source}", str(HERE / "isio_plant.c"),
+                    f"-L{libdir}", "-lImageStreamIO", "-lpthread", "-lm", "-o", str(plant)],
+                   check=True, capture_output=True)
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    env = dict(os.environ, MILK_SHM_DIR=str(shm), LD_LIBRARY_PATH=str(libdir))
+    n, n_frames = 20, 800
+    proc = subprocess.Popen([str(plant), f"{loop}_wfs", f"{loop}_dm", str(n), str(n_frames)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for _ in range(500):  # the plant creates both streams first
+        if (shm / f"{loop}_dm.im.shm").exists() and (shm / f"{loop}_wfs.im.shm").exists():
+            break
+        time.sleep(0.01)
+    toml = tmp_path / "loop.toml"
+    toml.write_text(f'[loop]\nname = "{loop}"\nn_wfs = {n}\ncommand_clip = 1000.0\n'
+                    f'lag = 1.0\npol_delay = 1.0\n'
+                    f'[streams]\nwfs = "isio:{loop}_wfs"\ndm = "isio:{loop}_dm"\n')
+    os.environ["MILK_SHM_DIR"] = str(shm)
+    try:
+        daemon = _start(load_config(toml), tmp_path, env)
+        try:
+            out, err = proc.communicate(timeout=120)
+        finally:
+            _stop(daemon)
+    finally:
+        del os.environ["MILK_SHM_DIR"]
+    assert proc.returncode == 0, err
+    result = json.loads(out)
+    assert result["frames_answered"] >= n_frames - 5
+    assert result["rms_closed"] < 0.1 * result["rms_open"]
