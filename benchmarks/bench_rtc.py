@@ -2,7 +2,7 @@
 
 Usage: python benchmarks/bench_rtc.py [--out BENCHMARKS.md] [--repeats 3] [--frames 20000]
                                       [--png docs/figures/rtc_latency.png] [--quick]
-                                      [--soak] [--soak-s 600]
+                                      [--soak] [--soak-s 600] [--isio]
                                       [--baseline PYTHON --baseline-commit C --pairs 3]
                                       [--new-settings JSON]
 
@@ -31,6 +31,7 @@ MARKER = "<!-- sections below are written by other benchmark scripts -->"
 LATENCY_HEADING = "## RTC latency"
 SOAK_HEADING = "## Soak"
 BASELINE_HEADING = "## RTC against a baseline"
+ISIO_HEADING = "## RTC through ImageStreamIO streams"
 # One latency benchmark in a given interpreter, printed as JSON (the API of bench_rtc is the
 # same in the baseline).
 # sys.argv[3], when given: daemon settings (JSON), for an install that knows them.
@@ -197,6 +198,28 @@ def latency_section(r: dict, png: str, commit: str, note: str = "") -> str:
     return "\n".join(lines)
 
 
+def isio_section(r: dict, commit: str, note: str = "") -> str:
+    c = r["config"]
+    s = r["p50_added_over_repeats"]
+    lines = [
+        f"{ISIO_HEADING} (`benchmarks/bench_rtc.py --isio`, {datetime.date.today()}, commit `{commit}`)",
+        "", f"Machine: {_machine(r['machine'])}. {c['n_wfs']} × order {c['order']}, "
+        f"{c['repeats']} × {c['frames']} frames at {c['rate_hz']:g} Hz per stream kind, repeats "
+        f"interleaved, emulator on CPU {c['emulator_cpu']}, daemons on CPU {c['daemon_cpu']}. "
+        f"{r['method']}", "",
+        "| streams | p50 (µs) | p99 (µs) | p99.9 (µs) | missed |", "| --- | --- | --- | --- | --- |"]
+    for mode, label in (("own", "aopredict's own"), ("isio", "ImageStreamIO")):
+        p = r[mode]["pooled"]
+        lines.append(f"| {label} | {p['p50_us']:.1f} | {p['p99_us']:.1f} | {p['p999_us']:.1f} | "
+                     f"{r[mode]['missed_frames']} |")
+    lines += ["", f"Added at p50 by ImageStreamIO: {r['p50_added_us']:+.1f} µs pooled; per repeat "
+              f"min {s['min']:+.1f}, median {s['median']:+.1f}, max {s['max']:+.1f} µs "
+              f"(target ≤ +10 µs: {_met(r['p50_added_us'] <= 10.0)})."]
+    if note:
+        lines += ["", note]
+    return "\n".join(lines) + "\n"
+
+
 def soak_section(s: dict, commit: str, note: str = "") -> str:
     rss = s["rss_kb"]
     lat = s["latency"]
@@ -241,6 +264,8 @@ def main() -> None:
     ap.add_argument("--soak", action="store_true", help="also run the soak")
     ap.add_argument("--soak-s", type=float, default=600.0)
     ap.add_argument("--soak-only", action="store_true", help="run the soak alone")
+    ap.add_argument("--isio", action="store_true",
+                    help="run only the ImageStreamIO comparison (its own section)")
     ap.add_argument("--note", default="", help="a paragraph added to each section written")
     ap.add_argument("--baseline", metavar="PYTHON",
                     help="interpreter of a baseline install: compare against it (only that section)")
@@ -258,6 +283,11 @@ def main() -> None:
         sections.append((BASELINE_HEADING, baseline_section(res, commit, args.baseline_commit, frames,
                                                             repeats, _machine(bench.machine()),
                                                             args.note, args.new_settings)))
+    elif args.isio:
+        frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
+        r = bench.bench_isio(frames=frames, repeats=repeats)
+        sections.append((ISIO_HEADING, isio_section(r, commit, args.note)))
+        print(bench._fmt_isio(r))
     elif not args.soak_only:
         frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
         r = bench.bench_rtc(frames=frames, repeats=repeats, png=args.png)

@@ -144,15 +144,20 @@ follows the library's writer convention.)")
       .def_static(
           "open",
           [](const std::string& name, const std::string& role, const std::vector<long>& owners,
-             const std::vector<long>& groups, bool world_writable) {
+             const std::vector<long>& groups, bool world_writable, std::uint64_t n,
+             const std::vector<std::uint64_t>& shape) {
             if (role != "reader" && role != "writer") fail("role must be 'reader' or 'writer'");
+            isio::Expected expect;
+            expect.n = n;
+            expect.shape = shape;
             return PyIsioStream(isio_call([&] {
               return isio::Stream::open(name, role == "reader" ? isio::Stream::Role::reader : isio::Stream::Role::writer,
-                                        policy_of(owners, groups, world_writable));
+                                        policy_of(owners, groups, world_writable), expect);
             }));
           },
           py::arg("name"), py::arg("role") = "reader", py::arg("owners") = std::vector<long>{},
-          py::arg("groups") = std::vector<long>{}, py::arg("world_writable") = true)
+          py::arg("groups") = std::vector<long>{}, py::arg("world_writable") = true, py::arg("n") = 0,
+          py::arg("shape") = std::vector<std::uint64_t>{})
       .def_static(
           "create",
           [](const std::string& name, const std::vector<std::uint32_t>& shape, int datatype, int nsem, int nkw,
@@ -171,6 +176,8 @@ follows the library's writer convention.)")
       .def("claim_semaphore", [](PyIsioStream& s) { return s.core().claim_semaphore(); },
            "Claim a semaphore as the library's readers do; its index, or -1.")
       .def("wait", &PyIsioStream::wait, py::arg("timeout_s"), "Wait on the claimed semaphore: 'ok' or 'timeout'.")
+      .def("ensure_claim", [](PyIsioStream& s) { s.core().ensure_claim(); return s.core().semaphore(); },
+           "Claim again if our semReadPID entry was taken or cleared; the index.")
       .def("intact", [](PyIsioStream& s) { return s.core().intact(); })
       .def("replaced", [](PyIsioStream& s) { return s.core().replaced(); })
       .def("close", &PyIsioStream::close)

@@ -1,11 +1,16 @@
 """ImageStreamIO streams: the layout against files written by the real library, reading,
 writing by the library's convention, semaphores, and hostile or re-created files."""
+import ctypes
 import json
 import mmap
 import os
 import pathlib
 import shutil
 import struct
+import subprocess
+import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -267,3 +272,120 @@ def test_stream_directory_follows_milk_shm_dir(tmp_path, monkeypatch):
     assert _core.isio_shm_dir() in ("/milk/shm", "/tmp")
     with pytest.raises(ValueError, match="longer than"):
         _core.isio_stream_path("x" * 80)
+
+
+# --- semaphores: hostile bytes, and the library's own sem_* on the other side ---
+
+def _sem_offset(stream, index=0):
+    return stream.layout["offsets"]["semfile"] + 32 * index
+
+
+@pytest.mark.parametrize("private", [129, 135, 136, 137, 143, -1])
+def test_garbage_semaphores_neither_hang_nor_abort(tmp_path, private):
+    """glibc's sem_* choose the futex operation from the semaphore's bytes: garbage there made
+    sem_post wait forever or abort, and sem_clockwait sleep for hours. Ours stay bounded."""
+    code = f"""
+import struct, time, numpy as np
+from aopredict import _core
+path = {str(tmp_path / 's.im.shm')!r}
+w = _core.IsioStream.create(path, [4], 9, nsem=2)
+r = _core.IsioStream.open(path)
+assert r.claim_semaphore() == 0
+with open(path, 'r+b') as f:
+    for i in range(2):
+        f.seek(w.layout['offsets']['semfile'] + 32 * i)
+        f.write(struct.pack('<QiI', 5 << 32, {private}, 0))  # 5 waiters, value 0, bad flag
+    f.seek(w.layout['offsets']['semlog'])
+    f.write(struct.pack('<QiI', 7 << 32, {private}, 0))
+t0 = time.monotonic()
+assert r.wait(0.2) == 'timeout'
+waited = time.monotonic() - t0
+w.write(np.ones(4, np.float32))
+assert r.wait(0.2) == 'ok'
+print(waited, time.monotonic() - t0)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
+    assert out.returncode == 0, out.stderr
+    waited, total = map(float, out.stdout.split())
+    assert 0.19 < waited < 1.0 and total < 2.0
+
+
+def _libc_sem(path, offset):
+    """(mmap, address) of the semaphore at `offset` of the file, for libc's sem_* calls."""
+    f = open(path, "r+b")
+    mm = mmap.mmap(f.fileno(), 0)
+    f.close()
+    return mm, ctypes.addressof(ctypes.c_char.from_buffer(mm, offset))
+
+
+def test_semaphores_interoperate_with_glibc(tmp_path):
+    """A glibc sem_timedwait (the library's readers) is woken by our post, and our wait by a
+    glibc sem_post (the library's writers)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    path = str(tmp_path / "s.im.shm")
+    w = _core.IsioStream.create(path, [4], 9, nsem=2)
+    mm, addr = _libc_sem(path, _sem_offset(w, 1))
+    result = {}
+
+    class Timespec(ctypes.Structure):
+        _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+    def glibc_wait():
+        deadline = time.time() + 5
+        ts = Timespec(int(deadline), int((deadline % 1) * 1e9))
+        t0 = time.monotonic()
+        result["rc"] = libc.sem_timedwait(ctypes.c_void_p(addr), ctypes.byref(ts))
+        result["s"] = time.monotonic() - t0
+
+    th = threading.Thread(target=glibc_wait)
+    th.start()
+    time.sleep(0.2)  # the waiter is registered
+    w.write(np.ones(4, np.float32))
+    th.join(10)
+    assert result["rc"] == 0 and result["s"] < 1.0
+    r = _core.IsioStream.open(path)
+    assert r.claim_semaphore() == 0
+    mm0, addr0 = _libc_sem(path, _sem_offset(w, 0))
+    libc.sem_trywait(ctypes.c_void_p(addr0))  # the post of the write above, taken
+    threading.Timer(0.2, lambda: libc.sem_post(ctypes.c_void_p(addr0))).start()
+    t0 = time.monotonic()
+    assert r.wait(5.0) == "ok" and time.monotonic() - t0 < 1.0
+    del addr, addr0
+    mm.close()
+    mm0.close()
+
+
+def test_a_wrong_shape_is_refused_before_mapping(golden):
+    path = str(golden("aopg_wfs"))  # 8 x 6: numpy shape (6, 8)
+    with pytest.raises(ValueError, match="48 values per frame, the loop has 47"):
+        _core.IsioStream.open(path, n=47)
+    with pytest.raises(ValueError, match=r"frame shape 6 x 8 \(numpy order\), the mask's is 8 x 6"):
+        _core.IsioStream.open(path, n=48, shape=[8, 6])
+    assert _core.IsioStream.open(path, n=48, shape=[6, 8]).read().shape == (48,)
+
+
+def test_a_second_writer_is_refused(golden):
+    path = str(golden("aopg_dm"))
+    w = _core.IsioStream.open(path, role="writer")
+    with pytest.raises(ValueError, match="another aopredict writer holds it"):
+        _core.IsioStream.open(path, role="writer")
+    w.close()
+    _core.IsioStream.open(path, role="writer")
+
+
+def test_a_stolen_semaphore_is_claimed_again(golden):
+    path = golden("aopg_dm")
+    r = _core.IsioStream.open(str(path))
+    k = r.claim_semaphore()
+    off = r.layout["offsets"]["semReadPID"]
+    _poke(path, off + 4 * k, "<i", 1)  # pid 1 (alive) took it
+    assert r.ensure_claim() not in (-1, k)
+    raw = path.read_bytes()
+    assert struct.unpack_from("<i", raw, off + 4 * r.semaphore)[0] == os.getpid()
+
+
+def test_a_version_with_trailing_bytes_is_refused(golden):
+    path = golden("aopg_dm")
+    _poke(path, F["version"] + 5, "<B", ord("X"))
+    with pytest.raises(ValueError, match="version"):
+        _core.IsioStream.open(str(path))

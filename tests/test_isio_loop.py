@@ -78,7 +78,7 @@ def test_closed_loop_through_isio_streams(loop, tmp_path, monkeypatch, masked):
 
         def frame_of(s):
             return s
-    dm_w = _core.IsioStream.create(f"{loop}_dm", [n], 9)
+    _core.IsioStream.create(f"{loop}_dm", [n], 9).close()  # the daemon is its writer
     dm = _core.IsioStream.open(f"{loop}_dm")
     assert dm.claim_semaphore() >= 0
     toml = tmp_path / "loop.toml"
@@ -108,8 +108,69 @@ def test_closed_loop_through_isio_streams(loop, tmp_path, monkeypatch, masked):
     step = float(np.sqrt(np.mean(np.diff(phi[n_frames // 2 - 1:], axis=0) ** 2)))
     assert rms_closed < 0.1 * rms_open
     assert rms_closed == pytest.approx(step, rel=0.2)
-    assert dm_w.cnt0 == n_frames
+    assert dm.cnt0 == n_frames
     assert f"stopped after {n_frames} frames (missed 0 in 0 gaps" in err and "bad 0," in err
+
+
+def test_recreated_isio_streams_are_reattached(loop, tmp_path, monkeypatch):
+    """The camera's and the DM's streams re-created under the running daemon (new inodes):
+    it re-opens both and the loop goes on."""
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    monkeypatch.setenv("MILK_SHM_DIR", str(shm))
+    n = 8
+    wfs = _core.IsioStream.create(f"{loop}_wfs", [n], 9)
+    _core.IsioStream.create(f"{loop}_dm", [n], 9).close()
+    toml = tmp_path / "loop.toml"
+    toml.write_text(f'[loop]\nname = "{loop}"\nn_wfs = {n}\ncommand_clip = 1000.0\n'
+                    f'lag = 1.0\npol_delay = 1.0\nstall_timeout_ms = 50\n'
+                    f'[streams]\nwfs = "isio:{loop}_wfs"\ndm = "isio:{loop}_dm"\n')
+    daemon = _start(load_config(toml), tmp_path, dict(os.environ))
+
+    def commands_for(stream, frames, dm_name, wait=True):
+        dm = _core.IsioStream.open(dm_name)
+        dm.claim_semaphore()
+        start = dm.cnt0
+        for _ in range(frames):
+            stream.write(np.ones(n, np.float32))
+            if wait:
+                dm.wait(0.2)
+            else:
+                time.sleep(0.0005)
+        time.sleep(0.2)
+        return dm.cnt0 - start
+
+    try:
+        for _ in range(500):
+            if read_status(loop) is not None:
+                break
+            time.sleep(0.01)
+        assert commands_for(wfs, 50, f"{loop}_dm") == 50
+        # The WFS stream re-created: after a second of silence the daemon re-opens it.
+        wfs.close()
+        os.unlink(shm / f"{loop}_wfs.im.shm")
+        wfs = _core.IsioStream.create(f"{loop}_wfs", [n], 9)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            raw = (shm / f"{loop}_wfs.im.shm").read_bytes()
+            off = wfs.layout["offsets"]["semReadPID"]
+            if daemon.pid in np.frombuffer(raw[off:off + 40], np.int32):
+                break
+            time.sleep(0.1)
+        assert commands_for(wfs, 50, f"{loop}_dm") >= 45
+        # The DM stream removed: commands fail and are counted; re-created: within about a
+        # second the daemon writes to the new file.
+        os.unlink(shm / f"{loop}_dm.im.shm")
+        for _ in range(300):
+            wfs.write(np.ones(n, np.float32))
+            time.sleep(0.005)
+        errors = read_status(loop)["dm_errors"]
+        assert errors > 0
+        _core.IsioStream.create(f"{loop}_dm", [n], 9).close()
+        assert commands_for(wfs, 600, f"{loop}_dm", wait=False) > 100
+        assert daemon.poll() is None
+    finally:
+        _stop(daemon)
 
 
 def test_isio_config_refusals(tmp_path):
@@ -121,6 +182,8 @@ def test_isio_config_refusals(tmp_path):
         '[streams]\nisio_owners = "root"\n': "must be a list",
         '[streams]\nfoo = 1\n': "unknown key",
         '[streams]\nwfs = "isio:a/b"\n': "without '/'",
+        '[streams]\nwfs = "isio:s"\ndm = "isio:s"\n': "name the same stream",
+        'dm_ack = true\n[streams]\nwfs = "isio:w"\n': "dm_ack needs aopredict",
     }
     for extra, reason in cases.items():
         (tmp_path / "c.toml").write_text(base + extra)

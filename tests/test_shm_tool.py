@@ -186,3 +186,21 @@ def test_inspect_reads_snapshots_and_never_blocks(loop):
         assert not info["valid"] and "regular" in info["error"]
     finally:
         os.unlink(fifo)
+
+
+def test_ls_lists_isio_streams(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
+    w = _core.IsioStream.create("cam", [8, 6], 9)
+    for _ in range(4):
+        w.write(np.zeros(48, np.float32))
+    _core.IsioStream.create("dm", [50], 10)
+    (tmp_path / "broken.im.shm").write_bytes(b"2.00" + bytes(500))
+    rc, out, _ = run(capsys, "ls")
+    assert rc == 0
+    part = out[out.index("ImageStreamIO streams in"):]
+    assert part.splitlines()[1].split() == ["NAME", "TYPE", "SHAPE", "CNT0", "WRITER", "STATUS"]
+    assert row(part, "cam").split() == ["cam", "float32", "8x6", "4", str(os.getpid()), "(alive)", "ok"]
+    assert row(part, "dm").split() == ["dm", "float64", "50", "0", "-", "ok"]
+    assert "INVALID: naxis 0" in row(part, "broken")
+    rc, out, _ = run(capsys, "ls", "--loop", "nosuchloop")
+    assert "ImageStreamIO" not in out

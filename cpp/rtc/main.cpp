@@ -41,7 +41,8 @@ const char* kUsage =
     "                     [--catch-up-frames N] [--dm-stroke S] [--watchdog-factor X]\n"
     "                     [--probe-rms P] [--probe-seed N]\n"
     "                     [--watchdog-frames N]\n"
-    "                     [--wfs-isio NAME] [--dm-isio NAME] [--wfs-index IDX.npy --wfs-frame-size N]\n"
+    "                     [--wfs-isio NAME] [--dm-isio NAME]\n"
+    "                     [--wfs-index IDX.npy --wfs-frame-size N --wfs-shape D0,D1,...]\n"
     "                     [--isio-owners UID,...] [--isio-groups GID,...] [--isio-world-writable 0|1]\n"
     "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
@@ -168,7 +169,7 @@ int main(int argc, char** argv) {
                                 "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
                                 "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke",
                                 "watchdog-factor", "watchdog-frames", "probe-rms", "probe-seed", "wfs-isio",
-                                "dm-isio", "wfs-index", "wfs-frame-size", "isio-owners", "isio-groups",
+                                "dm-isio", "wfs-index", "wfs-frame-size", "wfs-shape", "isio-owners", "isio-groups",
                                 "isio-world-writable"};
   for (const auto& kv : a) {
     bool ok = false;
@@ -238,6 +239,7 @@ int main(int argc, char** argv) {
     } catch (const aopredict::NpyError& e) {
       usage_error(e.what());
     }
+    for (std::uint32_t d : ids<std::uint32_t>(a, "wfs-shape")) cfg.wfs_shape.push_back(d);
     for (float v : index) {
       if (!(v >= 0 && v < float(cfg.wfs_frame_size) && v == std::floor(v)))
         usage_error("--wfs-index: entries must be integers in [0, wfs-frame-size)");

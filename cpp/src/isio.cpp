@@ -2,9 +2,10 @@
 #include "aopredict/isio.hpp"
 
 #include <fcntl.h>
-#include <semaphore.h>
+#include <linux/futex.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
+#include <sys/syscall.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -61,6 +62,56 @@ std::uint64_t clock_ns(clockid_t clock) noexcept {
   timespec ts{};
   clock_gettime(clock, &ts);
   return std::uint64_t(ts.tv_sec) * 1000000000ull + std::uint64_t(ts.tv_nsec);
+}
+
+// ---------------------------------------------------------------- semaphores
+// The in-file semaphores are glibc's process-shared unnamed semaphores (LP64:
+// a 64-bit word, the value in its low 32 bits and the waiter count in its high
+// 32, then an int glibc reads to choose the futex operation). glibc's sem_*
+// trust that int: garbage there turns sem_post into an endless FUTEX_WAIT, an
+// abort, or a deadline read as a relative timeout. So the protocol is
+// implemented here on the word alone, with fixed shared futex operations and
+// a deadline checked in user space: compatible with the library's sem_post and
+// sem_wait, bounded whatever the bytes hold.
+
+std::uint64_t* sem_word(unsigned char* sem) noexcept { return reinterpret_cast<std::uint64_t*>(sem); }
+
+long futex(std::uint64_t* word, int op, std::uint32_t value, const timespec* t) noexcept {
+  return syscall(SYS_futex, reinterpret_cast<std::uint32_t*>(word), op, value, t, nullptr, FUTEX_BITSET_MATCH_ANY);
+}
+
+// Posts unless the value is already `max` or more; true if posted.
+bool sem_post_below(unsigned char* sem, std::uint32_t max) noexcept {
+  std::uint64_t* d = sem_word(sem);
+  std::uint64_t v = __atomic_load_n(d, __ATOMIC_RELAXED);
+  do {
+    if (std::uint32_t(v) >= max) return false;
+  } while (!__atomic_compare_exchange_n(d, &v, v + 1, true, __ATOMIC_RELEASE, __ATOMIC_RELAXED));
+  if ((v >> 32) != 0) futex(d, FUTEX_WAKE, 1, nullptr);  // a waiter is registered; errors ignored
+  return true;
+}
+
+bool sem_take(std::uint64_t* d) noexcept {
+  std::uint64_t v = __atomic_load_n(d, __ATOMIC_RELAXED);
+  while (std::uint32_t(v) > 0)
+    if (__atomic_compare_exchange_n(d, &v, v - 1, true, __ATOMIC_ACQUIRE, __ATOMIC_RELAXED)) return true;
+  return false;
+}
+
+// Waits until posted (true) or `deadline_ns` on CLOCK_MONOTONIC (false).
+bool sem_wait_until(unsigned char* sem, std::uint64_t deadline_ns) noexcept {
+  std::uint64_t* d = sem_word(sem);
+  if (sem_take(d)) return true;
+  __atomic_fetch_add(d, std::uint64_t(1) << 32, __ATOMIC_RELAXED);  // a waiter: posters wake us
+  bool got = false;
+  for (int round = 0; round < 1000000 && !got; ++round) {
+    if ((got = sem_take(d))) break;
+    if (clock_ns(CLOCK_MONOTONIC) >= deadline_ns) break;
+    const timespec abs{time_t(deadline_ns / 1000000000ull), long(deadline_ns % 1000000000ull)};
+    futex(d, FUTEX_WAIT_BITSET, 0, &abs);  // absolute, CLOCK_MONOTONIC; any error: loop and re-check
+  }
+  __atomic_fetch_sub(d, std::uint64_t(1) << 32, __ATOMIC_RELAXED);
+  return got;
 }
 
 template <class T>
@@ -143,10 +194,8 @@ static std::string place(Layout* lp) {
   at += round8(4ull * l.nsem);
   l.proctrace = at;
   at += round8(kProcTraceSize * l.nproctrace);
-  if ((l.imagetype & kCircularMask) == kCircularTemporal) {
-    if (l.naxis != 3) return "a temporal circular buffer needs 3 axes";
+  if ((l.imagetype & kCircularMask) == kCircularTemporal)  // as the library: size[2] slices (0 below 3 axes)
     at += 2 * round8(16ull * l.size[2]) + round8(8ull * l.size[2]);
-  }
   if (l.cb_size > (1u << 20)) return "CBsize " + std::to_string(l.cb_size) + " (more than 2^20)";
   at += round8(kCircBufMdSize * l.cb_size);
   if (l.cb_size > 0) {
@@ -163,7 +212,8 @@ std::string parse(const void* h, std::uint64_t file_size, Layout* out) {
   if (file_size < kMetadataSize)
     return "file too small for an ImageStreamIO header (" + std::to_string(file_size) + " < " +
            std::to_string(kMetadataSize) + " bytes)";
-  if (!c_string(h, off::version, 32, &version) || version != kVersion)
+  if (!c_string(h, off::version, 32, &version) || version != kVersion ||
+      std::memcmp(static_cast<const char*>(h) + off::version, "2.00\0\0\0\0", 8) != 0)
     return "version '" + (c_string(h, off::version, 32, &version) ? version : std::string("(unterminated)")) +
            "', expected '" + kVersion + "' (another ImageStreamIO version, or a stream still being created)";
   if (!c_string(h, off::name, kNameMax, &l.name)) return "name is not NUL-terminated";
@@ -192,6 +242,8 @@ std::string parse(const void* h, std::uint64_t file_size, Layout* out) {
   if (get<std::int8_t>(h, off::location) != -1)
     return "the data is in GPU memory (location " + std::to_string(get<std::int8_t>(h, off::location)) + ")";
   l.imagetype = get<std::uint64_t>(h, off::imagetype);
+  if ((l.imagetype & kCircularMask) == 0x0001 && l.naxis != 3)
+    return "a circular buffer (imagetype CIRCULAR_BUFFER) needs 3 axes";
   l.nsem = get<std::uint16_t>(h, off::sem);
   if (l.nsem > kMaxSem) return "sem " + std::to_string(l.nsem) + " semaphores (more than " + std::to_string(kMaxSem) + ")";
   l.nkw = get<std::uint16_t>(h, off::nb_kw);
@@ -208,46 +260,67 @@ std::string parse(const void* h, std::uint64_t file_size, Layout* out) {
 }
 
 Stream::Stream(ShmMapping map, const Layout& lay, Role role)
-    : map_(std::move(map)), lay_(lay), role_(role), stage_(round8(lay.data_bytes) / 8) {}
+    : map_(std::move(map)), lay_(lay), role_(role), me_(std::int32_t(getpid())), stage_(round8(lay.data_bytes) / 8) {}
 
 Stream::Stream(Stream&& o) noexcept
-    : map_(std::move(o.map_)), lay_(std::move(o.lay_)), role_(o.role_), sem_(std::exchange(o.sem_, -1)),
-      corrupt_(o.corrupt_), stage_(std::move(o.stage_)) {}
+    : map_(std::move(o.map_)), lay_(std::move(o.lay_)), role_(o.role_), me_(o.me_), sem_(std::exchange(o.sem_, -1)),
+      corrupt_(o.corrupt_.load(std::memory_order_relaxed)), stage_(std::move(o.stage_)) {}
 
 Stream::~Stream() {
   // Give the claimed semaphore back, if it is still ours.
   if (sem_ >= 0 && map_.base() && map_.writable() && !map_.faulted()) {
-    std::int32_t mine = std::int32_t(getpid());
+    std::int32_t mine = me_;
     __atomic_compare_exchange_n(reinterpret_cast<std::int32_t*>(at(lay_.sem_read_pid + 4ull * std::uint64_t(sem_))),
                                 &mine, 0, false, __ATOMIC_RELEASE, __ATOMIC_RELAXED);
   }
 }
 
-Stream Stream::open(const std::string& name_or_path, Role role, const FileOwnerPolicy& policy) {
+// What `role` and `expect` refuse in a valid header; "" when acceptable.
+static std::string refusal(const Layout& l, Stream::Role role, const Expected& expect) {
+  if (role == Stream::Role::writer) {
+    if (l.datatype != float32 && l.datatype != float64)
+      return std::string("datatype ") + datatype_name(l.datatype) +
+             " (DM commands are written to float32 or float64 streams)";
+    if (l.cb_size > 0) return "a stream with a circular buffer (CBsize > 0) is not written";
+  } else if (l.datatype == complex64 || l.datatype == complex128 || l.datatype == float16) {
+    return std::string("datatype ") + datatype_name(l.datatype) + " cannot be read as real values";
+  }
+  if (expect.n != 0 && l.nelement != expect.n)
+    return std::to_string(l.nelement) + " values per frame, the loop has " + std::to_string(expect.n);
+  if (!expect.shape.empty()) {
+    bool same = expect.shape.size() == l.naxis;
+    for (std::size_t k = 0; same && k < l.naxis; ++k) same = expect.shape[k] == l.size[l.naxis - 1 - k];
+    if (!same) {
+      std::string got, want;
+      for (int k = l.naxis - 1; k >= 0; --k) got += std::to_string(l.size[k]) + (k ? " x " : "");
+      for (std::size_t k = 0; k < expect.shape.size(); ++k)
+        want += std::to_string(expect.shape[k]) + (k + 1 < expect.shape.size() ? " x " : "");
+      return "frame shape " + got + " (numpy order), the mask's is " + want;
+    }
+  }
+  return "";
+}
+
+Stream Stream::open(const std::string& name_or_path, Role role, const FileOwnerPolicy& policy, const Expected& expect) {
   const std::string path = stream_path(name_or_path);
   Layout first;
-  // Readers write too: their pid in semReadPID and the semaphores' counts.
-  ShmMapping map = ShmMapping::open_file(path, kMetadataSize, ShmMapping::Access::read_write, policy,
-                                         [&](const void* h, std::uint64_t size) { return parse(h, size, &first); });
+  // Readers write too (their pid in semReadPID, the semaphores' counts); a writer also
+  // takes an advisory lock, so that a second aopredict writer is refused.
+  // The header is judged before the file is mapped: a wrong shape costs no mapping.
+  ShmMapping map = ShmMapping::open_file(
+      path, kMetadataSize, role == Role::writer ? ShmMapping::Access::writer : ShmMapping::Access::read_write, policy,
+      [&](const void* h, std::uint64_t size) {
+        std::string why = parse(h, size, &first);
+        return why.empty() ? refusal(first, role, expect) : why;
+      });
   // Parse again from the mapping: the file may have changed between the read and the map.
   std::vector<std::uint64_t> head(kMetadataSize / 8);
   shm_util::seq_copy_out(head.data(), map.base(), kMetadataSize);
   Layout lay;
   if (const std::string why = parse(head.data(), map.size(), &lay); !why.empty()) throw ShmError(path + ": " + why);
-  if (lay.data_bytes != first.data_bytes || lay.total != first.total || lay.datatype != first.datatype)
+  if (lay.data_bytes != first.data_bytes || lay.total != first.total || lay.datatype != first.datatype ||
+      lay.nelement != first.nelement || lay.naxis != first.naxis)
     throw ShmError(path + ": the header changed while it was opened");
-  if (role == Role::writer) {
-    if (lay.datatype != float32 && lay.datatype != float64)
-      throw ShmError(path + ": datatype " + datatype_name(lay.datatype) +
-                     " (DM commands are written to float32 or float64 streams)");
-    if (lay.cb_size > 0) throw ShmError(path + ": a stream with a circular buffer (CBsize > 0) is not written");
-  } else {
-    switch (lay.datatype) {
-      case complex64: case complex128: case float16:
-        throw ShmError(path + ": datatype " + datatype_name(lay.datatype) + " cannot be read as real values");
-      default: break;
-    }
-  }
   return Stream(std::move(map), lay, role);
 }
 
@@ -321,7 +394,11 @@ Stream Stream::create(const std::string& name_or_path, int naxis, const std::uin
   const std::uint64_t inode = std::uint64_t(st.st_ino);
   std::memcpy(b + off::inode, &inode, 8);
   for (int i = 0; i < nsem; ++i) {
-    sem_init(reinterpret_cast<sem_t*>(b + lay.semfile + kSemSize * i), 1, 0);
+    // What glibc's sem_init(pshared = 1, 0) writes: value 0, no waiter, and 128 (its
+    // "shared" futex flag) in the int after the word.
+    std::memset(b + lay.semfile + kSemSize * i, 0, kSemSize);
+    const std::int32_t shared_flag = 128;
+    std::memcpy(b + lay.semfile + kSemSize * i + 8, &shared_flag, 4);
     const std::int32_t none = -1;
     std::memcpy(b + lay.sem_read_pid + 4 * i, &none, 4);
     std::memcpy(b + lay.sem_write_pid + 4 * i, &none, 4);
@@ -335,11 +412,11 @@ Stream Stream::create(const std::string& name_or_path, int naxis, const std::uin
   std::atomic_thread_fence(std::memory_order_release);
   shm_util::seq_copy_in(b + off::version, h + off::version, 32);
   munmap(base, total);
-  return open(path, datatype == float32 || datatype == float64 ? Role::writer : Role::reader, FileOwnerPolicy{});
+  return open(path, datatype == float32 || datatype == float64 ? Role::writer : Role::reader);
 }
 
 bool Stream::intact() noexcept {
-  if (corrupt_) return false;
+  if (corrupt_.load(std::memory_order_relaxed)) return false;
   const unsigned char* b = at(0);
   bool ok = !map_.faulted() && load<std::uint64_t>(b, off::version) == get<std::uint64_t>("2.00\0\0\0\0", 0) &&
             load<std::uint8_t>(b, off::naxis) == lay_.naxis && load<std::uint64_t>(b, off::nelement) == lay_.nelement &&
@@ -350,7 +427,7 @@ bool Stream::intact() noexcept {
             load<std::uint32_t>(b, off::cb_size) == lay_.cb_size &&
             load<std::uint64_t>(b, off::imagetype) == lay_.imagetype;
   for (int i = 0; ok && i < 3; ++i) ok = load<std::uint32_t>(b, off::size + 4 * i) == lay_.size[i];
-  corrupt_ = !ok;
+  if (!ok) corrupt_.store(true, std::memory_order_relaxed);
   return ok;
 }
 
@@ -358,7 +435,7 @@ std::uint64_t Stream::cnt0() const noexcept { return load<std::uint64_t>(at(0), 
 
 int Stream::claim_semaphore() noexcept {
   if (sem_ >= 0 || lay_.nsem == 0 || !intact()) return sem_;
-  const std::int32_t me = std::int32_t(getpid());
+  const std::int32_t me = me_;
   auto* pids = reinterpret_cast<std::int32_t*>(at(lay_.sem_read_pid));
   for (int i = 0; i < lay_.nsem; ++i)
     if (__atomic_load_n(pids + i, __ATOMIC_RELAXED) == me) return sem_ = i;
@@ -376,22 +453,25 @@ int Stream::claim_semaphore() noexcept {
 
 void Stream::drain() noexcept {
   if (sem_ < 0) return;
-  auto* sem = reinterpret_cast<sem_t*>(at(lay_.semfile + kSemSize * std::uint64_t(sem_)));
-  for (int i = 0; i < 4 * kSemMaxValue && sem_trywait(sem) == 0; ++i) {
+  std::uint64_t* d = sem_word(at(lay_.semfile + kSemSize * std::uint64_t(sem_)));
+  for (int i = 0; i < 4 * kSemMaxValue && sem_take(d); ++i) {
   }
+}
+
+void Stream::ensure_claim() noexcept {
+  if (sem_ < 0) return;
+  const auto* pids = reinterpret_cast<const std::int32_t*>(at(lay_.sem_read_pid));
+  if (__atomic_load_n(pids + sem_, __ATOMIC_RELAXED) == me_) return;
+  sem_ = -1;  // someone took or cleared it: claim again
+  claim_semaphore();
 }
 
 ShmStatus Stream::wait(std::chrono::nanoseconds timeout) noexcept {
   if (sem_ < 0) return ShmStatus::busy;
   if (!intact()) return ShmStatus::corrupt;
-  auto* sem = reinterpret_cast<sem_t*>(at(lay_.semfile + kSemSize * std::uint64_t(sem_)));
   const std::uint64_t deadline = clock_ns(CLOCK_MONOTONIC) + std::uint64_t(std::max<std::int64_t>(0, timeout.count()));
-  const timespec abs{time_t(deadline / 1000000000ull), long(deadline % 1000000000ull)};
-  while (sem_clockwait(sem, CLOCK_MONOTONIC, &abs) != 0) {
-    if (errno == EINTR) continue;
-    return errno == ETIMEDOUT ? ShmStatus::timeout : ShmStatus::corrupt;  // EINVAL: the semaphore was overwritten
-  }
-  return ShmStatus::ok;
+  return sem_wait_until(at(lay_.semfile + kSemSize * std::uint64_t(sem_)), deadline) ? ShmStatus::ok
+                                                                                    : ShmStatus::timeout;
 }
 
 ShmStatus Stream::read(float* out, std::size_t n, std::uint64_t* counter) noexcept {
@@ -445,19 +525,11 @@ ShmStatus Stream::write(const float* data, std::size_t n) noexcept {
   }
   store<std::uint64_t>(b, off::cnt0, load<std::uint64_t>(b, off::cnt0) + 1, __ATOMIC_RELEASE);
   store<std::uint8_t>(b, off::write, 0, __ATOMIC_RELEASE);
-  const std::int32_t me = std::int32_t(getpid());
-  for (std::uint64_t i = 0; i < lay_.nsem; ++i) {
-    auto* sem = reinterpret_cast<sem_t*>(b + lay_.semfile + kSemSize * i);
-    int value = 0;
-    if (sem_getvalue(sem, &value) == 0 && value < kSemMaxValue) {
-      sem_post(sem);
-      store<std::int32_t>(b, lay_.sem_write_pid + 4 * i, me);
-    }
-  }
+  for (std::uint64_t i = 0; i < lay_.nsem; ++i)
+    if (sem_post_below(b + lay_.semfile + kSemSize * i, kSemMaxValue))
+      store<std::int32_t>(b, lay_.sem_write_pid + 4 * i, me_);
   // The log semaphore, once per frame, as the library posts it (for its stream loggers).
-  auto* log = reinterpret_cast<sem_t*>(b + lay_.semlog);
-  int value = 0;
-  if (sem_getvalue(log, &value) == 0 && value < kSemMaxValue) sem_post(log);
+  sem_post_below(b + lay_.semlog, kSemMaxValue);
   return ShmStatus::ok;
 }
 
@@ -465,20 +537,23 @@ ShmStatus Stream::write(const float* data, std::size_t n) noexcept {
 
 namespace {
 
-Stream open_checked(const std::string& name, std::uint32_t n, Stream::Role role, const FileOwnerPolicy& policy) {
-  Stream s = Stream::open(name, role, policy);
-  if (s.n() != n)
-    throw ShmError(s.path() + ": " + std::to_string(s.n()) + " values per frame, the loop has " + std::to_string(n));
-  return s;
+constexpr int kReadRetries = 4;  // a frame being rewritten while copied: try again at once
+
+Expected expecting(std::uint64_t n, std::vector<std::uint64_t> shape = {}) {
+  Expected e;
+  e.n = n;
+  e.shape = std::move(shape);
+  return e;
 }
 
 }  // namespace
 
 IsioFrameSource::IsioFrameSource(std::string name, std::uint32_t n, FileOwnerPolicy policy,
-                                 std::vector<std::uint32_t> index, std::uint64_t frame_size)
+                                 std::vector<std::uint32_t> index, std::uint64_t frame_size,
+                                 std::vector<std::uint64_t> shape)
     : name_(std::move(name)), n_(n), policy_(std::move(policy)), index_(std::move(index)),
-      frame_size_(index_.empty() ? n : frame_size), full_(index_.empty() ? 0 : frame_size_),
-      stream_(open_checked(name_, std::uint32_t(frame_size_), Stream::Role::reader, policy_)) {
+      frame_size_(index_.empty() ? n : frame_size), shape_(std::move(shape)), full_(index_.empty() ? 0 : frame_size_),
+      stream_(Stream::open(name_, Stream::Role::reader, policy_, expecting(frame_size_, shape_))) {
   if (!index_.empty() && (index_.size() != n || index_.back() >= frame_size_))
     throw ShmError(stream_->path() + ": the valid-value index does not fit the frame");
   if (stream_->claim_semaphore() < 0)
@@ -488,6 +563,7 @@ IsioFrameSource::IsioFrameSource(std::string name, std::uint32_t n, FileOwnerPol
 ShmStatus IsioFrameSource::wait_next(std::uint64_t after, std::chrono::nanoseconds timeout, std::uint64_t* counter,
                                      WaitMode mode) noexcept {
   const std::uint64_t deadline = monotonic_ns() + std::uint64_t(std::max<std::int64_t>(0, timeout.count()));
+  stream_->ensure_claim();
   for (;;) {
     if (!stream_->intact()) return ShmStatus::corrupt;
     const std::uint64_t c = stream_->cnt0();
@@ -497,7 +573,7 @@ ShmStatus IsioFrameSource::wait_next(std::uint64_t after, std::chrono::nanosecon
     }
     const std::uint64_t now = monotonic_ns();
     if (now >= deadline) return ShmStatus::timeout;
-    if (mode == WaitMode::spin) {
+    if (mode == WaitMode::spin || stream_->semaphore() < 0) {
       shm_util::cpu_relax();
       continue;
     }
@@ -509,7 +585,9 @@ ShmStatus IsioFrameSource::wait_next(std::uint64_t after, std::chrono::nanosecon
 ShmStatus IsioFrameSource::read_latest(float* out, std::size_t n, FrameMeta* meta) noexcept {
   if (!out || n != n_) return ShmStatus::size_mismatch;
   std::uint64_t c = 0;
-  const ShmStatus s = index_.empty() ? stream_->read(out, n, &c) : stream_->read(full_.data(), full_.size(), &c);
+  ShmStatus s = ShmStatus::busy;
+  for (int i = 0; i < kReadRetries && s == ShmStatus::busy; ++i)
+    s = index_.empty() ? stream_->read(out, n, &c) : stream_->read(full_.data(), full_.size(), &c);
   if (s != ShmStatus::ok) return s;
   for (std::size_t i = 0; i < index_.size(); ++i) out[i] = full_[index_[i]];
   if (c == 0) return ShmStatus::no_frame;
@@ -524,8 +602,10 @@ ShmStatus IsioFrameSource::read_latest(float* out, std::size_t n, FrameMeta* met
 void IsioFrameSource::reconnect() noexcept {
   if (!stream_->replaced() && stream_->intact()) return;
   try {
-    Stream fresh = open_checked(name_, std::uint32_t(frame_size_), Stream::Role::reader, policy_);
+    Stream fresh = Stream::open(name_, Stream::Role::reader, policy_, expecting(frame_size_, shape_));
+    const bool same_file = fresh.dev() == stream_->dev() && fresh.ino() == stream_->ino();
     if (fresh.claim_semaphore() < 0) return;
+    if (same_file && fresh.semaphore() == stream_->semaphore()) stream_->forget_claim();  // it passes on
     stream_.reset();
     stream_.emplace(std::move(fresh));
   } catch (...) {  // still missing or invalid: keep the old mapping
@@ -534,22 +614,40 @@ void IsioFrameSource::reconnect() noexcept {
 
 IsioFrameSink::IsioFrameSink(std::string name, std::uint32_t n, FileOwnerPolicy policy)
     : name_(std::move(name)), n_(n), policy_(std::move(policy)),
-      stream_(open_checked(name_, n_, Stream::Role::writer, policy_)) {}
+      current_(new Stream(Stream::open(name_, Stream::Role::writer, policy_, expecting(n_)))) {}
+
+IsioFrameSink::~IsioFrameSink() {
+  delete current_.load();
+  delete pending_.load();
+  delete retired_.load();
+}
 
 ShmStatus IsioFrameSink::write(const float* data, std::size_t n, std::uint64_t, std::uint64_t, std::uint64_t,
                                std::uint64_t) noexcept {
-  if (++writes_ >= kRecheckWrites) {
-    writes_ = 0;
-    if (stream_->replaced() || !stream_->intact()) {
-      try {
-        Stream fresh = open_checked(name_, n_, Stream::Role::writer, policy_);
-        stream_.reset();
-        stream_.emplace(std::move(fresh));
-      } catch (...) {  // not back yet: writes fail (corrupt) until it is
-      }
-    }
+  if (Stream* fresh = pending_.exchange(nullptr, std::memory_order_acq_rel)) {
+    retired_.store(current_.exchange(fresh, std::memory_order_acq_rel), std::memory_order_release);
   }
-  return stream_->write(data, n);
+  if (lost_.load(std::memory_order_relaxed)) return ShmStatus::corrupt;
+  return current_.load(std::memory_order_relaxed)->write(data, n);
+}
+
+void IsioFrameSink::maintain() noexcept {
+  delete retired_.exchange(nullptr, std::memory_order_acq_rel);
+  if (pending_.load(std::memory_order_acquire) != nullptr || retired_.load(std::memory_order_acquire) != nullptr)
+    return;  // a handover is under way
+  // Only a re-created file is re-opened: a header changed in place stays refused
+  // (its writes return corrupt) until the file is made anew.
+  if (!current_.load(std::memory_order_acquire)->replaced()) {
+    lost_.store(false, std::memory_order_relaxed);
+    return;
+  }
+  try {
+    pending_.store(new Stream(Stream::open(name_, Stream::Role::writer, policy_, expecting(n_))),
+                   std::memory_order_release);
+    lost_.store(false, std::memory_order_relaxed);
+  } catch (...) {  // gone, or not a stream the loop can write: commands go nowhere until it is back
+    lost_.store(true, std::memory_order_relaxed);
+  }
 }
 
 }  // namespace aopredict::isio

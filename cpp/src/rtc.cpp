@@ -75,6 +75,9 @@ RtcConfig checked(RtcConfig c) {
           "filter must be (n_wfs, order*n_wfs)");
   require(finite_all(c.im) && finite_all(c.cm) && finite_all(c.filter), "matrices must be finite");
   require(c.telemetry_slots >= 2, "telemetry needs >= 2 slots");
+  require(c.wfs_isio.empty() || c.wfs_isio != c.dm_isio, "the WFS and DM streams must differ");
+  require(c.wfs_isio.empty() || !c.dm_ack,
+          "dm_ack needs aopredict's WFS stream: an ImageStreamIO frame names no DM command");
   require(c.wfs_index.empty() || (c.wfs_index.size() == n && !c.wfs_isio.empty()),
           "wfs_index needs an ImageStreamIO WFS stream and n_wfs entries");
   for (std::size_t i = 0; i < c.wfs_index.size(); ++i)
@@ -121,11 +124,16 @@ Rtc::Streams Rtc::shm_streams(RtcConfig cfg) {
     s.wfs = std::make_unique<ShmFrameSource>(cfg.loop, cfg.wfs_stream, std::uint32_t(cfg.n_wfs));
   else
     s.wfs = std::make_unique<isio::IsioFrameSource>(cfg.wfs_isio, std::uint32_t(cfg.n_wfs), cfg.isio_policy,
-                                                    cfg.wfs_index, cfg.wfs_frame_size);
-  if (cfg.dm_isio.empty())
+                                                    cfg.wfs_index, cfg.wfs_frame_size, cfg.wfs_shape);
+  if (cfg.dm_isio.empty()) {
     s.dm = std::make_unique<ShmFrameSink>(cfg.loop, "dm", std::uint32_t(cfg.n_act), kDmSlots);
-  else
-    s.dm = std::make_unique<isio::IsioFrameSink>(cfg.dm_isio, std::uint32_t(cfg.n_act), cfg.isio_policy);
+  } else {
+    auto dm = std::make_unique<isio::IsioFrameSink>(cfg.dm_isio, std::uint32_t(cfg.n_act), cfg.isio_policy);
+    const auto* wfs = dynamic_cast<const isio::IsioFrameSource*>(s.wfs.get());
+    if (wfs && wfs->dev() == dm->dev() && wfs->ino() == dm->ino())
+      throw ShmError("the WFS and DM streams are the same file: the loop would read its own commands");
+    s.dm = std::move(dm);
+  }
   s.telemetry = std::make_unique<ShmFrameSink>(cfg.loop, "telemetry", telemetry_n(cfg), cfg.telemetry_slots);
   return s;
 }
@@ -576,6 +584,7 @@ void Rtc::helper_work(HelperState& h) {
   const auto now = std::chrono::steady_clock::now();
   if (now >= h.next_check) {
     check_channel(h);
+    dm_->maintain();
     h.next_check = now + std::chrono::seconds(1);
   }
   if (!ready_.load(std::memory_order_acquire) && consumer_) {

@@ -248,10 +248,16 @@ ShmMapping ShmMapping::open_file(const std::string& path, std::uint64_t min_size
     if (pread(fd, head.data(), head.size(), 0) != ssize_t(head.size())) fail("cannot read the header");
     if (const std::string why = check(head.data(), size); !why.empty()) fail(why);
   }
+  if (access == Access::writer && flock(fd, LOCK_EX | LOCK_NB) != 0) {
+    const int err = errno;
+    ::close(fd);
+    if (err == EWOULDBLOCK) throw ShmBusyError(path + ": another aopredict writer holds it");
+    throw ShmError(path + ": cannot lock: " + std::strerror(err));
+  }
   void* base = mmap(nullptr, size, rw ? PROT_READ | PROT_WRITE : PROT_READ, MAP_SHARED, fd, 0);
   if (base == MAP_FAILED) fail(std::string("cannot map: ") + std::strerror(errno));
-  ::close(fd);
-  ShmMapping m(path, base, std::size_t(size), -1, st.st_dev, st.st_ino, rw);
+  if (access != Access::writer) ::close(fd);
+  ShmMapping m(path, base, std::size_t(size), access == Access::writer ? fd : -1, st.st_dev, st.st_ino, rw);
   m.path_ = path;
   return m;
 }

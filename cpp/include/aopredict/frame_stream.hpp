@@ -39,6 +39,9 @@ class FrameSink {
   // flags: FrameFlag bits (the frame's validity word).
   virtual ShmStatus write(const float* data, std::size_t n, std::uint64_t tag, std::uint64_t aux,
                           std::uint64_t source_ns, std::uint64_t flags) noexcept = 0;
+  // Called by the daemon's helper thread about once a second (not the
+  // real-time thread): a sink may re-open a re-created stream here.
+  virtual void maintain() noexcept {}
 };
 
 // aopredict.<loop>.<stream> read with ShmReader; reconnect() re-opens it (the

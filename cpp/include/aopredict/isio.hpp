@@ -13,6 +13,7 @@
 // privately. Per-frame calls read only cnt0, the write flag and the data, and
 // check the header still says what was validated (corrupt otherwise). They
 // never allocate, lock or throw.
+#include <atomic>
 #include <chrono>
 #include <cstddef>
 #include <cstdint>
@@ -76,6 +77,13 @@ struct Layout {
 // and returns "" when valid, else says why not.
 std::string parse(const void* header, std::uint64_t file_size, Layout* out);
 
+// What a stream must be for its user: `n` values per frame (0: any), and the
+// frame's shape in numpy order, slowest axis first (empty: any).
+struct Expected {
+  std::uint64_t n = 0;
+  std::vector<std::uint64_t> shape;
+};
+
 // One open stream. Move-only; unmaps on destruction (a reader first gives
 // back the semaphore it claimed).
 class Stream {
@@ -88,8 +96,11 @@ class Stream {
   static Stream create(const std::string& name_or_path, int naxis, const std::uint32_t* size,
                        std::uint8_t datatype, int nsem = 10, int nkw = 0, std::uint64_t imagetype = 0,
                        unsigned mode = 0600);
-  // Opens and validates the stream; throws ShmError with the reason.
-  static Stream open(const std::string& name_or_path, Role role, const FileOwnerPolicy& policy = {});
+  // Opens and validates the stream, refusing before it is mapped one that does
+  // not meet `expect` (or, for a writer, is not float32/float64 or another
+  // aopredict writer holds it: ShmBusyError); throws ShmError with the reason.
+  static Stream open(const std::string& name_or_path, Role role, const FileOwnerPolicy& policy = {},
+                     const Expected& expect = {});
   Stream(Stream&& o) noexcept;
   Stream& operator=(Stream&&) = delete;
   Stream(const Stream&) = delete;
@@ -108,6 +119,12 @@ class Stream {
   ShmStatus wait(std::chrono::nanoseconds timeout) noexcept;
   // Takes every pending post without waiting (a reader catching up).
   void drain() noexcept;
+  // Reader: claims again if the semaphore's semReadPID no longer holds our
+  // pid (another process took or cleared it). One load when it does.
+  void ensure_claim() noexcept;
+  // Forget the claim without giving it back (it passes to a re-opened Stream
+  // of the same file, which found our pid there).
+  void forget_claim() noexcept { sem_ = -1; }
   // cnt0: frames written so far (acquire).
   std::uint64_t cnt0() const noexcept;
   // Copies the current frame, converted to float: ok; busy if the writer
@@ -122,6 +139,10 @@ class Stream {
   bool intact() noexcept;
   // True if the file is gone or another file now has its path (re-created).
   bool replaced() const noexcept { return map_.replaced(); }
+  // The header changed after open (what intact() latched), without re-checking.
+  bool known_corrupt() const noexcept { return corrupt_.load(std::memory_order_relaxed); }
+  dev_t dev() const noexcept { return map_.dev(); }
+  ino_t ino() const noexcept { return map_.ino(); }
 
  private:
   Stream(ShmMapping map, const Layout& lay, Role role);
@@ -129,8 +150,9 @@ class Stream {
   ShmMapping map_;
   Layout lay_;
   Role role_;
+  std::int32_t me_;  // getpid(), once: it is a system call
   int sem_ = -1;
-  bool corrupt_ = false;
+  std::atomic<bool> corrupt_{false};  // latched; read by the sink's helper-thread check
   std::vector<std::uint64_t> stage_;  // the frame's bytes, rounded up to 8
 };
 
@@ -141,7 +163,9 @@ class Stream {
 class IsioFrameSource final : public FrameSource {
  public:
   IsioFrameSource(std::string name, std::uint32_t n, FileOwnerPolicy policy, std::vector<std::uint32_t> index = {},
-                  std::uint64_t frame_size = 0);
+                  std::uint64_t frame_size = 0, std::vector<std::uint64_t> shape = {});
+  dev_t dev() const noexcept { return stream_->dev(); }
+  ino_t ino() const noexcept { return stream_->ino(); }
   std::uint32_t n() const noexcept override { return n_; }
   std::uint64_t frame_counter() const noexcept override { return stream_->cnt0(); }
   ShmStatus wait_next(std::uint64_t after, std::chrono::nanoseconds timeout, std::uint64_t* counter,
@@ -155,27 +179,36 @@ class IsioFrameSource final : public FrameSource {
   FileOwnerPolicy policy_;
   std::vector<std::uint32_t> index_;
   std::uint64_t frame_size_;
+  std::vector<std::uint64_t> shape_;
   std::vector<float> full_;  // one whole frame, when read through index_
   std::optional<Stream> stream_;
 };
 
 // The loop's DM commands into an ISIO stream (FrameSink), by the writer
-// convention. Every kRecheckWrites writes it checks (one stat) whether the
-// file was re-created, and re-opens it if so (that write pays the open).
+// convention. The helper thread (maintain(), about once a second) checks
+// whether the file was re-created or its header changed, opens the new one
+// and hands it over through an atomic pointer; the real-time thread swaps it
+// in at its next write and hands the old one back to be freed. Until a lost
+// stream is back, writes return corrupt (counted as dm errors).
 class IsioFrameSink final : public FrameSink {
  public:
-  static constexpr std::uint32_t kRecheckWrites = 1024;
   IsioFrameSink(std::string name, std::uint32_t n, FileOwnerPolicy policy);
+  ~IsioFrameSink() override;
   std::uint32_t n() const noexcept override { return n_; }
   ShmStatus write(const float* data, std::size_t n, std::uint64_t, std::uint64_t, std::uint64_t,
                   std::uint64_t) noexcept override;
+  void maintain() noexcept override;
+  dev_t dev() const noexcept { return current_.load(std::memory_order_acquire)->dev(); }
+  ino_t ino() const noexcept { return current_.load(std::memory_order_acquire)->ino(); }
 
  private:
   std::string name_;
   std::uint32_t n_;
   FileOwnerPolicy policy_;
-  std::optional<Stream> stream_;
-  std::uint32_t writes_ = 0;
+  std::atomic<Stream*> current_;           // written by the real-time thread only
+  std::atomic<Stream*> pending_{nullptr};  // helper -> real-time thread
+  std::atomic<Stream*> retired_{nullptr};  // real-time thread -> helper
+  std::atomic<bool> lost_{false};          // replaced or changed, and not re-opened yet
 };
 
 }  // namespace aopredict::isio

@@ -71,6 +71,7 @@ struct RtcConfig {
   // map or image through its valid mask), with the frame's size; empty: all.
   std::vector<std::uint32_t> wfs_index;
   std::uint64_t wfs_frame_size = 0;
+  std::vector<std::uint64_t> wfs_shape;  // the frame's numpy shape the mask was made for (empty: any)
   FileOwnerPolicy isio_policy;  // who may own the ImageStreamIO files
   std::uint32_t telemetry_slots = 8192;
   int filter_poll_us = 1000;  // helper thread's polling period; 0: yield between polls

@@ -81,8 +81,9 @@ class ShmMapping {
   static ShmMapping open(const std::string& name, std::uint64_t min_size, Access access,
                          const HeaderCheck& check = nullptr);
   // Opens the file at `path` (any directory) as open() does, with the
-  // owner check of `policy` instead of the segments' own. No writer lock:
-  // another framework's files have their own conventions.
+  // owner check of `policy` instead of the segments' own. Access::writer
+  // also takes flock(LOCK_EX) at once (ShmBusyError if another holds it):
+  // advisory, so it keeps out a second aopredict writer, not other frameworks'.
   static ShmMapping open_file(const std::string& path, std::uint64_t min_size, Access access,
                               const FileOwnerPolicy& policy, const HeaderCheck& check = nullptr);
   // Takes the writer lock (Access::writer mappings). Throws ShmBusyError if

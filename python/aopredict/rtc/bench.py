@@ -170,12 +170,18 @@ class Daemon:
 
 
 def emulate(loop: str, n: int, frames: int, rate_hz: float, cpu: int | None = None,
-            timeout_us: float | None = None, wait_s: float | None = None) -> tuple[dict, np.ndarray]:
-    """Run the emulator once; (its JSON line, latencies in ns as uint32, MISSED when missed)."""
+            timeout_us: float | None = None, wait_s: float | None = None,
+            isio: tuple[str, str] | None = None, wait: str = "spin") -> tuple[dict, np.ndarray]:
+    """Run the emulator once; (its JSON line, latencies in ns as uint32, MISSED when missed).
+    ``isio``: (WFS, DM) ImageStreamIO stream names to use instead of the loop's streams;
+    ``wait``: how it awaits the loop's dm stream ("spin" or "futex")."""
     with tempfile.TemporaryDirectory(prefix="aopredict-bench-") as tmp:
         out = os.path.join(tmp, "lat.bin")
         cmd = [installed_program("aopredict-wfs-emulator"), "--loop", loop, "--n", str(n), "--frames",
                str(frames), "--rate-hz", f"{rate_hz:g}", "--out", out]
+        if isio is not None:
+            cmd += ["--isio-wfs", isio[0], "--isio-dm", isio[1]]
+        cmd += ["--wait", wait]
         if cpu is not None:
             cmd += ["--cpu", str(cpu)]
         if timeout_us is not None:
@@ -359,6 +365,77 @@ def bench_rtc(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
 
 # --- histogram ---
 
+def bench_isio(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
+               rate_hz: float = 1000.0, repeats: int = 3, cpus: tuple | None = None) -> dict:
+    """Frame written → command seen through aopredict's own streams and through ImageStreamIO
+    streams, in the same run: two daemons in futex wait (an ISIO reader waits on its
+    semaphore), repeats interleaved. ``p50_added_us``: ISIO p50 minus own p50 (pooled), and
+    over the repeats' pairs."""
+    cpus = cpu_layout() if cpus is None else cpus
+    emu_cpu, rtc_cpu = cpus
+    saved = os.environ.get("MILK_SHM_DIR")
+    loops, daemons = {}, {}
+    with tempfile.TemporaryDirectory(prefix="aopredict-isio-") as shm:
+        os.environ["MILK_SHM_DIR"] = shm  # the daemons and the emulator inherit it
+        try:
+            for mode in ("own", "isio"):
+                loop = loops[mode] = unique_loop()
+                names = (f"{loop}_wfs", f"{loop}_dm") if mode == "isio" else None
+                settings = {"wfs_isio": names[0], "dm_isio": names[1]} if names else None
+                daemons[mode] = Daemon(loop, n_wfs, order, wait="futex", cpu=rtc_cpu,
+                                       settings=settings)
+                emulate(loop, n_wfs, WARMUP_FRAMES, 1000.0, emu_cpu, isio=names)  # warm-up
+                daemons[mode].check_alive()
+            runs = {"own": [], "isio": []}
+            pooled = {"own": [], "isio": []}
+            for _ in range(repeats):
+                for mode in ("own", "isio"):
+                    loop = loops[mode]
+                    names = (f"{loop}_wfs", f"{loop}_dm") if mode == "isio" else None
+                    line, lat = emulate(loop, n_wfs, frames, rate_hz, emu_cpu, isio=names,
+                                        wait="futex")
+                    us = _answered_us(lat)
+                    pooled[mode].append(us)
+                    runs[mode].append({**percentiles(us), "missed": int(line["missed"])})
+            for d in daemons.values():
+                d.check_alive()
+        finally:
+            for d in daemons.values():
+                d.close()
+            for loop in loops.values():
+                remove_loop(loop)
+            if saved is None:
+                os.environ.pop("MILK_SHM_DIR", None)
+            else:
+                os.environ["MILK_SHM_DIR"] = saved
+    out = {mode: {"pooled": percentiles(np.concatenate(pooled[mode])), "runs": runs[mode],
+                  "missed_frames": sum(r["missed"] for r in runs[mode])} for mode in runs}
+    added = [i["p50_us"] - o["p50_us"] for o, i in zip(runs["own"], runs["isio"])]
+    return {"p50_added_us": out["isio"]["pooled"]["p50_us"] - out["own"]["pooled"]["p50_us"],
+            "p50_added_over_repeats": _stats(added), "own": out["own"], "isio": out["isio"],
+            "config": {"n_wfs": n_wfs, "order": order, "frames": frames, "rate_hz": rate_hz,
+                       "repeats": repeats, "wait": "futex", "emulator_cpu": emu_cpu,
+                       "daemon_cpu": rtc_cpu},
+            "machine": machine(),
+            "method": "aopredict-wfs-emulator writes a WFS frame and sleeps until the DM command: "
+                      "own streams, in a futex wait on the dm stream; ISIO, on a claimed DM "
+                      "semaphore (a cacao loop); the daemons wait on futex / their WFS semaphore."}
+
+
+def _fmt_isio(r: dict) -> str:
+    c = r["config"]
+    lines = [f"aopredict bench rtc --isio: {c['n_wfs']} × order {c['order']}, {c['repeats']} × "
+             f"{c['frames']} frames at {c['rate_hz']:g} Hz, daemons in futex wait"]
+    for mode, label in (("own", "aopredict streams"), ("isio", "ImageStreamIO streams")):
+        p = r[mode]["pooled"]
+        lines.append(f"  {label:22s} p50 {p['p50_us']:.1f} µs, p99 {p['p99_us']:.1f} µs, "
+                     f"p99.9 {p['p999_us']:.1f} µs, missed {r[mode]['missed_frames']}")
+    s = r["p50_added_over_repeats"]
+    lines.append(f"  added at p50: {r['p50_added_us']:+.1f} µs (per repeat: min {s['min']:+.1f}, "
+                 f"median {s['median']:+.1f}, max {s['max']:+.1f})")
+    return "\n".join(lines)
+
+
 def histogram_png(latencies_us, path, other_us=None, labels=("spin", "futex"),
                   title: str = "frame written → command visible") -> str:
     """Log-y histogram of the latencies (µs) with p50/p99/p99.9 lines; PNG at ``path``."""
@@ -507,6 +584,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--rate-hz", type=float, default=1000.0, help="frame rate of the latency runs (1000)")
     add("--no-futex", action="store_true", help="skip the futex-wait run")
     add("--no-control", action="store_true", help="skip the order-1 control run")
+    add("--isio", action="store_true",
+        help="compare aopredict's streams with ImageStreamIO streams (p50 added)")
 
 
 def _fmt(result: dict) -> str:
@@ -545,6 +624,13 @@ def main(args) -> dict:
     quick = bool(getattr(args, "quick", False))
     frames = getattr(args, "frames", None) or (QUICK_FRAMES if quick else FULL_FRAMES)
     repeats = getattr(args, "repeats", None) or (1 if quick else 3)
+    if getattr(args, "isio", False):
+        result = bench_isio(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
+                            frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0),
+                            repeats=repeats)
+        print(json.dumps(result, default=float) if getattr(args, "json", False)
+              else _fmt_isio(result))
+        return result
     result = bench_rtc(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
                        frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0), repeats=repeats,
                        futex=not getattr(args, "no_futex", False), png=getattr(args, "png", None),

@@ -154,6 +154,12 @@ class LoopConfig:
                                          and "/" not in name and name.strip() == name):
                 raise ValueError(f'streams.{key[:-5]} must be "isio:NAME" with NAME 1-79 '
                                  f"characters without '/', got {name!r}")
+        if self.wfs_isio is not None and self.wfs_isio == self.dm_isio:
+            raise ValueError("streams.wfs and streams.dm name the same stream: the loop would "
+                             "read its own commands")
+        if self.wfs_isio is not None and self.dm_ack:
+            raise ValueError("loop.dm_ack needs aopredict's WFS stream: an ImageStreamIO frame "
+                             "names no DM command")
         if self.wfs_mask is not None and self.wfs_isio is None:
             raise ValueError("streams.wfs_mask needs an ImageStreamIO WFS stream (wfs = \"isio:NAME\")")
         if not isinstance(self.isio_world_writable, bool):
@@ -275,8 +281,8 @@ def _stream_setting(value, key: str) -> str | None:
     raise ValueError(f'streams.{key} must be "aopredict" or "isio:NAME", got {value!r}')
 
 
-def _mask_indices(path: Path, n_wfs: int) -> tuple[np.ndarray, int]:
-    """(indices of the True values in C order, frame size) of a mask file."""
+def _mask_indices(path: Path, n_wfs: int) -> tuple[np.ndarray, tuple]:
+    """(indices of the True values in C order, the mask's shape) of a mask file."""
     from astropy.io import fits
 
     try:
@@ -289,7 +295,9 @@ def _mask_indices(path: Path, n_wfs: int) -> tuple[np.ndarray, int]:
     index = np.flatnonzero(mask.astype(bool).ravel())
     if len(index) != n_wfs:
         raise ValueError(f"streams.wfs_mask {path}: {len(index)} valid values, loop.n_wfs is {n_wfs}")
-    return index, mask.size
+    if mask.size > 2**24:
+        raise ValueError(f"streams.wfs_mask {path}: more than 2^24 values")
+    return index, mask.shape
 
 
 def add_group_argument(parser) -> None:
@@ -498,9 +506,10 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
                  "--isio-groups", ",".join(map(str, _group_ids(config.isio_groups))),
                  "--isio-world-writable", "1" if config.isio_world_writable else "0"]
     if config.wfs_mask is not None:
-        index, frame_size = _mask_indices(config.wfs_mask, n)
-        matrices["wfs-index"] = index.astype(np.float32).reshape(1, -1)
-        argv += ["--wfs-frame-size", str(frame_size)]
+        index, shape = _mask_indices(config.wfs_mask, n)
+        matrices["wfs-index"] = index.astype(np.float32).reshape(1, -1)  # exact below 2^24
+        argv += ["--wfs-frame-size", str(int(np.prod(shape))),
+                 "--wfs-shape", ",".join(map(str, shape))]
     matrices = {flag: matrix for flag, matrix in matrices.items() if matrix is not None}
     if matrices:
         directory = Path(tempfile.mkdtemp(prefix="aopredict-", dir=workdir))  # 0700, new

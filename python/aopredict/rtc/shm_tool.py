@@ -193,6 +193,39 @@ def list_segments(loop: str | None = None) -> list[dict]:
     return out
 
 
+def list_isio() -> list[dict]:
+    """ImageStreamIO streams (``*.im.shm`` in ``_core.isio_shm_dir()``), sorted by name: each
+    ``_core.isio_inspect`` of the file, with ``name``, ``kind`` "isio" and ``valid``."""
+    directory = _core.isio_shm_dir()
+    try:
+        names = sorted(n for n in os.listdir(directory) if n.endswith(".im.shm"))
+    except OSError:
+        return []
+    out = []
+    for n in names:
+        d = dict(_core.isio_inspect(os.path.join(directory, n)))
+        layout = d.get("layout", {})
+        d.update(name=n[:-len(".im.shm")], kind="isio", valid=not d["error"])
+        if layout:
+            d["dtype"] = layout["dtype"]
+            d["isio_shape"] = tuple(layout["size"][:layout["naxis"]])
+        if d.get("writer_pid", 0) <= 0:
+            d.pop("writer_pid", None)
+        out.append(d)
+    return out
+
+
+def format_isio(streams: list[dict]) -> str:
+    """The ``ls`` table of ImageStreamIO streams."""
+    rows = [["NAME", "TYPE", "SHAPE", "CNT0", "WRITER", "STATUS"]]
+    for d in streams:
+        shape = d.get("isio_shape")
+        rows.append([d["name"], _dtype(d), "-" if shape is None else "x".join(map(str, shape)),
+                     str(d.get("cnt0", "-")), _writer(d),
+                     "ok" if d["valid"] else f"INVALID: {d['error']}"])
+    return _table(rows)
+
+
 # --- formatting ---
 
 def _dtype(d: dict) -> str:
@@ -408,8 +441,13 @@ def _ls(args) -> int:
     segs = list_segments(args.loop)
     if not segs:
         print(f"no aopredict segments in {SHM_DIR}" + (f" for loop {args.loop}" if args.loop else ""))
-        return 0
-    print(format_list(segs))
+    else:
+        print(format_list(segs))
+    if args.loop is None:
+        streams = list_isio()
+        if streams:
+            print(f"\nImageStreamIO streams in {_core.isio_shm_dir()}:")
+            print(format_isio(streams))
     return 0
 
 
@@ -447,8 +485,9 @@ def _rm(args) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``ls``/``show``/``rm`` sub-commands to the ``shm`` parser."""
     sub = parser.add_subparsers(dest="shm_command", required=True, metavar="{ls,show,rm}")
-    ls = sub.add_parser("ls", help="list aopredict segments: kind, shape, type, counters, writer")
-    ls.add_argument("--loop", help="only this loop's segments")
+    ls = sub.add_parser("ls", help="list aopredict segments (kind, shape, type, counters, writer) "
+                                   "and ImageStreamIO streams (shape, type, cnt0, writer)")
+    ls.add_argument("--loop", help="only this loop's segments (no ImageStreamIO streams)")
     ls.set_defaults(shm_func=_ls)
     show = sub.add_parser("show", help="print a segment's header and latest frame")
     show.add_argument("name", help="aopredict.<loop>.<stream>")
