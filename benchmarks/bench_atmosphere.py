@@ -14,9 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
+
+from aopredict.bench_report import machine_line, min_median_max
 
 OURS = r"""
 import json, resource, time
@@ -79,8 +80,8 @@ def run(code: str) -> dict:
 
 
 def stats(xs):
-    xs = sorted(xs)
-    return xs[0], xs[len(xs) // 2], xs[-1]
+    m = min_median_max(xs)
+    return m["min"], m["median"], m["max"]
 
 
 def main(argv=None) -> None:
@@ -98,7 +99,7 @@ def main(argv=None) -> None:
         "## Atmosphere simulation (paper §5.1 sequence)",
         "",
         f"{a.frames} frames (1 kHz) × 7 layers (table 1) × 404 element averages, r0 = 0.2 m; "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+        f"{machine_line()}; "
         f"each run in a fresh process, {a.repeats} repeats.",
         "",
         "| simulator | frames timed | min (s) | median (s) | max (s) | per frame (ms) "

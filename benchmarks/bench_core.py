@@ -12,14 +12,11 @@ import argparse
 import datetime
 import json
 import os
-import platform
-import subprocess
 
 import numpy as np
 
 from aopredict import benchmark
-
-MARKER = "<!-- sections below are written by other benchmark scripts -->"
+from aopredict.bench_report import MARKER, commit as head_commit, machine_line
 
 TARGETS = {
     "fit_s": ("≤ 20 s", lambda v: v <= 20),
@@ -27,21 +24,6 @@ TARGETS = {
     "fit_speedup_vs_numpy_svd": ("≥ 4×", lambda v: v >= 4),
     "predict_p50_us": ("≤ 15 µs", lambda v: v <= 15),
 }
-
-
-def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
-                if line.startswith("model name")), platform.processor())
-    mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    try:
-        from threadpoolctl import threadpool_info
-        blas = ", ".join(f"{i['internal_api']} {i.get('version')} ({i.get('architecture')})"
-                         for i in threadpool_info() if i["user_api"] == "blas")
-    except ImportError:
-        blas = "numpy " + np.__version__
-    return (f"{cpu}, {os.cpu_count()} cores, {mem_gb:.0f} GiB; {platform.system()} "
-            f"{platform.release()}; Python {platform.python_version()}, numpy {np.__version__}; "
-            f"BLAS: {blas}; OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', 'unset')}")
 
 
 def row(name, stats, unit, target=""):
@@ -66,13 +48,12 @@ def main() -> None:
     mark = {k: ("met" if ok(s[k]["median"] if isinstance(s[k], dict) else s[k]) else "**missed**")
             for k, (_, ok) in TARGETS.items()}
     ratio = s["frame_cost_us"]["median"] / s["memory_floor_us"]["median"]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
+    commit = head_commit()
     lines = [
         "# Benchmarks",
         "",
         f"Written by `benchmarks/bench_core.py` on {datetime.date.today()} at commit `{commit}`.",
-        f"Machine: {machine()}.",
+        f"Machine: {machine_line()}.",
         "",
         "Shared 2-core VM: compare ratios measured in the same run rather than absolute times.",
         "",
@@ -96,6 +77,9 @@ def main() -> None:
         row("memory floor: one read pass over F (400×4800 float32)", s["memory_floor_us"], "µs"),
         row("numpy `F @ h` (float32, OpenBLAS, all cores)", s["numpy_matvec_us"], "µs"),
         row("numpy `F @ h` (float32, OpenBLAS, 1 thread)", s["numpy_matvec_1thread_us"], "µs"),
+        row("POL with a dense 400×400 IM, per frame (PolReconstructor, row-major)",
+            s["pol_dense_im_us"], "µs"),
+        row("numpy `IM @ u` (float32, 400×400)", s["numpy_im_matvec_us"], "µs"),
         "",
         f"- Per-frame cost / memory floor (medians): **{ratio:.2f}** (target ≤ 1.2).",
         f"- numpy `F @ h` / per-frame cost (medians): {s['numpy_matvec_us']['median'] / s['frame_cost_us']['median']:.2f} "

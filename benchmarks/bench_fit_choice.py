@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import pathlib
-import subprocess
 import sys
 import time
 import warnings
@@ -40,8 +39,7 @@ from aopredict.sim.tiptilt import (Accelerometer, LineVibrations, TipTiltSensor,
 from aopredict.solve import tikhonov_priors, truncated_path  # noqa: E402
 from aopredict.telemetry import join_inputs  # noqa: E402
 from aopredict.training import rank_grid  # noqa: E402
-from bench_core import machine  # noqa: E402
-from bench_rtc import replace_section  # noqa: E402
+from aopredict.bench_report import commit as head_commit, machine_line, replace_section  # noqa: E402
 
 HEADING = "## Automatic filter choice"
 RATE_HZ = 1000.0
@@ -144,7 +142,7 @@ def section(rows: list[dict], commit: str, quick: bool) -> str:
     lines = [
         f"{HEADING} (`benchmarks/bench_fit_choice.py{' --quick' if quick else ''}`, "
         f"{datetime.date.today()}, commit `{commit}`)", "",
-        f"Machine: {machine()}. One run per row (the figures are residuals, not times; "
+        f"Machine: {machine_line()}. One run per row (the figures are residuals, not times; "
         "the fit time is one measurement).", "",
         "True residual RMS on the 10 s after training, of `fit(regularization=\"auto\")` and of "
         "the best filter of each class chosen in hindsight on those 10 s (Tikhonov toward zero "
@@ -176,8 +174,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     args = ap.parse_args()
     lengths = (4.0, 15.0) if args.quick else (4.0, 15.0, 60.0)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, cwd=ROOT).stdout.strip() or "unknown"
+    commit = head_commit(ROOT)
     rows = []
     for name in CASES:
         for train_s in lengths:

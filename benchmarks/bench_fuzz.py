@@ -28,7 +28,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from bench_core import MARKER, machine  # noqa: E402
+from aopredict.bench_report import machine_line, replace_section  # noqa: E402
 
 TARGETS = ("stream", "filter", "fits")
 TITLE = "## Fuzzing"
@@ -82,7 +82,7 @@ def section(results: list[dict], args, known: str) -> str:
     lines = [
         f"{TITLE} (`benchmarks/bench_fuzz.py`, {datetime.date.today()}, commit `{commit}`)",
         "",
-        f"Machine: {machine()}.",
+        f"Machine: {machine_line()}.",
         "",
         f"atheris (libFuzzer), `-seed={args.seed}`, one process per target, run one after the other. "
         "Each input is a valid seed edited by the fuzzer's bytes (the compiled core is not "
@@ -115,16 +115,7 @@ def section(results: list[dict], args, known: str) -> str:
 
 
 def write_section(path: pathlib.Path, text: str) -> None:
-    old = path.read_text() if path.exists() else ""
-    if MARKER not in old:
-        old = old.rstrip("\n") + "\n\n" + MARKER + "\n"
-    head, tail = old.split(MARKER, 1)
-    m = re.search(rf"^{re.escape(TITLE)}\b.*?(?=^## |\Z)", tail, re.M | re.S)
-    if m:
-        tail = tail[:m.start()] + text + "\n" + tail[m.end():]
-    else:
-        tail = tail.rstrip("\n") + "\n\n" + text
-    path.write_text(head + MARKER + tail.rstrip("\n") + "\n")
+    path.write_text(replace_section(path.read_text() if path.exists() else "", TITLE, text))
 
 
 def main() -> None:

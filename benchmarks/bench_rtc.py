@@ -22,12 +22,10 @@ import argparse
 import datetime
 import json
 import os
-import re
 import subprocess
 
+from aopredict.bench_report import commit as head_commit, machine_line, min_median_max, replace_section
 from aopredict.rtc import bench
-
-MARKER = "<!-- sections below are written by other benchmark scripts -->"
 LATENCY_HEADING = "## RTC latency"
 SOAK_HEADING = "## Soak"
 BASELINE_HEADING = "## RTC against a baseline"
@@ -69,8 +67,8 @@ def against_baseline(baseline: str, pairs: int, frames: int, repeats: int,
 def baseline_section(results, commit: str, baseline_commit: str, frames: int, repeats: int,
                      machine: str, note: str = "", settings: dict | None = None) -> str:
     def stats(values):
-        v = sorted(values)
-        return v[0], v[len(v) // 2], v[-1]
+        m = min_median_max(values)
+        return m["min"], m["median"], m["max"]
 
     lines = [
         f"{BASELINE_HEADING} (`benchmarks/bench_rtc.py --baseline`, {datetime.date.today()}, commit "
@@ -99,27 +97,8 @@ def baseline_section(results, commit: str, baseline_commit: str, frames: int, re
     return "\n".join(lines)
 
 
-def replace_section(text: str, heading: str, body: str) -> str:
-    """Replace the section starting with ``heading`` (to the next ``## `` or the end) below
-    MARKER, or append it; the marker is added when missing."""
-    if MARKER not in text:
-        text = text.rstrip("\n") + "\n\n" + MARKER + "\n"
-    head, tail = text.split(MARKER, 1)
-    pattern = re.compile(rf"^{re.escape(heading)}\b.*?(?=^## |\Z)", re.S | re.M)
-    block = body.rstrip("\n") + "\n\n"
-    if pattern.search(tail):
-        tail = pattern.sub(lambda _: block, tail, count=1)
-    else:
-        tail = tail.rstrip("\n") + "\n\n" + block
-    return head + MARKER + tail.rstrip("\n") + "\n"
-
-
 def _met(ok: bool) -> str:
     return "met" if ok else "**missed**"
-
-
-def _machine(m: dict) -> str:
-    return f"{m['cpu']}, {m['cores']} cores, load average at start {m['loadavg_at_start'][0]:.2f}"
 
 
 def latency_section(r: dict, png: str, commit: str, note: str = "") -> str:
@@ -133,7 +112,7 @@ def latency_section(r: dict, png: str, commit: str, note: str = "") -> str:
     lines = [
         f"{LATENCY_HEADING} (`benchmarks/bench_rtc.py`, {datetime.date.today()}, commit `{commit}`)",
         "",
-        f"Machine: {_machine(d['machine'])} (load average at end {d['loadavg_at_end'][0]:.2f}); "
+        f"Machine: {machine_line(d['machine'])} (load average at end {d['loadavg_at_end'][0]:.2f}); "
         "shared 2-core VM, other jobs running: figures are noisy.",
         "",
         *([note, ""] if note else []),
@@ -203,7 +182,7 @@ def isio_section(r: dict, commit: str, note: str = "") -> str:
     s = r["p50_added_over_repeats"]
     lines = [
         f"{ISIO_HEADING} (`benchmarks/bench_rtc.py --isio`, {datetime.date.today()}, commit `{commit}`)",
-        "", f"Machine: {_machine(r['machine'])}. {c['n_wfs']} × order {c['order']}, "
+        "", f"Machine: {machine_line(r['machine'])}. {c['n_wfs']} × order {c['order']}, "
         f"{c['repeats']} × {c['frames']} frames at {c['rate_hz']:g} Hz per stream kind, repeats "
         f"interleaved, emulator on CPU {c['emulator_cpu']}, daemons on CPU {c['daemon_cpu']}. "
         f"{r['method']}", "",
@@ -227,7 +206,7 @@ def soak_section(s: dict, commit: str, note: str = "") -> str:
     lines = [
         f"{SOAK_HEADING} (`benchmarks/bench_rtc.py --soak`, {datetime.date.today()}, commit `{commit}`)",
         "",
-        f"Machine: {_machine(s['machine'])}.",
+        f"Machine: {machine_line(s['machine'])}.",
         "",
         *([note, ""] if note else []),
         f"Method: `aopredict-rtc` (400 × 12, spin wait, CPU 1) and the WFS emulator (CPU 0) at "
@@ -274,14 +253,13 @@ def main() -> None:
     ap.add_argument("--new-settings", type=json.loads, default=None, metavar="JSON",
                     help='daemon settings of the new runs, e.g. \'{"catch_up_frames": 0}\'')
     args = ap.parse_args()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
+    commit = head_commit()
     sections = []
     if args.baseline:
         frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
         res = against_baseline(args.baseline, args.pairs, frames, repeats, args.new_settings)
         sections.append((BASELINE_HEADING, baseline_section(res, commit, args.baseline_commit, frames,
-                                                            repeats, _machine(bench.machine()),
+                                                            repeats, machine_line(bench.machine()),
                                                             args.note, args.new_settings)))
     elif args.isio:
         frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)

@@ -51,9 +51,15 @@ def test_identity_filter_is_the_integrator_in_real_time():
     np.testing.assert_array_equal(rt.run(x), x)
 
 
-def test_demo_prediction_beats_last_measurement():
-    from aopredict import demo
+def test_example_prediction_beats_last_measurement():
+    """examples/tiptilt_prediction.py, the one-process example, still works."""
+    import importlib.util
+    import pathlib
 
-    r = demo.run(seconds=8.0, order=40)
+    path = pathlib.Path(__file__).parents[1] / "examples" / "tiptilt_prediction.py"
+    spec = importlib.util.spec_from_file_location("tiptilt_prediction", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    r = example.run(seconds=8.0, order=40)
     assert r["predictive_mas"] < 0.5 * r["last_measurement_mas"]
     assert r["last_measurement_mas"] < r["uncorrected_mas"]

@@ -14,6 +14,8 @@ import time
 
 import numpy as np
 
+from .bench_report import min_median_max
+
 #: The paper's §5 training set: 60 s at 1 kHz, 400 values, order 12, lag 2 frames.
 FIT_SIZE = dict(n_frames=60000, m=400, order=12, lag=2)
 QUICK_FIT_SIZE = dict(n_frames=6000, m=100, order=12, lag=2)
@@ -47,11 +49,6 @@ def translating_modes(n_frames: int, m: int, seed: int = 0, noise: float = 1e-3)
     out /= out.std()
     out += noise * rng.standard_normal(out.shape)
     return out
-
-
-def _stats(samples) -> dict:
-    s = np.asarray(samples, dtype=float)
-    return {"min": float(s.min()), "median": float(np.median(s)), "max": float(s.max())}
 
 
 def fit_child(n_frames: int, m: int, order: int, lag: float) -> dict:
@@ -115,13 +112,37 @@ def measure_predictor(m: int = 400, order: int = 12, n_frames: int = 20000,
     numpy_1t_us = [_in_child(f"numpy_matvec_us({m}, {order})", OPENBLAS_NUM_THREADS="1")
                    for _ in range(repeats)]
     return {
-        "predict_p50_us": _stats([r["predict_p50_us"] for r in runs]),
-        "predict_p99_us": _stats([r["predict_p99_us"] for r in runs]),
-        "frame_cost_us": _stats([r["frame_p50_us"] for r in runs]),
-        "memory_floor_us": _stats([r["memory_floor_us"] for r in runs]),
-        "numpy_matvec_us": _stats(numpy_us),
-        "numpy_matvec_1thread_us": _stats(numpy_1t_us),
+        "predict_p50_us": min_median_max([r["predict_p50_us"] for r in runs]),
+        "predict_p99_us": min_median_max([r["predict_p99_us"] for r in runs]),
+        "frame_cost_us": min_median_max([r["frame_p50_us"] for r in runs]),
+        "memory_floor_us": min_median_max([r["memory_floor_us"] for r in runs]),
+        "numpy_matvec_us": min_median_max(numpy_us),
+        "numpy_matvec_1thread_us": min_median_max(numpy_1t_us),
     }
+
+
+def measure_pol(m: int = 400, n_frames: int = 20000, repeats: int = 5) -> dict:
+    """POL with a dense interaction matrix (m × m), per frame in the C++ loop of
+    ``PolReconstructor.run``, against numpy's ``IM @ u`` (float32) in the same run."""
+    from . import _core
+
+    rng = np.random.default_rng(4)
+    im = (rng.standard_normal((m, m)) / m).astype(np.float32)
+    s = rng.standard_normal((n_frames, m)).astype(np.float32)
+    u = rng.standard_normal((n_frames, m)).astype(np.float32)
+    ours, theirs = [], []
+    for _ in range(repeats):
+        pol = _core.PolReconstructor(m, 2.0, im)
+        t0 = time.perf_counter()
+        pol.run(s, u)
+        ours.append((time.perf_counter() - t0) / n_frames * 1e6)
+        times = []
+        for k in range(min(n_frames, 2000)):
+            t0 = time.perf_counter()
+            im @ u[k]
+            times.append(time.perf_counter() - t0)
+        theirs.append(float(np.median(times) * 1e6))
+    return {"pol_dense_im_us": min_median_max(ours), "numpy_im_matvec_us": min_median_max(theirs)}
 
 
 def numpy_matvec_us(m: int, order: int, n: int = 2000) -> float:
@@ -160,10 +181,12 @@ def core_detail(quick: bool = False, repeats: int = 3) -> dict:
     svd = measure_svd_ratio(**svd_size)
     pred = measure_predictor(m=100 if quick else 400, n_frames=2000 if quick else 20000,
                              repeats=repeats)
+    pol = measure_pol(m=100 if quick else 400, n_frames=2000 if quick else 20000, repeats=repeats)
     summary = {
-        "fit_s": _stats([f["fit_s"] for f in fits]),
-        "fit_peak_rss_mb": _stats([f["peak_rss_mb"] for f in fits]),
+        "fit_s": min_median_max([f["fit_s"] for f in fits]),
+        "fit_peak_rss_mb": min_median_max([f["peak_rss_mb"] for f in fits]),
         "fit_speedup_vs_numpy_svd": svd["speedup"],
         **pred,
+        **pol,
     }
     return {"summary": summary, "fit_runs": fits, "svd": svd, "fit_size": size}

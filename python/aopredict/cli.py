@@ -1,12 +1,17 @@
-"""The ``aopredict`` command line."""
+"""The ``aopredict`` command line: a table of subcommands, each a module's ``add_arguments``
+and ``main``."""
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 
+from . import offline
+from .rtc import bench as rtc_bench
+from .rtc import config, demo, plant, shm_tool, trainer
 
-def _bench(args) -> int:
+
+def _bench_core(args) -> int:
     from . import benchmark
 
     result = benchmark.core(quick=args.quick)
@@ -18,6 +23,14 @@ def _bench(args) -> int:
     return 0
 
 
+def _bench_core_arguments(p) -> None:
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
+
+
+def _study_arguments(p) -> None:
+    p.add_argument("--out", required=True, help="output directory for figures and results")
+    p.add_argument("--quick", action="store_true", help="shorter runs and coarser sweeps")
 
 
 def _paper(args) -> int:
@@ -38,66 +51,62 @@ def _robustness(args) -> int:
     return 0
 
 
-def _hook(parser, module: str) -> None:
-    """Arguments and entry point of aopredict.rtc.<module>, imported only when chosen."""
-    import importlib
-
-    if parser.prog.split()[-1] not in _chosen:
-        return
-    mod = importlib.import_module(f".rtc.{module}", __package__)
-    mod.add_arguments(parser)
-    # Some entry points return their result (a dict): that is success.
-    parser.set_defaults(func=lambda args: (lambda rc: rc if isinstance(rc, int) else 0)(mod.main(args)))
+def _train_arguments(p) -> None:
+    p.add_argument("--live", action="store_true", required=True,
+                   help="train continuously on the daemon's telemetry ring")
+    trainer.add_arguments(p)
 
 
-_chosen: set[str] = set()
+def _exit_code(main):
+    """A subcommand's main; some return their result (a dict): that is success."""
+    return lambda args: (lambda rc: rc if isinstance(rc, int) else 0)(main(args))
+
+
+#: (command words, help, add_arguments, main).
+COMMANDS = [
+    (("bench", "core"), "training and predictor latency", _bench_core_arguments, _bench_core),
+    (("bench", "rtc"), "daemon latency: WFS frame written -> DM command visible",
+     rtc_bench.add_arguments, rtc_bench.main),
+    (("demo",), "plant, daemon and live trainer together for ~90 s", demo.add_arguments, demo.main),
+    (("rtc",), "start the aopredict-rtc daemon from a loop TOML file", config.add_arguments,
+     config.main),
+    (("plant",), "simulated AO bench (frozen flow, WFS noise, DM lag)", plant.add_arguments,
+     plant.main),
+    (("train",), "live trainer: telemetry -> filters -> filter channel", _train_arguments,
+     trainer.main),
+    (("shm",), "list, show or remove shared-memory segments and ImageStreamIO streams",
+     shm_tool.add_arguments, shm_tool.main),
+    (("fit",), "train a filter from telemetry files (FITS, .npy, AOT)",
+     offline.add_fit_arguments, offline.fit_main),
+    (("evaluate",), "integrator against predictive filter on telemetry files",
+     offline.add_evaluate_arguments, offline.evaluate_main),
+    (("paper",), "reproduce every result of Guyon & Males (2017)", _study_arguments, _paper),
+    (("robustness",), "sensitivity of the gain to delay and gain errors, noise, training "
+                      "length and wind changes", _study_arguments, _robustness),
+]
+#: Help of the command groups.
+GROUPS = {"bench": "measure speed and memory"}
+
+
+def parser() -> argparse.ArgumentParser:
+    """The ``aopredict`` parser, built from :data:`COMMANDS`."""
+    top = argparse.ArgumentParser(prog="aopredict", description="Predictive wavefront control for "
+                                  "adaptive optics (Guyon & Males 2017).")
+    subs = {(): top.add_subparsers(dest="command", required=True)}
+    for words, help_, add_arguments, main in COMMANDS:
+        for depth in range(1, len(words)):  # the group parsers, once
+            group = words[:depth]
+            if group not in subs:
+                p = subs[group[:-1]].add_parser(group[-1], help=GROUPS.get(group[-1]))
+                subs[group] = p.add_subparsers(dest="_".join(group), required=True)
+        p = subs[words[:-1]].add_parser(words[-1], help=help_)
+        add_arguments(p)
+        p.set_defaults(func=_exit_code(main))
+    return top
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    _chosen.clear()
-    _chosen.update(a for a in argv[:2] if not a.startswith("-"))
-    parser = argparse.ArgumentParser(prog="aopredict", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    bench = sub.add_parser("bench", help="measure speed and memory").add_subparsers(
-        dest="target", required=True)
-    core = bench.add_parser("core", help="training and predictor latency")
-    core.add_argument("--json", action="store_true", help="print one JSON object")
-    core.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
-    core.set_defaults(func=_bench)
-    _hook(bench.add_parser("rtc", help="daemon latency: WFS frame written -> DM command visible"),
-          "bench")
-
-    _hook(sub.add_parser("demo", help="plant, daemon and live trainer together for ~90 s"), "demo")
-    _hook(sub.add_parser("rtc", help="start the aopredict-rtc daemon from a loop TOML file"),
-          "config")
-    _hook(sub.add_parser("plant", help="simulated AO bench (frozen flow, WFS noise, DM lag)"),
-          "plant")
-    train = sub.add_parser("train", help="live trainer: telemetry -> filters -> filter channel")
-    train.add_argument("--live", action="store_true", required=True,
-                       help="train continuously on the daemon's telemetry ring")
-    _hook(train, "trainer")
-    _hook(sub.add_parser("shm", help="list, show or remove shared-memory segments"), "shm_tool")
-
-    from . import offline
-    offline.add_fit_arguments(sub.add_parser(
-        "fit", help="train a filter from telemetry files (FITS, .npy, AOT)"))
-    offline.add_evaluate_arguments(sub.add_parser(
-        "evaluate", help="integrator against predictive filter on telemetry files"))
-
-    paper = sub.add_parser("paper", help="reproduce every result of Guyon & Males (2017)")
-    paper.add_argument("--out", required=True, help="output directory for figures and results")
-    paper.add_argument("--quick", action="store_true", help="shorter sequences, every step")
-    paper.set_defaults(func=_paper)
-
-    robust = sub.add_parser("robustness", help="sensitivity of the gain to delay and gain "
-                                               "errors, noise and training length")
-    robust.add_argument("--out", required=True, help="output directory for figures and results")
-    robust.add_argument("--quick", action="store_true", help="coarser sweeps, shorter runs")
-    robust.set_defaults(func=_robustness)
-
-    args = parser.parse_args(argv)
+    args = parser().parse_args(sys.argv[1:] if argv is None else list(argv))
     return args.func(args)
 
 

@@ -51,7 +51,9 @@ class PolReconstructor {
   int depth_;           // ring depth, i + 1
   int head_ = 0;        // slot of u(t-1)
   bool identity_;
-  Eigen::MatrixXf im_;  // (m, n_act), column-major; empty when identity
+  // (m, n_act), row-major: one dot product per WFS value streams the IM (2x faster than
+  // column-major for a 400 x 400 gemv, BENCHMARKS.md); empty when identity.
+  Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> im_;
   Eigen::VectorXf ring_;     // depth_ commands of n_act
   Eigen::VectorXf applied_;  // u_applied(t)
 };

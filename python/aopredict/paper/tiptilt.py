@@ -34,9 +34,6 @@ IDENTIFIED_AFTER_S = 0.010
 VIBRATION_SEED = 1
 #: Frames simulated before frame 0 so that delayed sensors never read before the start.
 _PAD = 16
-#: The figures' 0.1 s (vibrations) and 0.25 s (transients) windows start this far into
-#: the evaluation.
-WINDOW_START_S = 1.0
 
 
 def _settings(quick: bool, override: dict) -> dict:

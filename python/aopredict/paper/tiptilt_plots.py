@@ -9,7 +9,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .tiptilt import RATE_HZ, WINDOW_START_S  # noqa: E402
+#: The figures' 0.1 s (vibrations) and 0.25 s (transients) windows start this far into
+#: the evaluation.
+WINDOW_START_S = 1.0
 
 #: The paper's colours: true red, last measurement green, lag-free purple, predicted blue.
 COLORS = {"truth": "tab:red", "measured": "tab:green", "lag_free": "tab:purple",
@@ -18,9 +20,16 @@ COLORS = {"truth": "tab:red", "measured": "tab:green", "lag_free": "tab:purple",
 SCATTER_POINTS = 3000
 
 
+def _rate_hz(data: dict) -> float:
+    """The frame rate of a case, from its time axis."""
+    t = data["time_s"]
+    return 1.0 / float(t[1] - t[0])
+
+
 def _window(data: dict, length_s: float) -> slice:
-    start = int(WINDOW_START_S * RATE_HZ)
-    return slice(start, start + int(length_s * RATE_HZ))
+    rate = _rate_hz(data)
+    start = int(WINDOW_START_S * rate)
+    return slice(start, start + int(length_s * rate))
 
 
 def plot_vibrations(case: dict, path: Path, title: str) -> None:
@@ -91,9 +100,10 @@ def plot_transients(data: dict, path: Path) -> None:
     t0 = t_all[0] + WINDOW_START_S
     later = [o for o, k in zip(data["onsets_s"], data["kinds"]) if k == 2 and o >= t0]
     onset = later[0] if later else t0
-    lo = int(round((onset - 0.005 - t_all[0]) * RATE_HZ))
+    rate = _rate_hz(data)
+    lo = int(round((onset - 0.005 - t_all[0]) * rate))
     lo = max(lo, 0)
-    _track(axes[2], data, slice(lo, lo + int(0.1 * RATE_HZ)), 0)
+    _track(axes[2], data, slice(lo, lo + int(0.1 * rate)), 0)
     axes[2].set(xlabel="time (s)", ylabel="X (mas)",
                 title=f"detail: pattern 2 from t = {onset:.3f} s; shaded: scored frames "
                       "(identified)")

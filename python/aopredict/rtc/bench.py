@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..bench_report import machine, min_median_max
 from .config import LoopConfig, daemon_command, installed_program
 from .shm_tool import remove_loop
 from .status import read_status
@@ -64,17 +65,6 @@ def cpu_layout() -> tuple[int | None, int | None]:
     return (0, 1) if {0, 1} <= allowed else (None, None)
 
 
-def machine() -> dict:
-    model = "unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")),
-                         model)
-    except OSError:
-        pass
-    return {"cpu": model, "cores": os.cpu_count(), "loadavg_at_start": list(os.getloadavg())}
-
-
 def percentiles(lat_us: np.ndarray) -> dict:
     if len(lat_us) == 0:
         return {"p50_us": float("nan"), "p99_us": float("nan"), "p999_us": float("nan"),
@@ -82,11 +72,6 @@ def percentiles(lat_us: np.ndarray) -> dict:
     p50, p99, p999 = np.percentile(lat_us, [50, 99, 99.9])
     return {"p50_us": float(p50), "p99_us": float(p99), "p999_us": float(p999),
             "max_us": float(lat_us.max())}
-
-
-def _stats(values) -> dict:
-    v = np.asarray(values, dtype=float)
-    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
 
 
 def rss_kb(pid: int) -> int | None:
@@ -245,7 +230,7 @@ def measure_rate(loop: str, n_wfs: int, frames: int, rate_hz: float, repeats: in
            "frames": frames * repeats,
            "missed_frames": sum(r["emulator_missed"] + r["daemon_missed"] for r in runs)}
     if repeats > 0:
-        res["over_repeats"] = {k: _stats([r[k] for r in runs])
+        res["over_repeats"] = {k: min_median_max([r[k] for r in runs])
                                for k in ("p50_us", "p99_us", "p999_us", "max_us")}
     res["_latencies_us"] = us
     return res
@@ -412,7 +397,7 @@ def bench_isio(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
                   "missed_frames": sum(r["missed"] for r in runs[mode])} for mode in runs}
     added = [i["p50_us"] - o["p50_us"] for o, i in zip(runs["own"], runs["isio"])]
     return {"p50_added_us": out["isio"]["pooled"]["p50_us"] - out["own"]["pooled"]["p50_us"],
-            "p50_added_over_repeats": _stats(added), "own": out["own"], "isio": out["isio"],
+            "p50_added_over_repeats": min_median_max(added), "own": out["own"], "isio": out["isio"],
             "config": {"n_wfs": n_wfs, "order": order, "frames": frames, "rate_hz": rate_hz,
                        "repeats": repeats, "wait": "futex", "emulator_cpu": emu_cpu,
                        "daemon_cpu": rtc_cpu},

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import struct
 import sys
 
 import numpy as np
@@ -36,19 +35,7 @@ PREFIX = "aopredict."
 _PART = r"[A-Za-z0-9_-]{1,64}"
 _NAME = re.compile(rf"^aopredict\.({_PART})\.({_PART})$")
 
-STREAM_MAGIC = 0x4D48535044455250  # "PREDPSHM"
-FILTER_MAGIC = 0x544C465044455250  # "PREDPFLT"
-ELEM_TYPES = {1: "float32", 2: "float64"}
-
-# Version-1 layouts (shm_stream.hpp ShmHeader, filter_channel.hpp FilterHeader), for the fallback.
-_STREAM_FIXED = struct.Struct("<QIIIIIiQQQ")  # magic .. total_size, at 0
-_STREAM_FIELDS = ("magic", "version", "header_size", "elem_type", "n", "slots", "writer_pid",
-                  "slot_stride", "payload_offset", "total_size")
-_FILTER_FIXED = struct.Struct("<QIIIIIIIiQQQ")
-_FILTER_FIELDS = ("magic", "version", "header_size", "elem_type", "m_out", "m_in", "order",
-                  "capacity", "writer_pid", "slot_stride", "payload_offset", "total_size")
-_COUNTER_OFFSET = 64  # frame_counter / published: their own cache line
-_HEADER_SIZE = 128
+ELEM_TYPES = {1: "float32", 2: "float64"}  # ShmHeader.elem_type (shm_stream.hpp)
 
 
 class ShmToolError(Exception):
@@ -105,61 +92,14 @@ def pid_state(pid: int) -> str:
 
 # --- inspection ---
 
-def _kind_of(magic: int | None, stream: str) -> str:
-    if magic == STREAM_MAGIC:
-        return "stream"
-    if magic == FILTER_MAGIC:
-        return "filter"
-    return "filter" if stream == "filter" else "stream"
-
-
-def _inspect_fallback(segment: str) -> dict:
-    """``shm_inspect`` for a core without it: decode the v1 header, validate by opening."""
-    _, loop, stream = parse_name(segment)
-    try:
-        with open(_path(segment), "rb") as fh:
-            raw = fh.read(_HEADER_SIZE)
-            size = os.fstat(fh.fileno()).st_size
-    except OSError as exc:
-        return {"kind": "filter" if stream == "filter" else "stream", "valid": False,
-                "error": f"cannot read: {exc.strerror or exc}", "size": None}
-    magic = struct.unpack_from("<Q", raw)[0] if len(raw) >= 8 else None
-    kind = _kind_of(magic, stream)
-    d: dict = {"kind": kind, "valid": False, "error": "", "size": size}
-    if len(raw) < _HEADER_SIZE:
-        d["error"] = f"segment too small for a header: {size} bytes < {_HEADER_SIZE}"
-        return d
-    fixed, fields = (_STREAM_FIXED, _STREAM_FIELDS) if kind == "stream" else (_FILTER_FIXED, _FILTER_FIELDS)
-    d.update(zip(fields, fixed.unpack_from(raw)))
-    counter = struct.unpack_from("<Q", raw, _COUNTER_OFFSET)[0]
-    if kind == "stream":
-        d["frame_counter"] = counter
-    else:
-        d["published"] = counter
-        d["generation"] = counter >> 1
-    try:
-        if kind == "stream":
-            _core.ShmReader(loop, stream)
-        else:
-            _core.FilterConsumer(loop, int(d["m_out"]), int(d["m_in"]), int(d["order"]))
-    except (ValueError, OverflowError, TypeError) as exc:
-        d["error"] = str(exc)
-    else:
-        d["valid"] = True
-    return d
-
-
 def inspect(name: str) -> dict:
     """Header fields of one segment (the ``_core.shm_inspect`` contract), never raising for a
     bad segment: ``valid`` False and ``error`` say why. Adds ``name``, ``loop``, ``stream``."""
     segment, loop, stream = parse_name(name)
-    if hasattr(_core, "shm_inspect"):
-        try:
-            d = dict(_core.shm_inspect(segment))
-        except (ValueError, OSError, RuntimeError) as exc:
-            d = {"kind": "filter" if stream == "filter" else "stream", "valid": False, "error": str(exc)}
-    else:
-        d = _inspect_fallback(segment)
+    try:
+        d = dict(_core.shm_inspect(segment))
+    except (ValueError, OSError, RuntimeError) as exc:
+        d = {"kind": "filter" if stream == "filter" else "stream", "valid": False, "error": str(exc)}
     d.setdefault("error", "")
     d["valid"] = bool(d.get("valid")) and not d["error"]
     if "loop" in d and d["loop"] != loop:  # a header's own loop name (the filter channel's)
@@ -330,32 +270,22 @@ def format_show(d: dict, first: int = 8) -> str:
 def frame_flags(flags) -> str:
     """Frame validity word as ``0x3 (replaced|gap)`` (names from ``_core.FRAME_FLAGS``)."""
     flags = int(flags)
-    known = {str(k): int(v) for k, v in dict(getattr(_core, "FRAME_FLAGS", {})).items()}
+    known = {str(k): int(v) for k, v in dict(_core.FRAME_FLAGS).items()}
     names = [k for k, bit in sorted(known.items(), key=lambda kv: kv[1]) if flags & bit]
     rest = flags & ~sum(known.values())
     if rest:
         names.append(f"0x{rest:x}")
-    invalid = getattr(_core, "FRAME_INVALID", 0)
-    tail = ", not to be learned from" if flags & int(invalid) else ""
+    tail = ", not to be learned from" if flags & int(_core.FRAME_INVALID) else ""
     return f"0x{flags:x}" + (f" ({'|'.join(names)}{tail})" if names else "")
 
 
 def _show_stream(d: dict, first: int) -> list[str]:
-    r = _core.ShmReader(d["loop"], d["stream"])
-    if hasattr(r, "read_latest_meta"):
-        got = r.read_latest_meta()
-        if got is None:
-            return ["latest frame: none written yet"]
-        values, meta = got
-        head = "latest frame: " + "  ".join(f"{k} {meta[k]}" for k in ("frame", "time_ns", "source_ns", "tag", "aux")
-                                            if k in meta)
-        if "flags" in meta:
-            head += f"  flags {frame_flags(meta['flags'])}"
-    else:
-        frame, values = r.read_latest()
-        if values is None:
-            return ["latest frame: none written yet"]
-        head = f"latest frame: frame {frame}"
+    got = _core.ShmReader(d["loop"], d["stream"]).read_latest_meta()
+    if got is None:
+        return ["latest frame: none written yet"]
+    values, meta = got
+    head = "latest frame: " + "  ".join(f"{k} {meta[k]}" for k in ("frame", "time_ns", "source_ns", "tag", "aux"))
+    head += f"  flags {frame_flags(meta['flags'])}"
     return [head] + _summary(values, first)
 
 

@@ -1,6 +1,6 @@
 """A one-process example: train on tip-tilt telemetry, predict through the C++ core.
 
-``python -m aopredict.demo``. The real-time demo (plant, daemon and live trainer as
+``python examples/tiptilt_prediction.py``. The real-time demo (plant, daemon and live trainer as
 separate processes) is ``aopredict demo`` (aopredict.rtc.demo).
 """
 from __future__ import annotations
@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from .training import fit
-from .realtime import Predictor
-from .sim import LineVibrations
+from aopredict import fit
+from aopredict import Predictor
+from aopredict.sim import LineVibrations
 
 
 def run(seconds: float = 20.0, rate_hz: float = 1000.0, lag: int = 3, order: int = 60,
