@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..training import fit
-from ..sim.atmosphere import FrozenFlowAtmosphere
+from ..sim.paper_phase import paper_phase_nm
 from ..sim.loop import AOLoop, OpenLoopIntegrator, PredictiveController
 from ..sim.pupil import Pupil
 from . import wavefront_plots as figures
@@ -50,10 +50,8 @@ def simulate(case: WavefrontCase, pupil: Pupil | None = None) -> dict:
     n_train = int(case.train_s * case.rate_hz)
     n_eval = int(case.eval_s * case.rate_hz)
     t0 = time.perf_counter()
-    atmosphere = FrozenFlowAtmosphere(pupil, r0_m=case.r0_m, rate_hz=case.rate_hz,
-                                      seed=case.seed)
-    phase = atmosphere.phases_nm(n_train + n_eval).astype(np.float32)
-    phase *= np.float32(case.input_rms_nm / np.sqrt(np.mean(wfe_nm(phase) ** 2)))
+    phase = paper_phase_nm(pupil, (n_train + n_eval) / case.rate_hz, case.rate_hz, case.r0_m,
+                           case.seed, case.input_rms_nm)
     t_atm = time.perf_counter() - t0
 
     # Training telemetry: the open-loop (POL) measurements, with WFS noise.

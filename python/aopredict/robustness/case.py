@@ -17,7 +17,7 @@ import numpy as np
 
 from ..filter import Filter
 from ..gram import normal_equations, row_range
-from ..sim.atmosphere import FrozenFlowAtmosphere, scale_to_rms_nm
+from ..sim.paper_phase import paper_phase_nm
 from ..sim.loop import AOLoop, OpenLoopIntegrator, PredictiveController
 from ..sim.pupil import Pupil
 from ..stability import check, least_regularised_stable
@@ -50,10 +50,8 @@ class RobustnessCase:
 
 def phases_nm(case: RobustnessCase, n_frames: int) -> np.ndarray:
     """Open-loop phase (T, m) scaled to ``input_rms_nm`` of piston-removed WFE."""
-    pupil = Pupil(n_across=case.n_across)
-    atmosphere = FrozenFlowAtmosphere(pupil, r0_m=0.2, rate_hz=case.rate_hz, seed=case.seed)
-    x = atmosphere.phases_nm(n_frames).astype(np.float32)
-    return scale_to_rms_nm(x, case.input_rms_nm, remove_piston=True).astype(np.float32)
+    return paper_phase_nm(Pupil(n_across=case.n_across), n_frames / case.rate_hz, case.rate_hz,
+                          0.2, case.seed, case.input_rms_nm)
 
 
 def deployed_filter(pol: np.ndarray, case: RobustnessCase,

@@ -177,10 +177,10 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
     plant_args = ["--duration-s", str(duration_s + 30)]
     reference = None
     if changing:
-        from .plant import frozen_flow_nm
+        from ..sim.paper_phase import paper_phase_nm
         if not quiet:
             print("generating the changing atmosphere ...", flush=True)
-        phase = frozen_flow_nm(pupil, duration_s + 30, 1000.0, wind_change=wind_change,
+        phase = paper_phase_nm(pupil, duration_s + 30, 1000.0, wind_change=wind_change,
                                boiling=boiling, onsets=onsets)
         np.save(out_dir / "demo_phase.npy", phase)
         plant_args = ["--phases-npy", str(out_dir / "demo_phase.npy")]

@@ -46,8 +46,9 @@ import time
 
 import numpy as np
 
-from ..sim.atmosphere import PAPER_PROFILE, FrozenFlowAtmosphere, Layer, rms_nm, scale_to_rms_nm
-from ..sim.evolving import Boiling, EvolvingAtmosphere, LayerOnset, WindChange
+from ..sim.atmosphere import Layer, rms_nm
+from ..sim.evolving import Boiling, LayerOnset, WindChange
+from ..sim.paper_phase import paper_phase_nm
 from ..sim.pupil import Pupil
 from .config import add_group_argument, apply_group
 from .signals import stop_on_signals
@@ -162,7 +163,7 @@ class Plant:
         t0 = time.perf_counter()
         if phases_nm is None:
             self.pupil = Pupil(n_across=n_across)
-            self.phases_nm = frozen_flow_nm(self.pupil, duration_s, rate_hz, r0_m, seed,
+            self.phases_nm = paper_phase_nm(self.pupil, duration_s, rate_hz, r0_m, seed,
                                             input_rms_nm, wind_change, boiling, onsets)
         else:
             self.pupil = None
@@ -303,57 +304,6 @@ class Plant:
         return {"frames": self.frames, "late_commands": self.late_commands,
                 "discarded_commands": self.discarded_commands, "overruns": self.overruns,
                 "dropped": self.dropped, "residual_rms_nm": self.residual_rms_nm}
-
-
-def frozen_flow_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
-                   r0_m: float = 0.2, seed: int = 1,
-                   input_rms_nm: float | None = 2000.0, wind_change: WindChange | None = None,
-                   boiling: Boiling | None = None, onsets=()) -> np.ndarray:
-    """The paper's §5 open-loop phase: one continuous frozen-flow run (table 1 profile), or,
-    with ``wind_change``, ``boiling`` or ``onsets``, the same profile changing during the run
-    (:class:`~aopredict.sim.evolving.EvolvingAtmosphere`).
-
-    Parameters
-    ----------
-    pupil : Pupil
-        The elements.
-    duration_s, rate_hz : float
-        Sequence length in s and frame rate in Hz.
-    r0_m : float
-        Fried parameter at 0.5 µm.
-    seed : int
-        Atmosphere seed.
-    input_rms_nm : float or None
-        Piston-removed RMS of the whole sequence in nm (None: unscaled).
-
-    Returns
-    -------
-    ndarray (round(duration_s · rate_hz), n_elements) float32, nm.
-
-    Notes
-    -----
-    The whole duration is generated at once (the screens are sized for the run, so chunks
-    would not join): for 100 elements, 120 s takes ~2 s and ~0.35 GB peak on a 2-core VM
-    (~12 bytes per element-frame transient, 4 kept).
-    """
-    n_frames = int(round(duration_s * rate_hz))
-    if n_frames < 1:
-        raise ValueError(f"duration_s · rate_hz must be ≥ 1 frame, got {duration_s}, {rate_hz}")
-    if wind_change is None and boiling is None and not onsets:
-        atmosphere = FrozenFlowAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
-                                          seed=seed)
-    else:
-        atmosphere = EvolvingAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
-                                        seed=seed, wind_change=wind_change, boiling=boiling,
-                                        onsets=onsets)
-    phase = atmosphere.phases_nm(n_frames, dtype=np.float32)
-    if input_rms_nm is not None:
-        # Scaled on the frames before the first layer appears: an onset adds turbulence.
-        before = min([int(o.start_s * rate_hz) for o in onsets] + [n_frames])
-        reference = phase[:before] if before >= 1 else phase
-        factor = input_rms_nm / rms_nm(reference, remove_piston=True)
-        phase = (phase * np.float32(factor)).astype(np.float32)
-    return phase
 
 
 class Pacer:
