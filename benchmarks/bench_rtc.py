@@ -30,6 +30,7 @@ LATENCY_HEADING = "## RTC latency"
 SOAK_HEADING = "## Soak"
 BASELINE_HEADING = "## RTC against a baseline"
 ISIO_HEADING = "## RTC through ImageStreamIO streams"
+DENSE_HEADING = "## RTC with dense interaction and control matrices"
 # One latency benchmark in a given interpreter, printed as JSON (the API of bench_rtc is the
 # same in the baseline).
 # sys.argv[3], when given: daemon settings (JSON), for an install that knows them.
@@ -199,6 +200,25 @@ def isio_section(r: dict, commit: str, note: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+def dense_section(r: dict, commit: str, note: str = "") -> str:
+    c = r["config"]
+    lines = [
+        f"{DENSE_HEADING} (`benchmarks/bench_rtc.py --dense`, {datetime.date.today()}, commit `{commit}`)",
+        "", f"Machine: {machine_line(r['machine'])}. {c['n_wfs']} × order {c['order']}, "
+        f"{c['repeats']} × {c['frames']} frames at {c['rate_hz']:g} Hz per case, spin wait; the "
+        "dense case has a full n × n IM (on the POL path, before the prediction) and CM (after it), "
+        "both row-major.", "",
+        "| IM and CM | p50 (µs) | p99 (µs) | p99.9 (µs) | missed |", "| --- | --- | --- | --- | --- |"]
+    for mode in ("identity", "dense"):
+        p = r[mode]["pooled"]
+        lines.append(f"| {mode} | {p['p50_us']:.1f} | {p['p99_us']:.1f} | {p['p999_us']:.1f} | "
+                     f"{r[mode]['missed_frames']} |")
+    lines += ["", f"Added at p50 by the dense matrices: {r['p50_added_us']:+.1f} µs."]
+    if note:
+        lines += ["", note]
+    return "\n".join(lines) + "\n"
+
+
 def soak_section(s: dict, commit: str, note: str = "") -> str:
     rss = s["rss_kb"]
     lat = s["latency"]
@@ -243,6 +263,8 @@ def main() -> None:
     ap.add_argument("--soak", action="store_true", help="also run the soak")
     ap.add_argument("--soak-s", type=float, default=600.0)
     ap.add_argument("--soak-only", action="store_true", help="run the soak alone")
+    ap.add_argument("--dense", action="store_true",
+                    help="run only the dense IM/CM comparison (its own section)")
     ap.add_argument("--isio", action="store_true",
                     help="run only the ImageStreamIO comparison (its own section)")
     ap.add_argument("--note", default="", help="a paragraph added to each section written")
@@ -261,6 +283,11 @@ def main() -> None:
         sections.append((BASELINE_HEADING, baseline_section(res, commit, args.baseline_commit, frames,
                                                             repeats, machine_line(bench.machine()),
                                                             args.note, args.new_settings)))
+    elif args.dense:
+        frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
+        r = bench.bench_dense(frames=frames, repeats=repeats)
+        sections.append((DENSE_HEADING, dense_section(r, commit, args.note)))
+        print(bench._fmt_dense(r))
     elif args.isio:
         frames, repeats = (bench.QUICK_FRAMES, 1) if args.quick else (args.frames, args.repeats)
         r = bench.bench_isio(frames=frames, repeats=repeats)

@@ -407,6 +407,47 @@ def bench_isio(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
                       "semaphore (a cacao loop); the daemons wait on futex / their WFS semaphore."}
 
 
+def bench_dense(n_wfs: int = 400, order: int = 12, frames: int = FULL_FRAMES,
+                rate_hz: float = 1000.0, repeats: int = 3, cpus: tuple | None = None) -> dict:
+    """The 1 kHz latency with the identity IM and CM (the zonal loop) and with dense ones
+    (n_wfs × n_wfs, well conditioned: IM = I + 0.1 G/√n, CM = IM⁻¹), in the same run, spin
+    wait. ``p50_added_us``: dense p50 minus identity p50 (pooled)."""
+    from astropy.io import fits
+
+    cpus = cpu_layout() if cpus is None else cpus
+    rng = np.random.default_rng(5)
+    im = np.eye(n_wfs) + 0.1 * rng.standard_normal((n_wfs, n_wfs)) / np.sqrt(n_wfs)
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="aopredict-dense-") as tmp:
+        fits.writeto(os.path.join(tmp, "im.fits"), im.astype(np.float32))
+        fits.writeto(os.path.join(tmp, "cm.fits"), np.linalg.inv(im).astype(np.float32))
+        dense = {"interaction": Path(tmp) / "im.fits", "control": Path(tmp) / "cm.fits"}
+        for mode, settings in (("identity", None), ("dense", dense)):
+            res, _ = _session(n_wfs, order, "spin", cpus,
+                              lambda loop, daemon: measure_rate(loop, n_wfs, frames, rate_hz,
+                                                                repeats, cpus[0]), settings)
+            res.pop("_latencies_us")
+            out[mode] = res
+    return {"p50_added_us": out["dense"]["pooled"]["p50_us"] - out["identity"]["pooled"]["p50_us"],
+            "identity": out["identity"], "dense": out["dense"],
+            "config": {"n_wfs": n_wfs, "order": order, "frames": frames, "rate_hz": rate_hz,
+                       "repeats": repeats, "wait": "spin", "emulator_cpu": cpus[0],
+                       "daemon_cpu": cpus[1]},
+            "machine": machine()}
+
+
+def _fmt_dense(r: dict) -> str:
+    c = r["config"]
+    lines = [f"aopredict bench rtc --dense: {c['n_wfs']} × order {c['order']}, {c['repeats']} × "
+             f"{c['frames']} frames at {c['rate_hz']:g} Hz, spin wait"]
+    for mode in ("identity", "dense"):
+        p = r[mode]["pooled"]
+        lines.append(f"  IM and CM {mode:8s} p50 {p['p50_us']:.1f} µs, p99 {p['p99_us']:.1f} µs, "
+                     f"p99.9 {p['p999_us']:.1f} µs, missed {r[mode]['missed_frames']}")
+    lines.append(f"  added at p50 by dense IM and CM: {r['p50_added_us']:+.1f} µs")
+    return "\n".join(lines)
+
+
 def _fmt_isio(r: dict) -> str:
     c = r["config"]
     lines = [f"aopredict bench rtc --isio: {c['n_wfs']} × order {c['order']}, {c['repeats']} × "
@@ -571,6 +612,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--no-control", action="store_true", help="skip the order-1 control run")
     add("--isio", action="store_true",
         help="compare aopredict's streams with ImageStreamIO streams (p50 added)")
+    add("--dense", action="store_true",
+        help="compare identity IM and CM with dense ones (p50 added)")
 
 
 def _fmt(result: dict) -> str:
@@ -609,6 +652,13 @@ def main(args) -> dict:
     quick = bool(getattr(args, "quick", False))
     frames = getattr(args, "frames", None) or (QUICK_FRAMES if quick else FULL_FRAMES)
     repeats = getattr(args, "repeats", None) or (1 if quick else 3)
+    if getattr(args, "dense", False):
+        result = bench_dense(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
+                             frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0),
+                             repeats=repeats)
+        print(json.dumps(result, default=float) if getattr(args, "json", False)
+              else _fmt_dense(result))
+        return result
     if getattr(args, "isio", False):
         result = bench_isio(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
                             frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0),
