@@ -348,3 +348,24 @@ def test_commands_refuse_bad_files_with_status_2(tmp_path, capsys):
     assert cli.main(["fit", str(tmp_path / "ok.npy"), "--order", "2", "--lag", "1",
                      "-o", str(tmp_path / "exists.fits")]) == 2
     assert "give --overwrite" in capsys.readouterr().err
+
+
+def test_fit_command_with_inputs(tmp_path, capsys):
+    """Sensor fusion from files: one input cube per telemetry file, lengths checked per pair."""
+    w = _ar2(4000, 2, seed=12)
+    acc = np.roll(w, -1, axis=0)[:, :1] + 0.01 * np.random.default_rng(3).standard_normal((4000, 1))
+    np.save(tmp_path / "t1.npy", w[:1500])
+    np.save(tmp_path / "t2.npy", w[1500:])
+    np.save(tmp_path / "a1.npy", acc[:1500])
+    np.save(tmp_path / "a2.npy", acc[1500:])
+    assert cli.main(["fit", str(tmp_path / "t1.npy"), str(tmp_path / "t2.npy"), "--inputs",
+                     str(tmp_path / "a1.npy"), str(tmp_path / "a2.npy"), "--order", "3",
+                     "--lag", "1", "-o", str(tmp_path / "f.fits")]) == 0
+    assert ao.Filter.load(tmp_path / "f.fits").m_extra == 1
+    np.save(tmp_path / "a1.npy", acc[:2500])  # same total, wrong split
+    np.save(tmp_path / "a2.npy", acc[2500:])
+    assert cli.main(["fit", str(tmp_path / "t1.npy"), str(tmp_path / "t2.npy"), "--inputs",
+                     str(tmp_path / "a1.npy"), str(tmp_path / "a2.npy"), "--order", "3",
+                     "--lag", "1", "-o", str(tmp_path / "g.fits")]) == 2
+    assert "a1.npy: 2500 frames, its telemetry file" in capsys.readouterr().err
+    assert not (tmp_path / "g.fits").exists()

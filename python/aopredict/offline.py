@@ -126,9 +126,8 @@ def _read(args):
             raise TelemetryFileError("--inputs: the frames an AOT file keeps after its delay "
                                      "cannot be matched to an input cube")
         pieces = [telemetry_files.load(p, time_axis=args.time_axis).frames for p in args.inputs]
-        for path, tpath, piece in zip(args.inputs, args.telemetry, pieces):
-            n_tel = len(telemetry_files.load(tpath, time_axis=args.time_axis, hdu=hdu,
-                                             mask=_mask(args.mask)).frames)
+        for path, tpath, piece, n_tel in zip(args.inputs, args.telemetry, pieces,
+                                             tel.frames_per_file):
             if len(piece) != n_tel:
                 raise TelemetryFileError(f"{path}: {len(piece)} frames, its telemetry file "
                                          f"{tpath} has {n_tel}")

@@ -46,6 +46,8 @@ class Telemetry:
     source : str
         How the frames were obtained, for reports.
     paths : list of str
+    frames_per_file : list of int
+        Frames each file gave, in order.
     """
 
     frames: np.ndarray
@@ -53,6 +55,7 @@ class Telemetry:
     pol_delay: float | None
     source: str
     paths: list
+    frames_per_file: list = dataclasses.field(default_factory=list)
 
 
 def _fail(path, field, message):
@@ -335,4 +338,4 @@ def load(paths, *, time_axis: int = 0, hdu=None, mask=None, loop: int | None = N
                         "pseudo-open loop" + ("" if used is None else f", delay {used:g} frames")
                         + f", {dropped} frames dropped (the first of each file)")
               if aot else "cube")
-    return Telemetry(frames, rate, used, source, paths)
+    return Telemetry(frames, rate, used, source, paths, [len(p) for p in parts])
