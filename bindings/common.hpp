@@ -5,6 +5,8 @@
 
 #include <string>
 
+#include "aopredict/shm_segment.hpp"
+
 namespace py = pybind11;
 
 namespace aopredict_bind {
@@ -28,6 +30,16 @@ inline void check_matrix(const Array& a, py::ssize_t rows, py::ssize_t cols, con
   if (a.ndim() != 2 || (rows >= 0 && a.shape(0) != rows) || a.shape(1) != cols)
     fail(std::string(what) + ": expected shape (" + (rows >= 0 ? std::to_string(rows) : std::string("T")) + ", " +
          std::to_string(cols) + "), got " + shape_of(a));
+}
+
+// ShmError (a segment or stream refused at open or create) becomes ValueError.
+template <class F>
+auto shm_call(F&& f) {
+  try {
+    return f();
+  } catch (const aopredict::ShmError& e) {
+    fail(e.what());
+  }
 }
 
 // Registers the shared-memory streams and the filter channel (shm.cpp).

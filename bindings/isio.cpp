@@ -20,15 +20,6 @@ namespace {
 
 namespace isio = aopredict::isio;
 
-template <class F>
-auto isio_call(F&& f) {
-  try {
-    return f();
-  } catch (const aopredict::ShmError& e) {
-    fail(e.what());
-  }
-}
-
 py::dict layout_dict(const isio::Layout& l) {
   py::dict d;
   d["name"] = l.name;
@@ -150,7 +141,7 @@ follows the library's writer convention.)")
             isio::Expected expect;
             expect.n = n;
             expect.shape = shape;
-            return PyIsioStream(isio_call([&] {
+            return PyIsioStream(shm_call([&] {
               return isio::Stream::open(name, role == "reader" ? isio::Stream::Role::reader : isio::Stream::Role::writer,
                                         policy_of(owners, groups, world_writable), expect);
             }));
@@ -164,7 +155,7 @@ follows the library's writer convention.)")
              std::uint64_t imagetype, unsigned mode) {
             if (shape.empty() || shape.size() > 3) fail("shape must have 1 to 3 axes");
             if (datatype < 0 || datatype > 255) fail("datatype must be an ImageStreamIO code");
-            return PyIsioStream(isio_call([&] {
+            return PyIsioStream(shm_call([&] {
               return isio::Stream::create(name, int(shape.size()), shape.data(), std::uint8_t(datatype), nsem, nkw,
                                           imagetype, mode);
             }));
@@ -212,7 +203,7 @@ follows the library's writer convention.)")
   mod.def("isio_inspect", &inspect, py::arg("path"),
           "Header of an ImageStreamIO file as a dict; 'error' is why it is refused ('' when valid).");
   mod.def("isio_shm_dir", &isio::shm_dir, "Where ImageStreamIO streams live: $MILK_SHM_DIR, /milk/shm or /tmp.");
-  mod.def("isio_stream_path", [](const std::string& n) { return isio_call([&] { return isio::stream_path(n); }); },
+  mod.def("isio_stream_path", [](const std::string& n) { return shm_call([&] { return isio::stream_path(n); }); },
           py::arg("name"));
 }
 

@@ -25,16 +25,6 @@ using aopredict::FilterMatrix;
 using aopredict::FrameMeta;
 using aopredict::ShmStatus;
 
-// ShmError becomes ValueError at open/create.
-template <class F>
-auto shm_call(F&& f) {
-  try {
-    return f();
-  } catch (const aopredict::ShmError& e) {
-    fail(e.what());
-  }
-}
-
 ElemType parse_dtype(const std::string& dtype) {
   if (dtype == "float32") return ElemType::float32;
   if (dtype == "float64") return ElemType::float64;

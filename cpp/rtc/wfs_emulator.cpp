@@ -62,10 +62,15 @@ isio::Stream open_or_create(const std::string& name, std::uint32_t n, isio::Stre
   }
 }
 
-void write_latencies(const std::string& path, const std::vector<std::uint32_t>& lat) {
-  if (path.empty()) return;
-  std::ofstream out(path, std::ios::binary);
-  out.write(reinterpret_cast<const char*>(lat.data()), std::streamsize(lat.size() * sizeof(std::uint32_t)));
+// The run's report: latencies to `path` (if any), one JSON line to stdout.
+void report(const std::string& path, const std::vector<std::uint32_t>& lat, long frames, long missed,
+            double elapsed) {
+  if (!path.empty()) {
+    std::ofstream out(path, std::ios::binary);
+    out.write(reinterpret_cast<const char*>(lat.data()), std::streamsize(lat.size() * sizeof(std::uint32_t)));
+  }
+  std::printf("{\"frames\": %ld, \"missed\": %ld, \"elapsed_s\": %.6f, \"rate_hz\": %.3f}\n", frames, missed,
+              elapsed, double(frames) / elapsed);
 }
 
 // The same measurement through ImageStreamIO streams: a frame written by the
@@ -113,9 +118,7 @@ int run_isio(const std::string& wfs_name, const std::string& dm_name, std::uint3
     if (!got) ++missed;
   }
   const double elapsed = double(monotonic_ns() - t0) * 1e-9;
-  write_latencies(out, lat);
-  std::printf("{\"frames\": %ld, \"missed\": %ld, \"elapsed_s\": %.6f, \"rate_hz\": %.3f}\n", frames, missed,
-              elapsed, double(frames) / elapsed);
+  report(out, lat, frames, missed, elapsed);
   return 0;
 }
 
@@ -196,12 +199,7 @@ int main(int argc, char** argv) {
       if (!got) ++missed;
     }
     const double elapsed = double(monotonic_ns() - t0) * 1e-9;
-    if (a.count("out")) {
-      std::ofstream out(a["out"], std::ios::binary);
-      out.write(reinterpret_cast<const char*>(lat.data()), std::streamsize(lat.size() * sizeof(std::uint32_t)));
-    }
-    std::printf("{\"frames\": %ld, \"missed\": %ld, \"elapsed_s\": %.6f, \"rate_hz\": %.3f}\n", frames, missed,
-                elapsed, double(frames) / elapsed);
+    report(a.count("out") ? a["out"] : "", lat, frames, missed, elapsed);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "aopredict-wfs-emulator: %s\n", e.what());
     return 1;

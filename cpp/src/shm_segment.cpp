@@ -203,30 +203,48 @@ ShmMapping ShmMapping::create(const std::string& name, std::uint64_t size) {
   return ShmMapping(name, base, std::size_t(size), fd, st.st_dev, st.st_ino, true);
 }
 
+ShmMapping ShmMapping::map_opened(int fd, std::string name, std::string path, const std::string& label,
+                                  const char* noun, std::uint64_t min_size, Access access,
+                                  const std::function<std::string(const struct stat&)>& owner,
+                                  const HeaderCheck& check, bool lock_now) {
+  const bool rw = access != Access::read_only;
+  const auto fail = [&](const std::string& why) {
+    ::close(fd);
+    throw ShmError(label + ": " + why);
+  };
+  struct stat st {};
+  if (fstat(fd, &st) != 0) fail(std::string("cannot stat: ") + std::strerror(errno));
+  if (const std::string why = owner(st); !why.empty()) fail(why);
+  const std::uint64_t size = std::uint64_t(st.st_size);
+  if (size < min_size) fail(std::string(noun) + " too small for a header (" + std::to_string(size) + " bytes)");
+  if (check) {  // the header, read once, decides whether the size is worth mapping
+    std::vector<unsigned char> head(min_size);
+    if (pread(fd, head.data(), head.size(), 0) != ssize_t(head.size())) fail("cannot read the header");
+    if (const std::string why = check(head.data(), size); !why.empty()) fail(why);
+  }
+  if (lock_now && flock(fd, LOCK_EX | LOCK_NB) != 0) {
+    const int err = errno;
+    ::close(fd);
+    if (err == EWOULDBLOCK) throw ShmBusyError(label + ": another aopredict writer holds it");
+    throw ShmError(label + ": cannot lock: " + std::strerror(err));
+  }
+  void* base = mmap(nullptr, size, rw ? PROT_READ | PROT_WRITE : PROT_READ, MAP_SHARED, fd, 0);
+  if (base == MAP_FAILED) fail(std::string("cannot map: ") + std::strerror(errno));
+  if (access != Access::writer) ::close(fd);
+  ShmMapping m(std::move(name), base, std::size_t(size), access == Access::writer ? fd : -1, st.st_dev, st.st_ino,
+               rw);
+  m.path_ = std::move(path);
+  return m;
+}
+
 ShmMapping ShmMapping::open(const std::string& name, std::uint64_t min_size, Access access,
                             const HeaderCheck& check) {
   const bool rw = access != Access::read_only;
   // O_NONBLOCK: a FIFO planted under the name would block a read-only open for ever.
   const int fd = ::shm_open(("/" + name).c_str(), (rw ? O_RDWR : O_RDONLY) | O_CLOEXEC | O_NONBLOCK, 0);
   if (fd < 0) throw ShmError(errno_text("cannot open", name, errno));
-  const auto fail = [&](const std::string& why) {
-    ::close(fd);
-    throw ShmError("/" + name + ": " + why);
-  };
-  struct stat st {};
-  if (fstat(fd, &st) != 0) fail(std::string("cannot stat: ") + std::strerror(errno));
-  if (const std::string why = check_owner(st); !why.empty()) fail(why);
-  const std::uint64_t size = std::uint64_t(st.st_size);
-  if (size < min_size) fail("segment too small for a header (" + std::to_string(size) + " bytes)");
-  if (check) {  // the header, read once, decides whether the size is worth mapping
-    std::vector<unsigned char> head(min_size);
-    if (pread(fd, head.data(), head.size(), 0) != ssize_t(head.size())) fail("cannot read the header");
-    if (const std::string why = check(head.data(), size); !why.empty()) fail(why);
-  }
-  void* base = mmap(nullptr, size, rw ? PROT_READ | PROT_WRITE : PROT_READ, MAP_SHARED, fd, 0);
-  if (base == MAP_FAILED) fail(std::string("cannot map: ") + std::strerror(errno));
-  if (access != Access::writer) ::close(fd);
-  return ShmMapping(name, base, std::size_t(size), access == Access::writer ? fd : -1, st.st_dev, st.st_ino, rw);
+  // The writer lock is taken by lock_writer(), which names the holder.
+  return map_opened(fd, name, "", "/" + name, "segment", min_size, access, check_owner, check, false);
 }
 
 ShmMapping ShmMapping::open_file(const std::string& path, std::uint64_t min_size, Access access,
@@ -234,32 +252,9 @@ ShmMapping ShmMapping::open_file(const std::string& path, std::uint64_t min_size
   const bool rw = access != Access::read_only;
   const int fd = ::open(path.c_str(), (rw ? O_RDWR : O_RDONLY) | O_CLOEXEC | O_NONBLOCK | O_NOFOLLOW);
   if (fd < 0) throw ShmError("cannot open " + path + ": " + std::strerror(errno));
-  const auto fail = [&](const std::string& why) {
-    ::close(fd);
-    throw ShmError(path + ": " + why);
-  };
-  struct stat st {};
-  if (fstat(fd, &st) != 0) fail(std::string("cannot stat: ") + std::strerror(errno));
-  if (const std::string why = check_file_owner(st, policy); !why.empty()) fail(why);
-  const std::uint64_t size = std::uint64_t(st.st_size);
-  if (size < min_size) fail("file too small for a header (" + std::to_string(size) + " bytes)");
-  if (check) {
-    std::vector<unsigned char> head(min_size);
-    if (pread(fd, head.data(), head.size(), 0) != ssize_t(head.size())) fail("cannot read the header");
-    if (const std::string why = check(head.data(), size); !why.empty()) fail(why);
-  }
-  if (access == Access::writer && flock(fd, LOCK_EX | LOCK_NB) != 0) {
-    const int err = errno;
-    ::close(fd);
-    if (err == EWOULDBLOCK) throw ShmBusyError(path + ": another aopredict writer holds it");
-    throw ShmError(path + ": cannot lock: " + std::strerror(err));
-  }
-  void* base = mmap(nullptr, size, rw ? PROT_READ | PROT_WRITE : PROT_READ, MAP_SHARED, fd, 0);
-  if (base == MAP_FAILED) fail(std::string("cannot map: ") + std::strerror(errno));
-  if (access != Access::writer) ::close(fd);
-  ShmMapping m(path, base, std::size_t(size), access == Access::writer ? fd : -1, st.st_dev, st.st_ino, rw);
-  m.path_ = path;
-  return m;
+  return map_opened(
+      fd, path, path, path, "file", min_size, access,
+      [&](const struct stat& st) { return check_file_owner(st, policy); }, check, access == Access::writer);
 }
 
 void ShmMapping::lock_writer(std::size_t holder_pid_offset) {

@@ -85,33 +85,15 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=evaluate_main)
 
 
-def _mask(path):
-    if path is None:
-        return None
-    try:
-        if str(path).lower().endswith(".npy"):
-            mask = np.load(path, allow_pickle=False)
-        else:
-            from astropy.io import fits
-            mask = fits.getdata(path)
-    except (OSError, ValueError, TypeError) as exc:
-        raise TelemetryFileError(f"{path}: mask: not readable ({exc})") from None
-    mask = np.asarray(mask)
-    if mask.dtype != bool:
-        if not np.isin(mask, (0, 1)).all():
-            raise TelemetryFileError(f"{path}: mask: must hold only 0 and 1 (or booleans)")
-        mask = mask.astype(bool)
-    return mask
-
-
 def _read(args):
     """(frames, inputs or None, Telemetry) from the command line's files."""
     hdu = args.hdu
     if hdu is not None and hdu.lstrip("-").isdigit():
         hdu = int(hdu)
     closed = None if args.loop_state is None else args.loop_state == "closed"
+    mask = None if args.mask is None else telemetry_files.read_mask(args.mask)
     tel = telemetry_files.load(args.telemetry, time_axis=args.time_axis, hdu=hdu,
-                               mask=_mask(args.mask), loop=args.loop, delay=args.delay,
+                               mask=mask, loop=args.loop, delay=args.delay,
                                im_sign=args.im_sign, closed=closed, progress=True)
     if len(tel.frames) < tel.frames.shape[1]:
         raise TelemetryFileError(

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 
 from .errors import TelemetryFileError
 
-__all__ = ["Telemetry", "aot_pol", "is_aot", "load", "read_cube"]
+__all__ = ["Telemetry", "aot_pol", "is_aot", "load", "read_cube", "read_mask"]
 
 #: Suffixes read as FITS (AOT files are FITS too).
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fz", ".fits.gz", ".fit.gz", ".fits.bz2")
@@ -90,6 +90,26 @@ def _finite_frames(path, field, arr: np.ndarray) -> np.ndarray:
         _fail(path, field, f"frame {int(np.flatnonzero(bad)[0])} holds NaN or Inf "
                            f"({int(bad.sum())} such frames)")
     return arr
+
+
+def read_mask(path) -> np.ndarray:
+    """A valid-value map of one frame from a ``.npy`` or FITS file: booleans, or 0 and 1.
+
+    Raises
+    ------
+    TelemetryFileError
+        Unreadable, or values other than 0 and 1.
+    """
+    try:
+        mask = np.load(path, allow_pickle=False) if _suffix(path) == ".npy" else fits.getdata(path)
+    except (OSError, ValueError, TypeError) as exc:
+        _fail(path, "mask", f"not readable ({exc})")
+    mask = np.asarray(mask)
+    if mask.dtype != bool:
+        if not np.isin(mask, (0, 1)).all():
+            _fail(path, "mask", "must hold only 0 and 1 (or booleans)")
+        mask = mask.astype(bool)
+    return mask
 
 
 def read_cube(path, *, time_axis: int = 0, hdu=None, mask=None) -> np.ndarray:

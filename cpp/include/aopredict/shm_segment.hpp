@@ -111,6 +111,13 @@ class ShmMapping {
 
  private:
   ShmMapping(std::string name, void* base, std::size_t size, int fd, dev_t dev, ino_t ino, bool writable);
+  // What open() and open_file() share, on an opened fd (closed on failure): the owner check,
+  // the size and header checks, the lock when `lock_now`, the mapping. `label` and `noun`
+  // name the segment in messages.
+  static ShmMapping map_opened(int fd, std::string name, std::string path, const std::string& label,
+                               const char* noun, std::uint64_t min_size, Access access,
+                               const std::function<std::string(const struct stat&)>& owner,
+                               const HeaderCheck& check, bool lock_now);
   std::string name_;
   std::string path_;  // set by open_file: the file's path (name_ is then the path too)
   void* base_ = nullptr;

@@ -652,20 +652,13 @@ def main(args) -> dict:
     quick = bool(getattr(args, "quick", False))
     frames = getattr(args, "frames", None) or (QUICK_FRAMES if quick else FULL_FRAMES)
     repeats = getattr(args, "repeats", None) or (1 if quick else 3)
-    if getattr(args, "dense", False):
-        result = bench_dense(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
-                             frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0),
-                             repeats=repeats)
-        print(json.dumps(result, default=float) if getattr(args, "json", False)
-              else _fmt_dense(result))
-        return result
-    if getattr(args, "isio", False):
-        result = bench_isio(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
-                            frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0),
-                            repeats=repeats)
-        print(json.dumps(result, default=float) if getattr(args, "json", False)
-              else _fmt_isio(result))
-        return result
+    # The comparisons: one benchmark each, instead of the latency run.
+    for flag, run, fmt in (("dense", bench_dense, _fmt_dense), ("isio", bench_isio, _fmt_isio)):
+        if getattr(args, flag, False):
+            result = run(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
+                         frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0), repeats=repeats)
+            print(json.dumps(result, default=float) if getattr(args, "json", False) else fmt(result))
+            return result
     result = bench_rtc(n_wfs=getattr(args, "n_wfs", 400), order=getattr(args, "order", 12),
                        frames=frames, rate_hz=getattr(args, "rate_hz", 1000.0), repeats=repeats,
                        futex=not getattr(args, "no_futex", False), png=getattr(args, "png", None),

@@ -283,16 +283,13 @@ def _stream_setting(value, key: str) -> str | None:
 
 def _mask_indices(path: Path, n_wfs: int) -> tuple[np.ndarray, tuple]:
     """(indices of the True values in C order, the mask's shape) of a mask file."""
-    from astropy.io import fits
+    from ..telemetry_files import read_mask
 
     try:
-        mask = np.load(path, allow_pickle=False) if path.suffix == ".npy" else fits.getdata(path)
-    except (OSError, ValueError, TypeError) as err:
-        raise ValueError(f"streams.wfs_mask {path}: not readable ({err})") from None
-    mask = np.asarray(mask)
-    if mask.dtype != bool and not np.isin(mask, (0, 1)).all():
-        raise ValueError(f"streams.wfs_mask {path}: must hold booleans (or 0 and 1)")
-    index = np.flatnonzero(mask.astype(bool).ravel())
+        mask = read_mask(path)
+    except ValueError as err:
+        raise ValueError(f"streams.wfs_mask {err}") from None
+    index = np.flatnonzero(mask.ravel())
     if len(index) != n_wfs:
         raise ValueError(f"streams.wfs_mask {path}: {len(index)} valid values, loop.n_wfs is {n_wfs}")
     if mask.size > 2**24:
