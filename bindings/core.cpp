@@ -116,8 +116,9 @@ class PyPredictor {
   std::vector<float> stage_;
 };
 
-PolReconstructor make_pol(int m, double delay, const std::optional<Array>& im) {
-  if (!im) return PolReconstructor(m, delay);
+PolReconstructor make_pol(int m, double delay, const std::optional<Array>& im, float identity_scale) {
+  if (!im) return PolReconstructor(m, delay, nullptr, 0, identity_scale);
+  if (identity_scale != 1.0f) fail("identity_scale needs interaction_matrix=None");
   if (im->ndim() != 2 || im->shape(0) != m)
     fail("interaction_matrix: expected shape (" + std::to_string(m) + ", n_act), got " + shape_of(*im));
   return PolReconstructor(m, delay, im->data(), int(im->shape(1)));
@@ -215,8 +216,10 @@ Parameters
 ----------
 m : int, WFS values per frame.
 delay : float, loop delay in frames, >= 1.
-interaction_matrix : array (m, n_act) or None for the identity (n_act = m).)")
-      .def(py::init(&make_pol), py::arg("m"), py::arg("delay"), py::arg("interaction_matrix") = py::none())
+interaction_matrix : array (m, n_act) or None for identity_scale times the identity (n_act = m).
+identity_scale : float, non-zero; -1 for a loop whose residual grows with the command.)")
+      .def(py::init(&make_pol), py::arg("m"), py::arg("delay"), py::arg("interaction_matrix") = py::none(),
+           py::arg("identity_scale") = 1.0f)
       .def("push", &pol_push, py::arg("residual"), py::arg("previous_command"),
            "residual s(t) (m,), previous_command u(t-1) (n_act,): return the POL frame (m,) float32.")
       .def("run", &pol_run, py::arg("residuals"), py::arg("previous_commands"),
@@ -224,7 +227,8 @@ interaction_matrix : array (m, n_act) or None for the identity (n_act = m).)")
       .def("reset", py::overload_cast<>(&PolReconstructor::reset), "Zero the command history.")
       .def_property_readonly("m", &PolReconstructor::m)
       .def_property_readonly("n_act", &PolReconstructor::n_act)
-      .def_property_readonly("delay", &PolReconstructor::delay, "Loop delay in frames.");
+      .def_property_readonly("delay", &PolReconstructor::delay, "Loop delay in frames.")
+      .def_property_readonly("identity_scale", &PolReconstructor::identity_scale);
 
   mod.def("time_predictor", &time_predictor, py::arg("matrix"), py::arg("order"), py::arg("n_frames"),
           "Per-frame timings in microseconds (predict, prepare, full frame, memory floor, hot F_0) "

@@ -40,12 +40,14 @@ def _stop(daemon):
     return err
 
 
-def _plant(wfs, dm, phi, frame_of, mask=None, timeout_s=0.5):
-    """Write φ(t) − u per frame, wait for the daemon's command; the residuals (T, n)."""
+def _plant(wfs, dm, phi, frame_of, mask=None, timeout_s=0.5, sign=-1.0):
+    """Write φ(t) + sign·u per frame, wait for the daemon's command; the residuals (T, n).
+
+    ``sign`` −1 is aopredict's convention (``s = φ − IM·u``), +1 cacao's modal one."""
     residuals = []
     u = np.zeros(phi.shape[1], np.float32)
     for t in range(len(phi)):
-        s = phi[t] - u
+        s = phi[t] + np.float32(sign) * u
         frame = frame_of(s)
         wfs.write(frame)
         deadline = time.monotonic() + timeout_s
@@ -110,6 +112,59 @@ def test_closed_loop_through_isio_streams(loop, tmp_path, monkeypatch, masked):
     assert rms_closed == pytest.approx(step, rel=0.2)
     assert dm.cnt0 == n_frames
     assert f"stopped after {n_frames} frames (missed 0 in 0 gaps" in err and "bad 0," in err
+
+
+def test_cacao_modal_loop(loop, tmp_path, monkeypatch):
+    """aopredict as the predictive modal controller of a cacao loop: modal residuals read
+    from ``aol0_modevalWFS`` (NBmode × 1, as cacao makes it), modal commands written to
+    ``aol0_modevalDM``, with cacao's sign (the residual grows with the command: ``s = φ + u``)
+    given as ``interaction = -1`` and ``control = -1``. With aopredict's default sign the same
+    loop has positive feedback."""
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    monkeypatch.setenv("MILK_SHM_DIR", str(shm))
+    n_modes, n_frames = 12, 500
+    phi = _disturbance(n_frames, n_modes, seed=3)
+
+    def run(signs):
+        for f in shm.iterdir():
+            f.unlink()
+        wfs = _core.IsioStream.create("aol0_modevalWFS", [n_modes, 1], 9)
+        _core.IsioStream.create("aol0_modevalDM", [n_modes, 1], 9).close()
+        dm = _core.IsioStream.open("aol0_modevalDM")
+        assert dm.claim_semaphore() >= 0
+        toml = tmp_path / "modal.toml"
+        toml.write_text(f'[loop]\nname = "{loop}"\nn_wfs = {n_modes}\ncommand_clip = 1000.0\n'
+                        f'lag = 1.0\npol_delay = 1.0\n'
+                        f'[streams]\nwfs = "isio:aol0_modevalWFS"\ndm = "isio:aol0_modevalDM"\n'
+                        + signs)
+        config = load_config(toml)
+        daemon = _start(config, tmp_path, dict(os.environ))
+        try:
+            off = wfs.layout["offsets"]["semReadPID"]
+            for _ in range(500):  # the daemon has claimed a semaphore of the WFS stream
+                raw = pathlib.Path(wfs.path).read_bytes()
+                if daemon.pid in np.frombuffer(raw[off:off + 40], np.int32):
+                    break
+                assert daemon.poll() is None, daemon.communicate()[1]
+                time.sleep(0.01)
+            residuals = _plant(wfs, dm, phi, lambda s: s, sign=+1.0)
+        finally:
+            _stop(daemon)
+            wfs.close()
+            dm.close()
+        return config, residuals
+
+    config, residuals = run("[matrices]\ninteraction = -1\ncontrol = -1.0\n")
+    assert (config.interaction, config.control) == (-1, -1.0)
+    settled = residuals[n_frames // 2:]
+    step = float(np.sqrt(np.mean(np.diff(phi[n_frames // 2 - 1:], axis=0) ** 2)))
+    assert float(np.sqrt(np.mean(settled ** 2))) == pytest.approx(step, rel=0.2)
+    assert float(np.sqrt(np.mean(settled ** 2))) < 0.1 * float(np.std(phi))
+    # aopredict's own sign on cacao's loop: POL = s + u = φ + 2u is the next command, which
+    # doubles each frame until it reaches the clip (1000).
+    _, wrong = run("")
+    assert float(np.sqrt(np.mean(wrong[n_frames // 2:] ** 2))) > 5 * float(np.std(phi))
 
 
 def test_recreated_isio_streams_are_reattached(loop, tmp_path, monkeypatch):

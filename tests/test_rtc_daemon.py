@@ -291,6 +291,14 @@ def test_config_file_round_trip_and_refusals(tmp_path):
         '[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 1.0\n[matrices]\ncontrol = "no.fits"\n':
             "does not exist",
         'not toml [': "not valid TOML",
+        '[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 1.0\n[matrices]\ninteraction = 0\n':
+            "finite, non-zero number",
+        '[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 1.0\n[matrices]\ncontrol = nan\n':
+            "finite, non-zero number",
+        '[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 1.0\n[matrices]\ncontrol = 1e300\n':
+            "finite, non-zero number",
+        '[loop]\nname = "abc"\nn_wfs = 10\nn_act = 6\ncommand_clip = 1.0\n[matrices]\n'
+        'interaction = -1\n': "needs n_act = n_wfs",
     }
     for text, reason in cases.items():
         good.write_text(text)
@@ -307,6 +315,12 @@ def test_daemon_refuses_bad_arguments():
 
     for args, reason in ((["--loop", "x", "--n-wfs", "4"], "required"),
                          (["--loop", "x", "--n-wfs", "4", "--clip", "1", "--speed", "2"], "unknown"),
-                         (["--loop", "x", "--n-wfs", "4", "--clip", "-1"], "clip")):
+                         (["--loop", "x", "--n-wfs", "4", "--clip", "-1"], "clip"),
+                         (["--loop", "x", "--n-wfs", "4", "--clip", "1", "--im-scale", "0"],
+                          "--im-scale: must be a finite, non-zero"),
+                         (["--loop", "x", "--n-wfs", "4", "--clip", "1", "--cm-scale", "1e40"],
+                          "--cm-scale: must be a finite, non-zero"),
+                         (["--loop", "x", "--n-wfs", "4", "--clip", "1", "--im-scale", "-1",
+                           "--im", "/nonexistent.npy"], "exclude each other")):
         proc = subprocess.run([rtc_binary(), *args], capture_output=True, text=True, timeout=10)
         assert proc.returncode == 2 and reason in proc.stderr

@@ -33,7 +33,8 @@ void on_signal(int) { g_stop.store(true, std::memory_order_release); }
 const char* kUsage =
     "usage: aopredict-rtc --loop NAME --n-wfs N --clip C [--n-act A] [--order K] [--lag L]\n"
     "                     [--pol-delay D] [--wait futex|spin] [--cpu N] [--priority P]\n"
-    "                     [--filter F.npy] [--im IM.npy] [--cm CM.npy] [--wfs-stream NAME]\n"
+    "                     [--filter F.npy] [--im IM.npy | --im-scale X] [--cm CM.npy | --cm-scale X]\n"
+    "                     [--wfs-stream NAME]\n"
     "                     [--telemetry-slots N] [--filter-poll-us N] [--duration-s S]\n"
     "                     [--group GID] [--frame-clock stream|tag] [--stall-timeout-ms N]\n"
     "                     [--stall-action hold|zero] [--trainer-max-age-s S] [--noise-gain-max X]\n"
@@ -45,7 +46,8 @@ const char* kUsage =
     "                     [--wfs-index IDX.npy --wfs-frame-size N --wfs-shape D0,D1,...]\n"
     "                     [--isio-owners UID,...] [--isio-groups GID,...] [--isio-world-writable 0|1]\n"
     "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
-    "  im (n_wfs, n_act), cm (n_act, n_wfs). Without --filter: the identity\n"
+    "  im (n_wfs, n_act), cm (n_act, n_wfs); without them X times the identity\n"
+    "  (default 1; -1 and -1 for cacao's modal loop). Without --filter: the identity\n"
     "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
 
 [[noreturn]] void usage_error(const std::string& why) {
@@ -168,7 +170,7 @@ int main(int argc, char** argv) {
                                 "filter-poll-us", "duration-s", "group", "frame-clock", "stall-timeout-ms",
                                 "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
                                 "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke",
-                                "watchdog-factor", "watchdog-frames", "probe-rms", "probe-seed", "wfs-isio",
+                                "watchdog-factor", "watchdog-frames", "probe-rms", "probe-seed", "im-scale", "cm-scale", "wfs-isio",
                                 "dm-isio", "wfs-index", "wfs-frame-size", "wfs-shape", "isio-owners", "isio-groups",
                                 "isio-world-writable"};
   for (const auto& kv : a) {
@@ -216,6 +218,14 @@ int main(int argc, char** argv) {
     usage_error("--probe-rms: must be 0 (off) or a positive float32, got " + a["probe-rms"]);
   cfg.probe_seed = std::uint64_t(integer(a, "probe-seed", 1, 0, 0x7fffffffffffffffL));
   aopredict::set_shm_group(integer(a, "group", -1, -1, 0x7fffffffL));
+  for (const char* k : {"im-scale", "cm-scale"}) {
+    const double x = number(a, k, 1.0);
+    if (!(std::isfinite(x) && x != 0 && std::isfinite(float(x)) && float(x) != 0))
+      usage_error(std::string("--") + k + ": must be a finite, non-zero float32, got " + a[k]);
+    if (a.count(k) && a.count(std::string(k).substr(0, 2)))
+      usage_error(std::string("--") + k + " and --" + std::string(k).substr(0, 2) + " exclude each other");
+    (k[0] == 'i' ? cfg.im_scale : cfg.cm_scale) = float(x);
+  }
   const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
   try {
     if (double(cfg.n_wfs) * cfg.n_wfs * cfg.order > double(aopredict::kFilterMaxElems))

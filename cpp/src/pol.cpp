@@ -8,12 +8,15 @@
 
 namespace aopredict {
 
-PolReconstructor::PolReconstructor(int m, double delay, const float* im, int n_act)
-    : m_(m), n_act_(im ? n_act : m), delay_(delay), identity_(im == nullptr) {
+PolReconstructor::PolReconstructor(int m, double delay, const float* im, int n_act, float identity_scale)
+    : m_(m), n_act_(im ? n_act : m), delay_(delay), identity_(im == nullptr), scale_(identity_scale) {
   if (m < 1) throw std::invalid_argument("pol: m must be >= 1, got " + std::to_string(m));
   if (!std::isfinite(delay) || delay < 1.0)
     throw std::invalid_argument("pol: delay must be finite and >= 1 frame, got " + std::to_string(delay));
   if (delay > 1e6) throw std::invalid_argument("pol: delay too large: " + std::to_string(delay));
+  if (!std::isfinite(scale_) || scale_ == 0.0f)
+    throw std::invalid_argument("pol: identity_scale must be finite and non-zero, got " + std::to_string(scale_));
+  if (im && scale_ != 1.0f) throw std::invalid_argument("pol: identity_scale needs no interaction matrix");
   if (n_act_ < 1) throw std::invalid_argument("pol: n_act must be >= 1, got " + std::to_string(n_act_));
   i_ = int(std::floor(delay));
   f_ = float(delay - i_);
@@ -54,8 +57,10 @@ Status PolReconstructor::push(const float* residual, std::size_t n, const float*
 
   Vec p(pol, m_);
   p = CVec(residual, m_);
-  if (identity_)
+  if (identity_ && scale_ == 1.0f)
     p += applied_;
+  else if (identity_)
+    p += scale_ * applied_;
   else
     p.noalias() += im_ * applied_;
   return (bad_cmd || bad_res) ? Status::bad_frame : Status::ok;

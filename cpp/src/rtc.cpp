@@ -74,6 +74,10 @@ RtcConfig checked(RtcConfig c) {
   require(c.filter.empty() || c.filter.size() == n * n * std::size_t(c.order),
           "filter must be (n_wfs, order*n_wfs)");
   require(finite_all(c.im) && finite_all(c.cm) && finite_all(c.filter), "matrices must be finite");
+  require(std::isfinite(c.im_scale) && c.im_scale != 0 && (c.im.empty() || c.im_scale == 1),
+          "im_scale must be finite, non-zero, and 1 with an interaction matrix");
+  require(std::isfinite(c.cm_scale) && c.cm_scale != 0 && (c.cm.empty() || c.cm_scale == 1),
+          "cm_scale must be finite, non-zero, and 1 with a control matrix");
   require(c.telemetry_slots >= 2, "telemetry needs >= 2 slots");
   require(c.wfs_isio.empty() || c.wfs_isio != c.dm_isio, "the WFS and DM streams must differ");
   require(c.wfs_isio.empty() || !c.dm_ack,
@@ -182,7 +186,7 @@ Rtc::Rtc(Streams st)
       dm_(std::move(st.dm)),
       telemetry_(std::move(st.telemetry)),
       status_(ShmWriter::attach(cfg_.loop, "status", kStatusFields, kStatusSlots, ElemType::float64)),
-      pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act),
+      pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act, cfg_.im_scale),
       predictor_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
       s_(std::size_t(cfg_.n_wfs), 0.f),
       record_(std::size_t(telemetry_n(cfg_)), 0.f),
@@ -419,8 +423,9 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   // 4. Prediction: F_0 . w(t) plus the prepared partial sum.
   predictor_.predict(w, n, prediction_.data(), n);
   // 5. Command, clipped; a non-finite value holds the previous command.
-  if (cm_.size() == 0) command_ = prediction_;
-  else command_.noalias() = cm_ * prediction_;
+  if (cm_.size() != 0) command_.noalias() = cm_ * prediction_;
+  else if (cfg_.cm_scale == 1.0f) command_ = prediction_;
+  else command_ = cfg_.cm_scale * prediction_;
   if (cfg_.probe_rms > 0) {  // before the limits: the DM applies what POL assumes
     for (std::size_t i = 0; i < a; ++i)
       probe_[Eigen::Index(i)] = probe_value(cfg_.probe_seed, meta.frame, i, cfg_.probe_rms);

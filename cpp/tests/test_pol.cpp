@@ -15,16 +15,19 @@ using aopredict::Status;
 
 namespace {
 
-// (delay, use a random non-square IM)
-class ClosedLoop : public ::testing::TestWithParam<std::tuple<double, bool>> {};
+// (delay, IM: 0 identity, 1 a random non-square IM, 2 minus the identity as in cacao's modal loop)
+class ClosedLoop : public ::testing::TestWithParam<std::tuple<double, int>> {};
 
 TEST_P(ClosedLoop, PolEqualsOpenLoopPhase) {
-  const auto [delay, with_im] = GetParam();
+  const auto [delay, kind] = GetParam();
+  const bool with_im = kind == 1;
+  const float scale = kind == 2 ? -1.0f : 1.0f;
   const int m = 24, n_act = with_im ? 15 : m, T = 400;
-  std::mt19937 rng(int(delay * 100) + with_im);
+  std::mt19937 rng(int(delay * 100) + kind);
   std::vector<float> IM = with_im ? ref::randn(std::size_t(m) * n_act, rng, 0.5f) : std::vector<float>{};
   std::vector<float> CM = ref::randn(std::size_t(n_act) * m, rng, 0.3f);  // controller, (n_act, m)
-  PolReconstructor pol(m, delay, with_im ? IM.data() : nullptr, with_im ? n_act : 0);
+  PolReconstructor pol(m, delay, with_im ? IM.data() : nullptr, with_im ? n_act : 0, scale);
+  EXPECT_EQ(pol.identity_scale(), scale);
   EXPECT_EQ(pol.m(), m);
   EXPECT_EQ(pol.n_act(), n_act);
   EXPECT_EQ(pol.delay(), delay);
@@ -43,7 +46,7 @@ TEST_P(ClosedLoop, PolEqualsOpenLoopPhase) {
     for (int k = 0; k < n_act; ++k) applied[k] = (1 - f) * a[k] + f * b[k];
     std::vector<float> s(m);
     for (int r = 0; r < m; ++r) {
-      double im_u = with_im ? 0.0 : applied[r];
+      double im_u = with_im ? 0.0 : scale * applied[r];
       if (with_im)
         for (int k = 0; k < n_act; ++k) im_u += double(IM[r * n_act + k]) * applied[k];
       s[r] = float(phi[r] - im_u);
@@ -65,10 +68,11 @@ TEST_P(ClosedLoop, PolEqualsOpenLoopPhase) {
 }
 
 INSTANTIATE_TEST_SUITE_P(Delays, ClosedLoop,
-                         ::testing::Combine(::testing::Values(1.0, 2.0, 1.5, 2.3, 3.0), ::testing::Bool()),
+                         ::testing::Combine(::testing::Values(1.0, 2.0, 1.5, 2.3, 3.0), ::testing::Values(0, 1, 2)),
                          [](const auto& i) {
                            std::string d = std::to_string(std::lround(std::get<0>(i.param) * 10));
-                           return "delay" + d + (std::get<1>(i.param) ? "_im" : "_identity");
+                           const int k = std::get<1>(i.param);
+                           return "delay" + d + (k == 0 ? "_identity" : k == 1 ? "_im" : "_minus_identity");
                          });
 
 TEST(Pol, WrongSizesRefusedWithoutStateChange) {
@@ -183,6 +187,11 @@ TEST(Pol, ConstructorRefusals) {
   EXPECT_THROW(PolReconstructor(2, 2.0, IM.data(), 0), std::invalid_argument);
   EXPECT_NO_THROW(PolReconstructor(2, 2.0, IM.data(), 3));
   EXPECT_NO_THROW(PolReconstructor(4, 1.0));
+  EXPECT_THROW(PolReconstructor(4, 1.0, nullptr, 0, 0.0f), std::invalid_argument);
+  EXPECT_THROW(PolReconstructor(4, 1.0, nullptr, 0, std::numeric_limits<float>::quiet_NaN()), std::invalid_argument);
+  EXPECT_THROW(PolReconstructor(4, 1.0, nullptr, 0, std::numeric_limits<float>::infinity()), std::invalid_argument);
+  EXPECT_THROW(PolReconstructor(2, 2.0, IM.data(), 3, -1.0f), std::invalid_argument);  // a scale needs no IM
+  EXPECT_NO_THROW(PolReconstructor(4, 1.0, nullptr, 0, -1.0f));
   IM[4] = std::numeric_limits<float>::quiet_NaN();
   EXPECT_THROW(PolReconstructor(2, 2.0, IM.data(), 3), std::invalid_argument);
 }

@@ -13,10 +13,12 @@ namespace aopredict {
 
 class PolReconstructor {
  public:
-  // m WFS values. im_rowmajor: (m, n_act) in C order; null means identity
-  // (n_act = m). Throws std::invalid_argument on bad dims, delay < 1 or
-  // non-finite delay / IM.
-  PolReconstructor(int m, double delay, const float* im_rowmajor = nullptr, int n_act = 0);
+  // m WFS values. im_rowmajor: (m, n_act) in C order; null means
+  // identity_scale times the identity (n_act = m; -1 for a loop whose residual
+  // grows with the command, as cacao's modal one). Throws std::invalid_argument
+  // on bad dims, delay < 1, non-finite delay / IM or a zero or non-finite scale.
+  PolReconstructor(int m, double delay, const float* im_rowmajor = nullptr, int n_act = 0,
+                   float identity_scale = 1.0f);
 
   // residual: s(t), n == m. previous_command: u(t-1), n_cmd == n_act.
   // Writes pol (n_pol == m). Wrong size / null: size_mismatch, no state change.
@@ -40,6 +42,7 @@ class PolReconstructor {
   int n_act() const noexcept { return n_act_; }
   double delay() const noexcept { return delay_; }
   bool identity() const noexcept { return identity_; }
+  float identity_scale() const noexcept { return scale_; }
 
  private:
   float* command(int k) noexcept;  // u(t-k), k >= 1
@@ -51,6 +54,7 @@ class PolReconstructor {
   int depth_;           // ring depth, i + 1
   int head_ = 0;        // slot of u(t-1)
   bool identity_;
+  float scale_;         // IM = scale_ * I when identity_
   // (m, n_act), row-major: one dot product per WFS value streams the IM (2x faster than
   // column-major for a 400 x 400 gemv, BENCHMARKS.md); empty when identity.
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> im_;

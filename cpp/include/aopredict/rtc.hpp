@@ -59,8 +59,9 @@ struct RtcConfig {
   double watchdog_factor = 0;
   int watchdog_frames = 50;
   WaitMode wait = WaitMode::futex;
-  std::vector<float> im;      // (n_wfs, n_act) row-major; empty: identity
-  std::vector<float> cm;      // (n_act, n_wfs) row-major; empty: identity
+  std::vector<float> im;      // (n_wfs, n_act) row-major; empty: im_scale * identity
+  std::vector<float> cm;      // (n_act, n_wfs) row-major; empty: cm_scale * identity
+  float im_scale = 1, cm_scale = 1;  // -1, -1 for cacao's modal loop (docs/rtc.md)
   std::vector<float> filter;  // (n_wfs, order*n_wfs) row-major; empty: identity (unity-gain integrator)
   std::string wfs_stream = "wfs";
   // ImageStreamIO streams instead of aopredict's own (docs/design.md,

@@ -44,8 +44,8 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     isio_world_writable = true  # accept files any user may write (the library makes them 0666)
 
     [matrices]
-    interaction = "im.fits"  # (n_wfs, n_act); default identity
-    control = "cm.fits"      # (n_act, n_wfs); default identity
+    interaction = "im.fits"  # (n_wfs, n_act), or a number x: x times the identity (default 1)
+    control = "cm.fits"      # (n_act, n_wfs), or a number x: x times the identity (default 1)
     filter = "filter.fits"   # aopredict Filter file; default identity (integrator)
 
 The daemon reads neither TOML nor FITS: :func:`daemon_command` checks the
@@ -115,8 +115,8 @@ class LoopConfig:
     watchdog_frames: int = 50
     probe_rms: float = 0.0
     probe_seed: int = 1
-    interaction: Path | None = None
-    control: Path | None = None
+    interaction: Path | float | None = None
+    control: Path | float | None = None
     filter: Path | None = None
     wfs_isio: str | None = None
     dm_isio: str | None = None
@@ -145,6 +145,20 @@ class LoopConfig:
             raise ValueError(f'loop.wait must be "futex" or "spin", got {self.wait!r}')
         self._check_daemon_settings()
         self._check_streams()
+        self._check_matrices()
+
+    def _check_matrices(self) -> None:
+        """Refuse a scaled identity that cannot be one (zero, non-finite, non-square)."""
+        for key in ("interaction", "control"):
+            value = getattr(self, key)
+            if value is None or isinstance(value, (str, Path)):
+                continue
+            if not (_is_real(value) and value != 0 and np.isfinite(np.float32(value))):
+                raise ValueError(f"matrices.{key} must be a file or a finite, non-zero number "
+                                 f"(a scaled identity), got {value!r}")
+            if self.actuators != self.n_wfs:
+                raise ValueError(f"matrices.{key} = {value!r} is a scaled identity, which needs "
+                                 f"n_act = n_wfs ({self.actuators} and {self.n_wfs})")
 
     def _check_streams(self) -> None:
         """Refuse a bad ImageStreamIO stream setting, by key."""
@@ -347,9 +361,10 @@ def load_config(path) -> LoopConfig:
     for key in ("name", "n_wfs", "command_clip"):
         if key not in loop:
             raise ValueError(f"{path}: [loop] needs {key!r}")
-    files = {k: (path.parent / v).resolve() for k, v in matrices.items()}
+    files = {k: v if k != "filter" and isinstance(v, (int, float)) and not isinstance(v, bool)
+             else (path.parent / str(v)).resolve() for k, v in matrices.items()}
     for key, file in files.items():
-        if not file.is_file():
+        if isinstance(file, Path) and not file.is_file():
             raise ValueError(f"{path}: [matrices] {key} = {str(file)!r} does not exist")
     extra = {"wfs_isio": _stream_setting(streams.get("wfs", "aopredict"), "wfs"),
              "dm_isio": _stream_setting(streams.get("dm", "aopredict"), "dm")}
@@ -489,9 +504,14 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
             "--probe-rms", repr(float(config.probe_rms)),
             "--probe-seed", str(config.probe_seed),
             "--group", str(-1 if config.gid is None else config.gid)]
+    for flag, value in (("im-scale", config.interaction), ("cm-scale", config.control)):
+        if value is not None and not isinstance(value, (str, Path)):
+            argv += [f"--{flag}", repr(float(value))]
+    file = {key: value if isinstance(value, (str, Path)) else None
+            for key, value in (("im", config.interaction), ("cm", config.control))}
     matrices = {
-        "im": config.interaction and _fits_matrix(config.interaction, (n, a), "interaction matrix"),
-        "cm": config.control and _fits_matrix(config.control, (a, n), "control matrix"),
+        "im": file["im"] and _fits_matrix(file["im"], (n, a), "interaction matrix"),
+        "cm": file["cm"] and _fits_matrix(file["cm"], (a, n), "control matrix"),
         "filter": config.filter and _filter_matrix(config),
     }
     if config.wfs_isio is not None:
