@@ -10,12 +10,15 @@
 #include <string>
 #include <vector>
 
+#include "aopredict/local_filter.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
 #include "aopredict/timing.hpp"
 #include "common.hpp"
 
 using aopredict::FilterMatrix;
+using aopredict::LocalFilterMatrix;
+using aopredict::LocalPredictor;
 using aopredict::PolReconstructor;
 using aopredict::Predictor;
 using aopredict::Status;
@@ -33,10 +36,24 @@ FilterMatrix make_filter(const Array& matrix, int order) {
   return FilterMatrix(matrix.data(), int(rows), int(cols / order), order);
 }
 
-// Predictor plus a staging buffer for [frame; inputs].
+using IndexArray = py::array_t<std::int64_t, py::array::c_style | py::array::forcecast>;
+
+LocalFilterMatrix make_local(const IndexArray& indptr, const IndexArray& indices, const Array& values, int m_in) {
+  if (indptr.ndim() != 1 || indptr.shape(0) < 2) fail("indptr: expected a 1-D array (m_out + 1,)");
+  const auto m_out = indptr.shape(0) - 1;
+  if (indices.ndim() != 1 || values.ndim() != 2 || values.shape(0) != indices.shape(0))
+    fail("indices (nnz,) and values (nnz, order) must agree, got " + shape_of(indices) + " and " + shape_of(values));
+  if (indptr.at(m_out) != indices.shape(0))
+    fail("indptr[-1] must be the number of neighbours, " + std::to_string(indices.shape(0)));
+  return LocalFilterMatrix(indptr.data(), indices.data(), values.data(), int(m_out), m_in, int(values.shape(1)));
+}
+
+// A core predictor (Predictor or LocalPredictor) plus a staging buffer for [frame; inputs].
+template <class Core>
 class PyPredictor {
  public:
-  PyPredictor(const Array& matrix, int order) : p_(make_filter(matrix, order)), stage_(p_.m_in()) {}
+  template <class Filter>
+  explicit PyPredictor(Filter f) : p_(std::move(f)), stage_(p_.m_in()) {}
 
   py::array_t<float> predict(const Array& frame, const std::optional<Array>& inputs) {
     stage(frame, inputs);
@@ -72,28 +89,37 @@ class PyPredictor {
     return out;
   }
 
-  void swap_filter(const Array& matrix) {
-    FilterMatrix f = make_filter(matrix, p_.order());
-    if (p_.swap_filter(f) != Status::ok)
-      fail("swap_filter: expected shape (" + std::to_string(p_.m_out()) + ", " +
-           std::to_string(p_.order() * p_.m_in()) + "), got " + shape_of(matrix));
-  }
-
   py::array_t<float> last_prediction() const {
     py::array_t<float> out(p_.m_out());
     std::memcpy(out.mutable_data(), p_.last_prediction(), sizeof(float) * p_.m_out());
     return out;
   }
 
-  py::array_t<float> matrix() const {
-    // Row-major copy (m_out, order*m_in).
-    const auto& f = p_.filter();
-    py::array_t<float> out({py::ssize_t(f.m_out()), py::ssize_t(f.cols())});
-    f.copy_to(out.mutable_data());
-    return out;
-  }
+  Core& core() { return p_; }
 
-  Predictor& core() { return p_; }
+  // The methods both kinds share, on their pybind11 class.
+  template <class Class>
+  static Class& bind_common(Class& c) {
+    return c
+        .def("push", &PyPredictor::push, py::arg("frame"), py::arg("inputs") = py::none(),
+             "Enter frame (m_out,) [+ inputs (p,)], return the prediction (m_out,) float32; = predict + prepare.")
+        .def("predict", &PyPredictor::predict, py::arg("frame"), py::arg("inputs") = py::none(),
+             "Critical path only: enter the frame, return the prediction; call prepare() afterwards.")
+        .def("prepare", [](PyPredictor& p) { p.core().prepare(); },
+             "Compute the partial sum for the next frame (off the critical path).")
+        .def("run", &PyPredictor::run, py::arg("telemetry"), py::arg("inputs") = py::none(),
+             "Push every row of telemetry (T, m_out) [+ inputs (T, p)] in C++, GIL released; return (T, m_out).")
+        .def("reset", [](PyPredictor& p) { p.core().reset(); }, "Clear the history and the counters.")
+        .def_property_readonly("m_in", [](PyPredictor& p) { return p.core().m_in(); })
+        .def_property_readonly("m_out", [](PyPredictor& p) { return p.core().m_out(); })
+        .def_property_readonly("order", [](PyPredictor& p) { return p.core().order(); })
+        .def_property_readonly("frames", [](PyPredictor& p) { return p.core().frames(); }, "Frames pushed since reset.")
+        .def_property_readonly("bad_frames", [](PyPredictor& p) { return p.core().bad_frames(); },
+                               "Frames with NaN/Inf since reset.")
+        .def_property_readonly("ready", [](PyPredictor& p) { return p.core().ready(); },
+                               "True once `order` frames were pushed: output is F . h.")
+        .def_property_readonly("last_prediction", &PyPredictor::last_prediction);
+  }
 
  private:
   int extra() const { return p_.m_in() - p_.m_out(); }
@@ -112,9 +138,38 @@ class PyPredictor {
     if (inputs) std::copy_n(inputs->data(), extra(), stage_.data() + p_.m_out());
   }
 
-  Predictor p_;
+  Core p_;
   std::vector<float> stage_;
 };
+
+using DensePredictor = PyPredictor<Predictor>;
+using SparsePredictor = PyPredictor<LocalPredictor>;
+
+void dense_swap(DensePredictor& p, const Array& matrix) {
+  FilterMatrix f = make_filter(matrix, p.core().order());
+  if (p.core().swap_filter(f) != Status::ok)
+    fail("swap_filter: expected shape (" + std::to_string(p.core().m_out()) + ", " +
+         std::to_string(p.core().order() * p.core().m_in()) + "), got " + shape_of(matrix));
+}
+
+py::array_t<float> dense_matrix(DensePredictor& p) {  // row-major copy (m_out, order*m_in)
+  const auto& f = p.core().filter();
+  py::array_t<float> out({py::ssize_t(f.m_out()), py::ssize_t(f.cols())});
+  f.copy_to(out.mutable_data());
+  return out;
+}
+
+void local_swap(SparsePredictor& p, const IndexArray& indptr, const IndexArray& indices, const Array& values) {
+  LocalFilterMatrix f = make_local(indptr, indices, values, p.core().m_in());
+  if (p.core().swap_filter(f) != Status::ok) fail("swap_filter: a local filter of the same structure is needed");
+}
+
+py::array_t<float> local_values(SparsePredictor& p) {  // (nnz, order)
+  const auto& f = p.core().filter();
+  py::array_t<float> out({py::ssize_t(f.nnz()), py::ssize_t(f.order())});
+  f.copy_values_to(out.mutable_data());
+  return out;
+}
 
 PolReconstructor make_pol(int m, double delay, const std::optional<Array>& im, float identity_scale) {
   if (!im) return PolReconstructor(m, delay, nullptr, 0, identity_scale);
@@ -172,7 +227,7 @@ PYBIND11_MODULE(_core, mod) {
   mod.doc() = "aopredict real-time core (C++): predictor and pseudo-open-loop reconstructor.";
   // std::invalid_argument from the constructors becomes ValueError (pybind11 default).
 
-  py::class_<PyPredictor>(mod, "Predictor", R"(Linear auto-regressive predictor, float32, no allocation per frame.
+  py::class_<DensePredictor> dense(mod, "Predictor", R"(Linear auto-regressive predictor, float32, no allocation per frame.
 
 Prediction w_hat(t+lag) = F . h(t) with h(t) = [w(t); w(t-1); ...; w(t-order+1)]
 (newest first). A frame w(t) is the m_out predicted values followed by
@@ -183,29 +238,33 @@ previous frame and the last prediction is returned.
 Parameters
 ----------
 matrix : array (m_out, order*m_in); column j*m_in + i is input i at delay j frames.
-order : int, number of frames in the history.)")
-      .def(py::init<const Array&, int>(), py::arg("matrix"), py::arg("order"))
-      .def("push", &PyPredictor::push, py::arg("frame"), py::arg("inputs") = py::none(),
-           "Enter frame (m_out,) [+ inputs (p,)], return the prediction (m_out,) float32; = predict + prepare.")
-      .def("predict", &PyPredictor::predict, py::arg("frame"), py::arg("inputs") = py::none(),
-           "Critical path only: enter the frame, return the prediction; call prepare() afterwards.")
-      .def("prepare", [](PyPredictor& p) { p.core().prepare(); },
-           "Compute the partial sum for the next frame (off the critical path).")
-      .def("run", &PyPredictor::run, py::arg("telemetry"), py::arg("inputs") = py::none(),
-           "Push every row of telemetry (T, m_out) [+ inputs (T, p)] in C++, GIL released; return (T, m_out).")
-      .def("swap_filter", &PyPredictor::swap_filter, py::arg("matrix"),
+order : int, number of frames in the history.)");
+  dense.def(py::init([](const Array& matrix, int order) { return DensePredictor(make_filter(matrix, order)); }),
+            py::arg("matrix"), py::arg("order"))
+      .def("swap_filter", &dense_swap, py::arg("matrix"),
            "Replace the filter by one of the same shape; used from the next frame on.")
-      .def("reset", [](PyPredictor& p) { p.core().reset(); }, "Clear the history and the counters.")
-      .def_property_readonly("m_in", [](PyPredictor& p) { return p.core().m_in(); })
-      .def_property_readonly("m_out", [](PyPredictor& p) { return p.core().m_out(); })
-      .def_property_readonly("order", [](PyPredictor& p) { return p.core().order(); })
-      .def_property_readonly("frames", [](PyPredictor& p) { return p.core().frames(); }, "Frames pushed since reset.")
-      .def_property_readonly("bad_frames", [](PyPredictor& p) { return p.core().bad_frames(); },
-                             "Frames with NaN/Inf since reset.")
-      .def_property_readonly("ready", [](PyPredictor& p) { return p.core().ready(); },
-                             "True once `order` frames were pushed: output is F . h.")
-      .def_property_readonly("last_prediction", &PyPredictor::last_prediction)
-      .def_property_readonly("matrix", &PyPredictor::matrix, "Copy of the filter in use, (m_out, order*m_in).");
+      .def_property_readonly("matrix", &dense_matrix, "Copy of the filter in use, (m_out, order*m_in).");
+  DensePredictor::bind_common(dense);
+
+  py::class_<SparsePredictor> local(mod, "LocalPredictor", R"(Predictor of a local filter (paper §5.2), float32, no allocation per frame.
+
+The same interface and latency split as Predictor. Output k is predicted from the
+inputs indices[indptr[k]:indptr[k+1]] (increasing) at every delay; values[p, d]
+multiplies input indices[p] at delay d (aopredict.local_form).
+
+Parameters
+----------
+indptr : int array (m_out + 1,); indices : int array (nnz,); values : array (nnz, order);
+m_in : int, values per input frame (>= m_out).)");
+  local.def(py::init([](const IndexArray& indptr, const IndexArray& indices, const Array& values, int m_in) {
+              return SparsePredictor(make_local(indptr, indices, values, m_in));
+            }),
+            py::arg("indptr"), py::arg("indices"), py::arg("values"), py::arg("m_in"))
+      .def("swap_filter", &local_swap, py::arg("indptr"), py::arg("indices"), py::arg("values"),
+           "Replace the filter by one of the same structure; used from the next frame on.")
+      .def_property_readonly("values", &local_values, "Copy of the coefficients in use, (nnz, order).")
+      .def_property_readonly("nnz", [](SparsePredictor& p) { return p.core().filter().nnz(); });
+  SparsePredictor::bind_common(local);
 
   py::class_<PolReconstructor>(mod, "PolReconstructor", R"(Pseudo-open-loop reconstruction.
 

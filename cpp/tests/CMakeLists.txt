@@ -6,6 +6,7 @@ set(AOPREDICT_TEST_FLAGS -Wall -Wextra)
 
 add_executable(test_predictor test_predictor.cpp)
 add_executable(test_pol test_pol.cpp)
+add_executable(test_local_filter test_local_filter.cpp)
 add_executable(test_shm_stream test_shm_stream.cpp)
 add_executable(test_filter_channel test_filter_channel.cpp)
 add_executable(test_rtc test_rtc.cpp)
@@ -16,7 +17,7 @@ add_executable(test_shm_hostile test_shm_hostile.cpp)
 # The shared-memory suites carry the ctest label "shm": make ctest-tsan builds
 # only these and runs them under ThreadSanitizer (ctest -L shm).
 set(AOPREDICT_SHM_TESTS test_shm_stream test_filter_channel test_shm_hostile)
-foreach(t test_predictor test_pol test_shm_stream test_filter_channel test_rtc test_rtc_faults test_rtc_late test_shm_hostile)
+foreach(t test_predictor test_local_filter test_pol test_shm_stream test_filter_channel test_rtc test_rtc_faults test_rtc_late test_shm_hostile)
   target_link_libraries(${t} PRIVATE aopredict_rt GTest::gtest_main)
   target_compile_options(${t} PRIVATE ${AOPREDICT_TEST_FLAGS})
   if(t IN_LIST AOPREDICT_SHM_TESTS)

@@ -19,6 +19,7 @@
 #include <thread>
 
 #include "aopredict/filter_channel.hpp"
+#include "aopredict/local_filter.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
 #include "aopredict/rtc.hpp"
@@ -178,6 +179,45 @@ TEST(NoAlloc, PerFramePathAllocatesNothing) {
       statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;  // prepare skipped
       statuses[int(pred1.push(fr.data(), m_in, out.data(), m_out))]++;
       statuses[int(pred.push(fr.data(), m_in + 1, out.data(), m_out))]++;  // size mismatch
+      if (t % 500 == 0) pred.reset();
+    }
+  });
+  EXPECT_EQ(c.news, 0) << "operator new called on the per-frame path";
+  EXPECT_EQ(c.mallocs, 0) << "malloc called on the per-frame path";
+  EXPECT_GT(statuses[int(Status::ok)], 0);
+  EXPECT_GT(statuses[int(Status::bad_frame)], 0);
+  EXPECT_EQ(statuses[int(Status::size_mismatch)], T);
+  for (float x : out) EXPECT_TRUE(std::isfinite(x));
+}
+
+// A local filter's predictor: predict, prepare, push, fill, swap, bad frames, reset.
+TEST(NoAlloc, LocalPredictorAllocatesNothing) {
+  const int m_out = 50, m_in = 50, order = 5, T = 2000;
+  std::mt19937 rng(4);
+  std::vector<std::int64_t> indptr{0}, indices;
+  for (int k = 0; k < m_out; ++k) {  // a 1-D chain: neighbours k-2 .. k+2
+    for (int j = std::max(0, k - 2); j <= std::min(m_in - 1, k + 2); ++j) indices.push_back(j);
+    indptr.push_back(std::int64_t(indices.size()));
+  }
+  auto V = ref::randn(indices.size() * order, rng, 0.1f);
+  auto V2 = ref::randn(indices.size() * order, rng, 0.1f);
+  aopredict::LocalPredictor pred(aopredict::LocalFilterMatrix(indptr.data(), indices.data(), V.data(), m_out, m_in, order));
+  aopredict::LocalFilterMatrix next(indptr.data(), indices.data(), V2.data(), m_out, m_in, order);
+  std::vector<std::vector<float>> frames;
+  for (int t = 0; t < 32; ++t) frames.push_back(ref::randn(m_in, rng));
+  frames[3][7] = std::numeric_limits<float>::quiet_NaN();
+  std::vector<float> out(m_out);
+  long statuses[3] = {0, 0, 0};
+  const Counts c = count_in([&] {
+    for (int t = 0; t < T; ++t) {
+      const auto& fr = frames[t % frames.size()];
+      statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;
+      if (t == T / 2) statuses[int(pred.swap_filter(next))]++;
+      pred.prepare();
+      statuses[int(pred.push(fr.data(), m_in, out.data(), m_out))]++;
+      statuses[int(pred.fill(fr.data(), m_in))]++;
+      statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;  // prepare skipped
+      statuses[int(pred.push(fr.data(), m_in - 1, out.data(), m_out))]++;  // size mismatch
       if (t % 500 == 0) pred.reset();
     }
   });

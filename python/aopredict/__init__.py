@@ -11,18 +11,19 @@ from .gram import NormalEquations, normal_equations
 from .identification import Identification, identify
 
 try:
-    from .realtime import PolReconstructor, Predictor
+    from .realtime import LocalPredictor, PolReconstructor, Predictor
 except ImportError as exc:  # the compiled core is missing: say so when it is used
     _core_error = exc
 
     def __getattr__(name):
-        if name in ("Predictor", "PolReconstructor"):
+        if name in ("Predictor", "LocalPredictor", "PolReconstructor"):
             raise ImportError(f"aopredict's compiled core is not built: {_core_error}")
         raise AttributeError(name)
 
 __version__ = "0.1.0"
 __all__ = [
-    "Filter", "FilterError", "Identification", "NormalEquations", "PolReconstructor",
+    "Filter", "FilterError", "Identification", "LocalPredictor", "NormalEquations",
+    "PolReconstructor",
     "Predictor", "average", "blend", "fit", "fit_normal_equations", "identify",
     "normal_equations",
 ]

@@ -16,9 +16,11 @@ import os
 import warnings
 
 import numpy as np
+import scipy.sparse
 from astropy.io import fits
 from astropy.utils.exceptions import AstropyWarning
 
+from . import local_form
 from .errors import FilterError
 from .telemetry import join_inputs
 
@@ -46,6 +48,9 @@ _OPTIONAL_CARDS = [
     ("AOPMETH", "method", "how the filter was chosen (Filter.METHODS)"),
     ("AOPINW", "input_weight", "penalty weight of the extra sensors"),
 ]
+#: A local filter file (local_form) carries this card; its value is the radius, or -1 if
+#: unknown.
+_LOCAL_CARD = "AOPLOCAL"
 
 
 def _integer(value, name, minimum):
@@ -103,6 +108,13 @@ def _method(value):
     return value
 
 
+def _radius(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(value) or value < 0:
+        raise FilterError(f"radius must be a finite number >= 0 (pitches), got {value!r}")
+    return float(value)
+
+
 def _input_weight(value):
     """`value` as a finite float > 0, None for None, or FilterError."""
     if value is None:
@@ -118,9 +130,12 @@ class Filter:
 
     Parameters
     ----------
-    matrix : array_like
+    matrix : array_like or scipy.sparse matrix
         The filter F, shape ``(m_out, order*m_in)``; copied to float64.
         Column ``j*m_in + i`` multiplies input value i at delay j frames.
+        A scipy.sparse matrix makes a **local filter** (§5.2): output k
+        sees its neighbourhood, the inputs it holds at any delay, at every
+        delay (:mod:`aopredict.local_form`; `neighbours`, `coefficients`).
     order : int
         Number of past frames in the history (the paper's n), >= 1.
     lag : float
@@ -143,10 +158,15 @@ class Filter:
         ``"tikhonov"`` (penalty toward zero, §2.4), ``"tikhonov-integrator"``
         (penalty toward the integrator ``[I, 0, …, 0]``), ``"truncated-svd"``
         (a rank, §2.3), ``"least-squares"`` (λ = 0), ``"identity"`` (no
-        trained filter beat the integrator on held-out data).
+        trained filter beat the integrator on held-out data), ``"local"`` (a
+        local filter whose λ and prior were chosen per patch of outputs,
+        :mod:`aopredict.local_fit`; `regularization` is then their median).
     input_weight : float or None
         Penalty weight of the extra sensors relative to their own power
         (sensor fusion, §3.5), > 0; None without extra sensors or if unknown.
+    radius : float or None
+        A local filter's neighbourhood radius [pitches], ≥ 0; None if unknown
+        (and for a dense filter).
 
     Raises
     ------
@@ -155,13 +175,16 @@ class Filter:
     """
 
     #: The values of `method`.
-    METHODS = ("tikhonov", "tikhonov-integrator", "truncated-svd", "least-squares", "identity")
+    METHODS = ("tikhonov", "tikhonov-integrator", "truncated-svd", "least-squares", "identity",
+               "local")
 
     __slots__ = ("_matrix", "_order", "_lag", "_regularization", "_rank",
-                 "_n_train", "_pol_delay", "_loop", "_method", "_input_weight")
+                 "_n_train", "_pol_delay", "_loop", "_method", "_input_weight",
+                 "_local", "_radius", "_shape")
 
     def __init__(self, matrix, order, lag, *, regularization=0.0, rank=None,
-                 n_train=0, pol_delay=None, loop=None, method=None, input_weight=None):
+                 n_train=0, pol_delay=None, loop=None, method=None, input_weight=None,
+                 radius=None):
         order = _integer(order, "order", 1)
         lag = _real(lag, "lag")
         regularization = _real(regularization, "regularization")
@@ -170,6 +193,25 @@ class Filter:
         loop = _loop_name(loop)
         method = _method(method)
         input_weight = _input_weight(input_weight)
+        self._local = None
+        if scipy.sparse.issparse(matrix):
+            m_out, n_cols = matrix.shape
+            if m_out < 1 or n_cols < 1:
+                raise FilterError(f"filter matrix must be 2-D and non-empty, "
+                                  f"got shape {matrix.shape}")
+            indptr, indices, values, m_in = local_form.from_sparse(matrix, order)
+            if m_in < m_out:
+                raise FilterError(f"filter matrix shape {matrix.shape} with order "
+                                  f"{order} gives m_in = {m_in} < m_out = {m_out}")
+            self._local = local_form.check(indptr, indices, values, m_out, m_in, order)
+            matrix = None
+        elif radius is not None:
+            raise FilterError("radius is for a local (scipy.sparse) filter matrix")
+        self._radius = None if radius is None else _radius(radius)
+        if self._local is not None:
+            self._finish(None, (m_out, n_cols), order, lag, regularization, rank, n_train,
+                         pol_delay, loop, method, input_weight)
+            return
         try:
             if np.iscomplexobj(matrix):
                 raise TypeError
@@ -191,13 +233,19 @@ class Filter:
             row, col = np.argwhere(~np.isfinite(matrix))[0]
             raise FilterError(f"filter matrix holds NaN or Inf "
                               f"(first at row {row}, column {col})")
+        matrix.flags.writeable = False
+        self._finish(matrix, matrix.shape, order, lag, regularization, rank, n_train,
+                     pol_delay, loop, method, input_weight)
+
+    def _finish(self, matrix, shape, order, lag, regularization, rank, n_train, pol_delay,
+                loop, method, input_weight):
         if rank is not None:
             rank = _integer(rank, "rank", 1)
-            if rank > n_cols:
-                raise FilterError(f"rank {rank} exceeds the {n_cols} "
+            if rank > shape[1]:
+                raise FilterError(f"rank {rank} exceeds the {shape[1]} "
                                   f"filter coefficients per output")
-        matrix.flags.writeable = False
         self._matrix = matrix
+        self._shape = tuple(shape)
         self._order = order
         self._lag = lag
         self._regularization = regularization
@@ -212,8 +260,42 @@ class Filter:
 
     @property
     def matrix(self):
-        """The filter F, float64 ``(m_out, order*m_in)``, read-only."""
+        """The filter F, float64 ``(m_out, order*m_in)``, read-only: an ndarray, or for a
+        local filter a new scipy.sparse CSR array (see `is_local`)."""
+        if self._local is not None:
+            return local_form.to_sparse(*self._local, self.m_in)
         return self._matrix
+
+    @property
+    def is_local(self):
+        """True for a local filter (§5.2, :mod:`aopredict.local_form`)."""
+        return self._local is not None
+
+    @property
+    def neighbours(self):
+        """A local filter's ``(indptr, indices)``: output k sees inputs
+        ``indices[indptr[k]:indptr[k+1]]``; None for a dense filter."""
+        return None if self._local is None else self._local[:2]
+
+    @property
+    def coefficients(self):
+        """A local filter's ``(nnz, order)`` coefficients, read-only: row p multiplies
+        input ``indices[p]`` at delays 0 … order − 1; None for a dense filter."""
+        return None if self._local is None else self._local[2]
+
+    @property
+    def radius(self):
+        """A local filter's neighbourhood radius [pitches], or None."""
+        return self._radius
+
+    def dense(self):
+        """This filter with a dense matrix (itself if it is one)."""
+        if self._local is None:
+            return self
+        return Filter(self.matrix.toarray(), self._order, self._lag,
+                      regularization=self._regularization, rank=self._rank,
+                      n_train=self._n_train, pol_delay=self._pol_delay, loop=self._loop,
+                      method=self._method, input_weight=self._input_weight)
 
     @property
     def order(self):
@@ -228,12 +310,12 @@ class Filter:
     @property
     def m_out(self):
         """Values per predicted frame."""
-        return self._matrix.shape[0]
+        return self._shape[0]
 
     @property
     def m_in(self):
         """Values per input frame (telemetry, then extra sensors)."""
-        return self._matrix.shape[1] // self._order
+        return self._shape[1] // self._order
 
     @property
     def m_extra(self):
@@ -282,15 +364,21 @@ class Filter:
         The paper's σ_P²/σ² (§2.4): the variance of white input noise of
         variance σ² (the same on every input) after the filter.
         """
+        if self._local is not None:
+            indptr, _, values = self._local
+            power = np.zeros(self.m_out)
+            np.add.at(power, np.repeat(np.arange(self.m_out), np.diff(indptr)),
+                      np.sum(values**2, axis=1))
+            return power
         return np.einsum("ij,ij->i", self._matrix, self._matrix)
 
     def blocks(self):
         """F as a read-only view of shape ``(m_out, order, m_in)``.
 
         ``blocks()[:, j, :]`` is F_j, the block applied to the frame j frames
-        before the newest.
+        before the newest. A local filter's is dense (m_out·order·m_in values).
         """
-        return self._matrix.reshape(self.m_out, self._order, self.m_in)
+        return self.dense()._matrix.reshape(self.m_out, self._order, self.m_in)
 
     def __repr__(self):
         return (f"Filter(m_out={self.m_out}, m_in={self.m_in}, "
@@ -298,7 +386,10 @@ class Filter:
                 f"regularization={self._regularization!r}, "
                 f"rank={self._rank!r}, n_train={self._n_train}, "
                 f"pol_delay={self._pol_delay!r}, loop={self._loop!r}, "
-                f"method={self._method!r}, input_weight={self._input_weight!r})")
+                f"method={self._method!r}, input_weight={self._input_weight!r}"
+                + ("" if self._local is None else
+                   f", local: {len(self._local[1])} neighbours, radius={self._radius!r}")
+                + ")")
 
     # --- prediction ---
 
@@ -333,6 +424,12 @@ class Filter:
             return out
         # One product per delay over shifted views: no (T, order*m_in) matrix.
         acc = out[n:]
+        if self._local is not None:
+            acc[:] = 0.0
+            for j in range(self._order):
+                block = local_form.to_sparse(*self._local, m_in, delay=j)
+                acc += (block @ W[n - j:T - j].T).T
+            return out
         np.matmul(W[n:], self._matrix[:, :m_in].T, out=acc)
         tmp = np.empty_like(acc)
         for j in range(1, self._order):
@@ -390,6 +487,9 @@ class Filter:
         values.update(pol_delay=self._pol_delay, loop=self._loop, method=self._method,
                       input_weight=self._input_weight)
         cards = _CARDS + [c for c in _OPTIONAL_CARDS if values[c[1]] is not None]
+        if self._local is not None:
+            values["local"] = -1.0 if self._radius is None else self._radius
+            cards = cards + [(_LOCAL_CARD, "local", "local filter: radius [pitches], -1 unknown")]
         header = fits.Header()
         for key, attr, comment in cards:
             value = FORMAT_VERSION if attr is None else values[attr]
@@ -407,7 +507,8 @@ class Filter:
                 header.append(fits.Card.fromstring(image))
             else:
                 header[key] = (value, comment)
-        hdu = fits.PrimaryHDU(data=self._matrix, header=header)
+        data = self._matrix if self._local is None else local_form.to_file_rows(*self._local)
+        hdu = fits.PrimaryHDU(data=data, header=header)
         hdu.writeto(os.fspath(path), overwrite=overwrite, checksum=True,
                     output_verify="exception")
 
@@ -498,19 +599,29 @@ class Filter:
         if order < 1 or m_in < 1 or m_out < 1:
             raise FilterError(f"expected AOPORDER, AOPMIN and AOPMOUT >= 1, "
                               f"found {order}, {m_in} and {m_out}")
+        rank = cards["AOPRANK"]
+        attrs = dict(regularization=cards["AOPREG"], rank=None if rank == -1 else rank,
+                     n_train=cards["AOPNTRN"], pol_delay=cards["AOPPOLD"],
+                     loop=cards["AOPLOOP"], method=cards["AOPMETH"],
+                     input_weight=cards["AOPINW"])
+        if _LOCAL_CARD in header:
+            radius = header[_LOCAL_CARD]
+            if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not (
+                    radius == -1 or (np.isfinite(radius) and radius >= 0)):
+                raise FilterError(f"expected {_LOCAL_CARD} to be a radius >= 0 or -1, "
+                                  f"found {radius!r}")
+            if m_in < m_out:
+                raise FilterError(f"expected AOPMIN >= AOPMOUT, found {m_in} < {m_out}")
+            indptr, indices, values = local_form.from_file_rows(data, m_out, m_in, order)
+            return cls(local_form.to_sparse(indptr, indices, values, m_in), order,
+                       cards["AOPLAG"], radius=None if radius == -1 else radius, **attrs)
         expected = (m_out, order * m_in)
         if data.shape != expected:
             raise FilterError(
                 f"header says AOPMOUT={m_out}, AOPORDER={order}, "
                 f"AOPMIN={m_in}: expected data shape {expected}, "
                 f"found {data.shape}")
-        rank = cards["AOPRANK"]
-        return cls(data, order, cards["AOPLAG"],
-                   regularization=cards["AOPREG"],
-                   rank=None if rank == -1 else rank,
-                   n_train=cards["AOPNTRN"], pol_delay=cards["AOPPOLD"],
-                   loop=cards["AOPLOOP"], method=cards["AOPMETH"],
-                   input_weight=cards["AOPINW"])
+        return cls(data, order, cards["AOPLAG"], **attrs)
 
 
 # --- filter averaging (§3.3) ---
@@ -594,16 +705,27 @@ def average(filters, weights=None):
         raise ValueError("weights are all zero")
     weights = weights / total
     used = [(w, f) for w, f in zip(weights, filters) if w > 0]
-    # Accumulate one matrix at a time: memory stays at one filter.
-    matrix = np.zeros(filters[0].matrix.shape)
-    for w, f in used:
-        matrix += w * f.matrix
+    local = [f.is_local for f in filters]
+    if any(local):
+        first = filters[0]
+        if not all(local) or not all(
+                np.array_equal(f.neighbours[0], first.neighbours[0])
+                and np.array_equal(f.neighbours[1], first.neighbours[1]) for f in filters):
+            raise ValueError("local filters average only with local filters of the same "
+                             "neighbourhoods")
+        values = sum(w * f.coefficients for w, f in used)
+        matrix = local_form.to_sparse(*first.neighbours, values, first.m_in)
+    else:
+        # Accumulate one matrix at a time: memory stays at one filter.
+        matrix = np.zeros(filters[0].matrix.shape)
+        for w, f in used:
+            matrix += w * f.matrix
 
     def common(attr):
         values = {getattr(f, attr) for _, f in used}
         return values.pop() if len(values) == 1 else None
 
-    return Filter(matrix, filters[0].order, filters[0].lag,
+    return Filter(matrix, filters[0].order, filters[0].lag, radius=common("radius"),
                   regularization=sum(w * f.regularization for w, f in used),
                   rank=common("rank"), n_train=sum(f.n_train for _, f in used),
                   pol_delay=common("pol_delay"), loop=common("loop"),

@@ -9,7 +9,7 @@ import numpy as np
 from . import _core
 from ._core import PolReconstructor
 
-__all__ = ["Predictor", "PolReconstructor"]
+__all__ = ["Predictor", "LocalPredictor", "PolReconstructor"]
 
 
 class Predictor(_core.Predictor):
@@ -26,8 +26,14 @@ class Predictor(_core.Predictor):
     Parameters
     ----------
     filter : object with ``matrix`` (m_out, order*m_in) and ``order`` (frames), such as
-        :class:`aopredict.Filter`; ``lag`` (frames) is kept when present.
+        :class:`aopredict.Filter`; ``lag`` (frames) is kept when present. A local
+        :class:`~aopredict.Filter` (``is_local``) makes a :class:`LocalPredictor` instead.
     """
+
+    def __new__(cls, filter):
+        if cls is Predictor and getattr(filter, "is_local", False):
+            return LocalPredictor(filter)
+        return super().__new__(cls)
 
     def __init__(self, filter):
         super().__init__(np.ascontiguousarray(filter.matrix, dtype=np.float32), int(filter.order))
@@ -37,3 +43,27 @@ class Predictor(_core.Predictor):
     def __repr__(self):
         return (f"Predictor(m_out={self.m_out}, m_in={self.m_in}, order={self.order}, "
                 f"lag={self.lag}, frames={self.frames})")
+
+
+class LocalPredictor(_core.LocalPredictor):
+    """:class:`Predictor` for a local filter (§5.2, :mod:`aopredict.local_form`): the same
+    interface and latency split, with the newest frame's sparse product (one multiply-add per
+    neighbour) on the critical path.
+
+    Parameters
+    ----------
+    filter : :class:`aopredict.Filter` with ``is_local``.
+    """
+
+    def __init__(self, filter):
+        if not getattr(filter, "is_local", False):
+            raise ValueError("LocalPredictor needs a local Filter (fit with neighbourhood=R)")
+        indptr, indices = filter.neighbours
+        super().__init__(indptr, indices, np.ascontiguousarray(filter.coefficients, np.float32),
+                         int(filter.m_in))
+        self.filter = filter
+        self.lag = filter.lag
+
+    def __repr__(self):
+        return (f"LocalPredictor(m_out={self.m_out}, m_in={self.m_in}, order={self.order}, "
+                f"nnz={self.nnz}, lag={self.lag}, frames={self.frames})")

@@ -50,6 +50,8 @@ def fit(
     blocks: int | None = None,
     solver: str = "gram",
     progress: bool = False,
+    neighbourhood: float | None = None,
+    positions=None,
 ) -> Filter:
     """Train a predictive filter on telemetry.
 
@@ -90,6 +92,17 @@ def fit(
     solver : "gram" or "svd"
         ``"gram"`` accumulates ``DᵀD`` without holding D; ``"svd"`` is a float64 SVD of D,
         the reference.
+    progress : bool
+        Show a tqdm progress bar.
+    neighbourhood : float, optional
+        Train a **local filter** (§5.2): each output is predicted from the inputs within this
+        radius R of it (pitches), at every delay (:mod:`aopredict.local_fit`; 2 is the
+        documented default, :data:`aopredict.neighbourhood.DEFAULT_RADIUS`). λ and the prior
+        are chosen per patch of outputs, and each output keeps the integrator row when its
+        filter does not beat it held out. Needs ``positions``; not with ``inputs``, ``rank``,
+        ``blocks`` or ``solver="svd"``.
+    positions : array_like (m_out, 2), optional
+        Element or actuator coordinates in pitch units, with ``neighbourhood``.
 
     Returns
     -------
@@ -99,6 +112,9 @@ def fit(
     """
     order = _positive_int(order, "order")
     lag = _lag(lag)
+    if neighbourhood is not None or positions is not None:
+        return _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks,
+                          solver, progress, neighbourhood, positions)
     w, m_out = join_inputs(telemetry, inputs)
     n_frames, m_in = w.shape
     q = order * m_in
@@ -163,6 +179,40 @@ def fit(
         method=_method_name(regularization, rank, chosen),
         input_weight=input_weight if fusion else None,
     )
+
+
+def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks, solver,
+               progress, neighbourhood, positions) -> Filter:
+    """fit(..., neighbourhood=R, positions=xy): checks, then :func:`local_fit.fit_local`."""
+    from .local_fit import MIN_ROWS, fit_local
+
+    if neighbourhood is None or positions is None:
+        raise ValueError("a local filter needs both neighbourhood (a radius in pitches) and "
+                         "positions ((m_out, 2) in pitch units)")
+    for name, value, default in (("inputs", inputs, None), ("rank", rank, None),
+                                 ("blocks", blocks, None), ("solver", solver, "gram")):
+        if value is not default:
+            raise ValueError(f"a local filter (neighbourhood) does not take {name}")
+    auto = _is_auto(regularization)
+    if not auto:
+        regularization = _nonnegative(regularization, "regularization")
+    if prior != "auto" and prior not in PRIORS:
+        raise ValueError(f'prior must be "auto" or one of {PRIORS}, got {prior!r}')
+    w, m_out = join_inputs(telemetry, None)
+    start, stop = row_range(len(w), order, lag)
+    needed = MIN_ROWS if auto else 1
+    if stop - start < needed:
+        raise ValueError(f"too few frames: order={order} and lag={lag} need at least "
+                         f"{order + math.ceil(lag) + needed - 1} frames for a local filter"
+                         f"{' with regularization=auto' if auto else ''}, got {len(w)}")
+    filt, summary = fit_local(w, m_out, order=order, lag=lag, positions=positions,
+                              radius=neighbourhood, regularization=regularization,
+                              prior=prior, progress=progress)
+    if summary["identity_outputs"] == m_out:
+        warnings.warn(f"fit: no output's local filter beats the integrator on the held-out "
+                      f"rows; returning the integrator in local form", UserWarning,
+                      stacklevel=3)
+    return filt
 
 
 def _method_name(regularization: float, rank: int | None, prior: str) -> str:

@@ -1,0 +1,150 @@
+// LocalFilterMatrix and LocalPredictor: parity with the dense Predictor on the
+// same filter (frames, bad frames, fill, skipped prepare, swap), a double
+// reference, and constructor refusals.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <stdexcept>
+
+#include "aopredict/local_filter.hpp"
+#include "aopredict/predictor.hpp"
+#include "reference.hpp"
+
+using aopredict::LocalFilterMatrix;
+using aopredict::LocalPredictor;
+using aopredict::Predictor;
+using aopredict::Status;
+
+namespace {
+
+// A random block form and its dense (m_out, order*m_in) row-major equivalent.
+struct Local {
+  int m_out, m_in, order;
+  std::vector<std::int64_t> indptr{0}, indices;
+  std::vector<float> values, dense;
+
+  Local(int mo, int mi, int ord, std::mt19937& rng) : m_out(mo), m_in(mi), order(ord) {
+    std::bernoulli_distribution keep(0.3);
+    for (int k = 0; k < m_out; ++k) {
+      for (int j = 0; j < m_in; ++j)
+        if (j == k || keep(rng)) indices.push_back(j);
+      indptr.push_back(std::int64_t(indices.size()));
+    }
+    values = ref::randn(indices.size() * order, rng, 0.2f);
+    dense.assign(std::size_t(m_out) * m_in * order, 0.f);
+    for (int k = 0; k < m_out; ++k)
+      for (auto p = indptr[k]; p < indptr[k + 1]; ++p)
+        for (int d = 0; d < order; ++d)
+          dense[std::size_t(k) * m_in * order + std::size_t(d) * m_in + indices[p]] = values[p * order + d];
+  }
+  LocalFilterMatrix matrix() const {
+    return LocalFilterMatrix(indptr.data(), indices.data(), values.data(), m_out, m_in, order);
+  }
+};
+
+class LocalParity : public ::testing::TestWithParam<int> {};
+
+TEST_P(LocalParity, MatchesDensePredictorAndReference) {
+  const int order = GetParam(), m_out = 30, m_in = 36;
+  std::mt19937 rng(77 + order);
+  Local f(m_out, m_in, order, rng);
+  LocalPredictor lp(f.matrix());
+  Predictor dp(f.dense.data(), m_out, m_in, order);
+  ref::Reference r(f.dense, m_out, m_in, order);
+  EXPECT_EQ(lp.filter().nnz(), std::int64_t(f.indices.size()));
+  std::vector<float> a(m_out), b(m_out);
+  double worst = 0;
+  for (int t = 0; t < 400; ++t) {
+    auto w = ref::randn(m_in, rng);
+    Status sa, sb;
+    if (t % 7 == 3) {  // a bad frame
+      w[5] = std::numeric_limits<float>::quiet_NaN();
+    }
+    if (t % 11 == 5) {  // a filled (missed) frame
+      ASSERT_EQ(lp.fill(w.data(), w.size()), dp.fill(w.data(), w.size()));
+      continue;
+    }
+    if (t % 5 == 0) {  // prepare skipped: the next predict computes it
+      sa = lp.predict(w.data(), w.size(), a.data(), a.size());
+      sb = dp.predict(w.data(), w.size(), b.data(), b.size());
+    } else {
+      sa = lp.push(w.data(), w.size(), a.data(), a.size());
+      sb = dp.push(w.data(), w.size(), b.data(), b.size());
+    }
+    ASSERT_EQ(sa, sb) << "t=" << t;
+    ASSERT_EQ(lp.frames(), dp.frames());
+    ASSERT_EQ(lp.ready(), dp.ready());
+    worst = std::max(worst, ref::rel_err(a.data(), b.data(), m_out));
+  }
+  EXPECT_LT(worst, 1e-5);
+  EXPECT_EQ(lp.bad_frames(), dp.bad_frames());
+  EXPECT_GT(lp.bad_frames(), 0u);
+
+  // Clean frames only: against the double reference.
+  lp.reset();
+  double worst_ref = 0;
+  for (int t = 0; t < 200; ++t) {
+    auto w = ref::randn(m_in, rng);
+    ASSERT_EQ(lp.push(w.data(), w.size(), a.data(), a.size()), Status::ok);
+    const auto e = r.push(w);
+    if (t + 1 >= order) worst_ref = std::max(worst_ref, ref::rel_err(a.data(), e.data(), m_out));
+    else
+      for (int i = 0; i < m_out; ++i) ASSERT_EQ(a[i], w[i]);
+  }
+  EXPECT_LT(worst_ref, 1e-5);
+}
+
+INSTANTIATE_TEST_SUITE_P(Orders, LocalParity, ::testing::Values(1, 2, 5, 12));
+
+TEST(LocalPredictor, SwapNeedsTheSameStructure) {
+  std::mt19937 rng(3);
+  Local f(20, 20, 4, rng), g(20, 20, 4, rng);
+  LocalPredictor lp(f.matrix());
+  Local same = f;
+  same.values = ref::randn(f.values.size(), rng, 0.2f);
+  LocalFilterMatrix other = g.matrix();
+  EXPECT_EQ(lp.swap_filter(other), Status::size_mismatch);
+  LocalFilterMatrix next = same.matrix();
+  EXPECT_EQ(lp.swap_filter(next), Status::ok);
+  std::vector<float> values(same.values.size());
+  lp.filter().copy_values_to(values.data());
+  EXPECT_EQ(values, same.values);
+  next.copy_values_to(values.data());
+  EXPECT_EQ(values, f.values);  // the old filter came back
+}
+
+TEST(LocalPredictor, WrongSizesTouchNothing) {
+  std::mt19937 rng(5);
+  Local f(10, 12, 3, rng);
+  LocalPredictor lp(f.matrix());
+  std::vector<float> w(12, 1.f), out(10);
+  EXPECT_EQ(lp.push(w.data(), 11, out.data(), 10), Status::size_mismatch);
+  EXPECT_EQ(lp.push(w.data(), 12, out.data(), 9), Status::size_mismatch);
+  EXPECT_EQ(lp.push(nullptr, 12, out.data(), 10), Status::size_mismatch);
+  EXPECT_EQ(lp.fill(w.data(), 13), Status::size_mismatch);
+  EXPECT_EQ(lp.frames(), 0u);
+}
+
+TEST(LocalFilterMatrix, Refusals) {
+  const std::vector<float> v(12, 0.5f);
+  auto make = [&](std::vector<std::int64_t> ptr, std::vector<std::int64_t> idx, int m_out, int m_in, int order = 2,
+                  const float* values = nullptr) {
+    return LocalFilterMatrix(ptr.data(), idx.data(), values ? values : v.data(), m_out, m_in, order);
+  };
+  EXPECT_NO_THROW(make({0, 2, 3}, {0, 1, 1}, 2, 2));
+  EXPECT_THROW(make({1, 2, 3}, {0, 1, 1}, 2, 2), std::invalid_argument);     // indptr[0] != 0
+  EXPECT_THROW(make({0, 2, 1}, {0, 1, 1}, 2, 2), std::invalid_argument);     // decreasing
+  EXPECT_THROW(make({0, 2, 3}, {1, 0, 1}, 2, 2), std::invalid_argument);     // not increasing
+  EXPECT_THROW(make({0, 2, 3}, {0, 0, 1}, 2, 2), std::invalid_argument);     // an input twice
+  EXPECT_THROW(make({0, 2, 3}, {0, 2, 1}, 2, 2), std::invalid_argument);     // index >= m_in
+  EXPECT_THROW(make({0, 2, 3}, {0, -1, 1}, 2, 2), std::invalid_argument);    // negative
+  EXPECT_THROW(make({0, 2, 3}, {0, 1, 1}, 3, 2), std::invalid_argument);     // m_in < m_out
+  EXPECT_THROW(make({0, 0, 0}, {}, 2, 2), std::invalid_argument);            // no coefficient
+  std::vector<float> bad(v);
+  bad[3] = std::numeric_limits<float>::infinity();
+  EXPECT_THROW(make({0, 2, 3}, {0, 1, 1}, 2, 2, 2, bad.data()), std::invalid_argument);
+}
+
+}  // namespace
