@@ -36,7 +36,7 @@ FilterMatrix make_filter(const Array& matrix, int order) {
   return FilterMatrix(matrix.data(), int(rows), int(cols / order), order);
 }
 
-using IndexArray = py::array_t<std::int64_t, py::array::c_style | py::array::forcecast>;
+using IndexArray = py::array_t<std::int64_t, py::array::c_style>;  // no cast: a float index is refused
 
 LocalFilterMatrix make_local(const IndexArray& indptr, const IndexArray& indices, const Array& values, int m_in) {
   if (indptr.ndim() != 1 || indptr.shape(0) < 2) fail("indptr: expected a 1-D array (m_out + 1,)");

@@ -230,3 +230,62 @@ def test_neighbourhoods_and_patches_cover_every_output():
         np.testing.assert_array_equal(got, want)
     groups = patches(xy)
     assert np.array_equal(np.sort(np.concatenate(groups)), np.arange(len(xy)))
+
+
+def test_rank_deficient_least_squares_gives_the_minimum_norm_filter():
+    """λ = 0 on collinear inputs: as the dense path, the minimum-norm solution (Cholesky
+    fails), not the huge coefficients of a plain solve."""
+    rng = np.random.default_rng(11)
+    w = np.cumsum(rng.standard_normal((3000, 16)), axis=0)
+    w[:, 1] = w[:, 0]
+    w[:, 2] = 3 * w[:, 0] + 0.7 * w[:, 5]
+    f = fit(w, order=4, lag=1.0, neighbourhood=1.5, positions=_grid(4), regularization=0.0)
+    assert f.method == "least-squares"
+    assert np.abs(f.coefficients).max() < 10
+    test = np.cumsum(rng.standard_normal((2000, 16)), axis=0)
+    test[:, 1] = test[:, 0]
+    test[:, 2] = 3 * test[:, 0] + 0.7 * test[:, 5]
+    err = f.predict(test)[10:-1] - test[11:]
+    assert np.sqrt(np.mean(err**2)) < 2.0  # the innovation is 1 per step
+
+
+def test_local_filters_through_stability_evaluation_and_pickle():
+    import pickle
+
+    from aopredict.evaluation import evaluate
+    from aopredict.stability import check
+
+    w, _, xy = _local_var(4, 4000, seed=9)
+    f = fit(w[:3000], order=3, lag=1.0, neighbourhood=1.0, positions=xy, regularization=1e-3)
+    d = f.dense()
+    assert check(f, 1.0).stable == check(d, 1.0).stable
+    a, b = evaluate(w[3000:], f), evaluate(w[3000:], d)
+    assert a.predictive_rms == pytest.approx(b.predictive_rms, rel=1e-12)
+    g = pickle.loads(pickle.dumps(f))
+    assert g.is_local and g.radius == f.radius
+    np.testing.assert_array_equal(g.coefficients, f.coefficients)
+    with pytest.raises(ValueError):
+        g.coefficients[0, 0] = 1.0  # read-only after unpickling too
+    with pytest.raises(TypeError, match="LocalPredictor"):
+        type("Sub", (Predictor,), {})(f)
+    with pytest.raises(TypeError):  # float indices are not truncated into integers
+        LocalPredictor.__bases__[0](f.neighbours[0].astype(float), f.neighbours[1],
+                                    f.coefficients.astype(np.float32), f.m_in)
+
+
+def test_files_claiming_huge_dimensions_or_empty_neighbourhoods_are_refused(tmp_path):
+    m = scipy.sparse.csr_array(([1.0, 2.0], ([0, 1], [0, 1])), shape=(2, 2))
+    path = tmp_path / "f.fits"
+    Filter(m, 1, 1.0).save(path)
+    with fits.open(path) as hdul:
+        data, header = hdul[0].data.copy(), hdul[0].header.copy()
+    for key, value, match in (("AOPMOUT", 50_000_000, "AOPMOUT"), ("AOPMIN", 50_000_000, "AOPMIN")):
+        h = header.copy()
+        h[key] = value
+        fits.PrimaryHDU(data, h).writeto(tmp_path / "bad.fits", overwrite=True, checksum=True)
+        with pytest.raises(FilterError, match=match):
+            Filter.load(tmp_path / "bad.fits")
+    with pytest.raises(FilterError, match="at least one input"):
+        Filter(scipy.sparse.csr_array(([1.0], ([0], [0])), shape=(2, 2)), 1, 1.0)
+    with pytest.raises(FilterError, match="2-D"):
+        Filter(scipy.sparse.coo_array(np.ones(3)), 1, 1.0)

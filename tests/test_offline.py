@@ -369,3 +369,39 @@ def test_fit_command_with_inputs(tmp_path, capsys):
                      "--lag", "1", "-o", str(tmp_path / "g.fits")]) == 2
     assert "a1.npy: 2500 frames, its telemetry file" in capsys.readouterr().err
     assert not (tmp_path / "g.fits").exists()
+
+
+def test_fit_command_trains_a_local_filter_from_a_masked_cube(tmp_path, capsys):
+    """Slope maps 6 × 7 through a mask: --neighbourhood takes the positions from the mask's
+    valid pixels (or from --positions), and the file is the local filter fit() gives."""
+    mask = np.zeros((6, 7), bool)
+    mask[1:5, 1:6] = True
+    mask[2, 3] = False
+    w = _ar2(3000, int(mask.sum()), seed=8)
+    cube = np.zeros((3000, 6, 7))
+    cube[:, mask] = w
+    np.save(tmp_path / "t.npy", cube)
+    np.save(tmp_path / "mask.npy", mask)
+    out = tmp_path / "local.fits"
+    assert cli.main(["fit", str(tmp_path / "t.npy"), "--mask", str(tmp_path / "mask.npy"),
+                     "--order", "3", "--lag", "1", "--neighbourhood", "1.5", "-o",
+                     str(out)]) == 0
+    printed = capsys.readouterr().out
+    saved = ao.Filter.load(out)
+    xy = np.argwhere(mask)[:, ::-1].astype(float)
+    direct = ao.fit(w, order=3, lag=1, neighbourhood=1.5, positions=xy)
+    assert saved.is_local and saved.radius == 1.5 and "local, R 1.5" in printed
+    np.testing.assert_array_equal(saved.coefficients, direct.coefficients)
+    np.save(tmp_path / "xy.npy", xy)
+    assert cli.main(["fit", str(tmp_path / "t.npy"), "--mask", str(tmp_path / "mask.npy"),
+                     "--order", "3", "--lag", "1", "--neighbourhood", "1.5", "--positions",
+                     str(tmp_path / "xy.npy"), "-o", str(out), "--overwrite"]) == 0
+    np.testing.assert_array_equal(ao.Filter.load(out).coefficients, direct.coefficients)
+    capsys.readouterr()
+    np.save(tmp_path / "flat.npy", w)
+    for extra, reason in (([], "needs --positions"),
+                          (["--positions", str(tmp_path / "mask.npy")], "positions: need a numeric"),
+                          (["--rank", "2", "--positions", str(tmp_path / "xy.npy")], "rank")):
+        assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
+                         "--neighbourhood", "1.5", "-o", str(tmp_path / "x.fits"), *extra]) == 2
+        assert reason in capsys.readouterr().err

@@ -16,6 +16,7 @@ import os
 import numpy as np
 import scipy.signal
 
+from . import local_form
 from .filter import Filter
 from .gram import row_range, split_lag
 from .telemetry import join_inputs
@@ -154,7 +155,11 @@ def evaluate(telemetry, filt: Filter, *, inputs=None, rate_hz: float | None = No
     i, f = split_lag(filt.lag)
     fs = 1.0 if rate_hz is None else float(rate_hz)
     nperseg = min(PSD_SEGMENT_FRAMES, stop - start)
-    blocks = filt.blocks()  # (m_out, order, m_in)
+    if filt.is_local:  # one sparse (m_out, m_in) block per delay
+        delay_blocks = [local_form.to_sparse(*filt.neighbours, filt.coefficients, filt.m_in,
+                                             delay=j) for j in range(filt.order)]
+    else:
+        blocks = filt.blocks()  # (m_out, order, m_in)
     sum_i, sum_p = np.zeros(m_out), np.zeros(m_out)
     psd_w = psd_i = psd_p = 0.0
     # A few outputs at a time: memory of a few (T, MODES_PER_BLOCK) arrays, not of (T, m_out).
@@ -165,7 +170,10 @@ def evaluate(telemetry, filt: Filter, *, inputs=None, rate_hz: float | None = No
             future += f * w[start + i + 1:stop + i + 1, a:b]
         predictive = future.copy()
         for j in range(filt.order):
-            predictive -= w[start - j:stop - j] @ blocks[a:b, j, :].T
+            if filt.is_local:
+                predictive -= (delay_blocks[j][a:b] @ w[start - j:stop - j].T).T
+            else:
+                predictive -= w[start - j:stop - j] @ blocks[a:b, j, :].T
         integrator = future - w[start:stop, a:b]
         sum_i[a:b] = np.sum(integrator ** 2, axis=0)
         sum_p[a:b] = np.sum(predictive ** 2, axis=0)

@@ -108,6 +108,11 @@ def _method(value):
     return value
 
 
+def _restore(matrix, order, lag, attrs):
+    """Unpickle a Filter (see Filter.__reduce__)."""
+    return Filter(matrix, order, lag, **attrs)
+
+
 def _radius(value):
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
             or not np.isfinite(value) or value < 0:
@@ -195,6 +200,9 @@ class Filter:
         input_weight = _input_weight(input_weight)
         self._local = None
         if scipy.sparse.issparse(matrix):
+            if len(matrix.shape) != 2:
+                raise FilterError(f"filter matrix must be 2-D and non-empty, "
+                                  f"got shape {matrix.shape}")
             m_out, n_cols = matrix.shape
             if m_out < 1 or n_cols < 1:
                 raise FilterError(f"filter matrix must be 2-D and non-empty, "
@@ -255,6 +263,15 @@ class Filter:
         self._loop = loop
         self._method = method
         self._input_weight = input_weight
+
+    def __reduce__(self):
+        # Pickled as its constructor's arguments: unpickling validates again and leaves the
+        # arrays read-only (a default __slots__ pickle would make them writable).
+        attrs = dict(regularization=self._regularization, rank=self._rank,
+                     n_train=self._n_train, pol_delay=self._pol_delay, loop=self._loop,
+                     method=self._method, input_weight=self._input_weight,
+                     radius=self._radius)
+        return _restore, (self.matrix, self._order, self._lag, attrs)
 
     # --- attributes (read-only: a Filter never changes once built) ---
 

@@ -136,6 +136,37 @@ class NormalEquations:
         )
 
 
+def max_delay(order: int, lag: float) -> int:
+    """Largest frame delay ``d`` of a lagged product the normal equations need."""
+    i, f = split_lag(lag)
+    return max(order - 1, i + order - 1 + (1 if f > 0 else 0), 1 if f > 0 else 0)
+
+
+def core_range(order: int, lag: float, start: int, stop: int) -> tuple[int, int]:
+    """The frames ``s`` in ``[c0, c1)`` over which every lagged product of rows
+    ``[start, stop)`` is summed whole; the few frames either side are exact end corrections."""
+    i, _ = split_lag(lag)
+    c0 = start + i + 1
+    return c0, max(c0, stop - order + 1)
+
+
+def lagged_products(frames, d_max: int, c0: int, c1: int) -> np.ndarray:
+    """``core[d] = Σ_{s∈[c0, c1)} w(s) w(s − d)ᵀ`` for d = 0 … d_max, shape (d_max + 1, m, m).
+
+    ``frames[s]`` is w(s) for ``c0 − d_max ≤ s < c1`` (one BLAS product per delay and block of
+    :data:`BLOCK_FRAMES` frames). Sums over consecutive ranges add up to the sum over their
+    union (the distributed training sums one range per chunk of telemetry)."""
+    m = frames.shape[1]
+    core = np.zeros((d_max + 1, m, m))
+    for a in range(c0, c1, BLOCK_FRAMES):
+        b = min(a + BLOCK_FRAMES, c1)
+        block = np.asarray(frames[a - d_max : b], dtype=np.float64)
+        newest = block[d_max:]
+        for d in range(d_max + 1):
+            core[d] += newest.T @ block[d_max - d : d_max - d + (b - a)]
+    return core
+
+
 def normal_equations(
     frames: np.ndarray, m_out: int, order: int, lag: float, start: int, stop: int
 ) -> NormalEquations:
@@ -154,31 +185,40 @@ def normal_equations(
     start, stop : int
         Row range; it must lie inside :func:`row_range`.
     """
-    w = frames
-    n_frames, m_in = w.shape
+    n_frames = frames.shape[0]
     lo_ok, hi_ok = row_range(n_frames, order, lag)
     if not (lo_ok <= start < stop <= hi_ok):
         raise ValueError(f"training rows [{start}, {stop}) outside the valid [{lo_ok}, {hi_ok})")
-    i, f = split_lag(lag)
-    d_max = max(order - 1, i + order - 1 + (1 if f > 0 else 0), 1 if f > 0 else 0)
+    c0, c1 = core_range(order, lag, start, stop)
+    core = lagged_products(frames, max_delay(order, lag), c0, c1)
+    return assemble(core, frames, m_out, order, lag, start, stop)
 
-    # Core range shared by every lagged product; the rest are exact end corrections.
-    c0 = start + i + 1
-    c1 = max(c0, stop - order + 1)
-    core = np.zeros((d_max + 1, m_in, m_in))
-    for a in range(c0, c1, BLOCK_FRAMES):
-        b = min(a + BLOCK_FRAMES, c1)
-        block = w[a - d_max : b]
-        newest = block[d_max:]
-        for d in range(d_max + 1):
-            core[d] += newest.T @ block[d_max - d : d_max - d + (b - a)]
+
+def edge_windows(order: int, lag: float, start: int, stop: int) -> list[tuple[int, int]]:
+    """The frame ranges outside the core that :func:`assemble` reads for rows
+    ``[start, stop)``: a few frames before ``c0`` and around ``c1``."""
+    i, _ = split_lag(lag)
+    d_max = max_delay(order, lag)
+    c0, c1 = core_range(order, lag, start, stop)
+    return [(max(0, start - order + 1 - d_max), c0), (max(0, c1 - d_max), stop + i + 2)]
+
+
+def assemble(core: np.ndarray, frames, m_out: int, order: int, lag: float, start: int,
+             stop: int) -> NormalEquations:
+    """Normal equations of rows ``[start, stop)`` from the core lagged products
+    (:func:`lagged_products` over :func:`core_range`) and the frames of
+    :func:`edge_windows` (``frames[a:b]`` is read there only)."""
+    i, f = split_lag(lag)
+    m_in = core.shape[1]
+    c0, c1 = core_range(order, lag, start, stop)
+    w = frames
 
     def span(d: int, a: int, b: int) -> np.ndarray:
         """Signed ``Σ_{s in [a, b)} w(s) w(s-d)ᵀ`` (negative when ``b < a``)."""
         if a < b:
-            return w[a:b].T @ w[a - d : b - d]
+            return np.asarray(w[a:b], np.float64).T @ np.asarray(w[a - d : b - d], np.float64)
         if b < a:
-            return -(w[b:a].T @ w[b - d : a - d])
+            return -(np.asarray(w[b:a], np.float64).T @ np.asarray(w[b - d : a - d], np.float64))
         return 0.0
 
     def lagged(d: int, a: int, b: int) -> np.ndarray:
@@ -210,6 +250,26 @@ def normal_equations(
         power += 2.0 * f * (1.0 - f) * diag_out(1, start + i + 1, stop + i + 1)
         power += f**2 * diag_out(0, start + i + 1, stop + i + 1)
     return NormalEquations(gram, cross, power, stop - start, order, float(lag), m_out)
+
+
+class EdgeFrames:
+    """Frames known only in some windows: ``self[a:b]`` for a range inside one of them.
+
+    What :func:`assemble` needs besides the core products, when the telemetry itself stays
+    on the workers (:mod:`aopredict.distributed_fit`)."""
+
+    def __init__(self, windows):
+        #: [(first frame, array of the window's frames)]
+        self.windows = [(int(lo), np.asarray(x)) for lo, x in windows]
+
+    def __getitem__(self, key):
+        if not isinstance(key, slice) or key.step not in (None, 1):
+            raise TypeError("EdgeFrames takes a slice of frames")
+        a, b = key.start, key.stop
+        for lo, x in self.windows:
+            if lo <= a and b <= lo + len(x):
+                return x[a - lo : b - lo]
+        raise IndexError(f"frames [{a}, {b}) are outside the edge windows")
 
 
 def data_matrix(

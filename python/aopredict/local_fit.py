@@ -17,9 +17,11 @@ output by output. The chosen settings are refit on all the rows.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from .gram import NormalEquations, normal_equations, row_range
 from .neighbourhood import Neighbourhoods, halo
@@ -123,6 +125,9 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
     n = len(system.outputs)
     priors = ("zero", "integrator") if prior == "auto" else (prior,)
     auto = isinstance(regularization, str)
+    if not train.mean_diagonal > 0:
+        raise np.linalg.LinAlgError(f"the telemetry of outputs {system.outputs[:4].tolist()}… "
+                                    f"has no power: nothing to fit")
     if auto:
         if held_out is None:
             raise ValueError("regularization='auto' needs held-out rows")
@@ -176,10 +181,13 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
             a = g.copy()
             a.flat[:: q + 1] += weight
             rhs = c + (weight * f if chosen == "integrator" else 0.0)
-            try:
-                f = np.linalg.solve(a, rhs)
+            try:  # as aopredict.solve.tikhonov: Cholesky, the minimum-norm solution at λ = 0
+                f = scipy.linalg.cho_solve(scipy.linalg.cho_factor(a, check_finite=False), rhs,
+                                           check_finite=False)
             except np.linalg.LinAlgError:
-                f = np.linalg.lstsq(a, rhs, rcond=None)[0]
+                if weight > 0:
+                    raise
+                f = scipy.linalg.lstsq(a, rhs, cond=1e-12, check_finite=False)[0]
         rows.append(f.reshape(order, -1))
     return PatchSolution(rows, float(regularization), chosen, identity, holdout,
                          holdout_integrator)
@@ -194,14 +202,16 @@ def training_bounds(n_frames: int, order: int, lag: float, auto: bool) -> tuple[
     return start, split, stop
 
 
-def fit_local(frames: np.ndarray, m_out: int, *, order: int, lag: float, positions, radius,
+def fit_local(frames, m_out: int, *, order: int, lag: float, positions, radius,
               regularization="auto", prior: str = "auto", progress: bool = False,
-              patch_size: float | None = None):
+              patch_size: float | None = None, client=None):
     """A local filter (:class:`~aopredict.filter.Filter` in block form) from validated
-    float64 telemetry ``(T, m_out)``; called by :func:`aopredict.fit` with ``neighbourhood``.
+    telemetry ``(T, m_out)`` (float32 or float64, or a dask array); called by
+    :func:`aopredict.fit` with ``neighbourhood``. With ``client`` the patches are solved on
+    Dask (:mod:`aopredict.distributed_fit`), else here, one after the other.
 
-    Returns the filter and a summary dict: ``patches``, ``identity_outputs``, and per patch
-    ``regularization`` and ``prior``."""
+    Returns the filter and a summary dict: ``patches``, ``identity_outputs``,
+    ``neighbours_mean``, and per patch ``regularization`` and ``prior``."""
     from tqdm.auto import tqdm
 
     from . import local_form, neighbourhood
@@ -210,28 +220,46 @@ def fit_local(frames: np.ndarray, m_out: int, *, order: int, lag: float, positio
     xy = neighbourhood.positions_array(positions, m_out)
     radius = neighbourhood.radius_value(radius)
     hoods = neighbourhood.neighbourhoods(xy, radius)
+    if hoods.mean_size > 0.5 * m_out and m_out > 50:
+        warnings.warn(f"fit: a radius of {radius:g} pitches gives each output "
+                      f"{hoods.mean_size:.0f} of the {m_out} inputs: a local fit costs more "
+                      f"than the dense one (neighbourhood=None) here", UserWarning, stacklevel=3)
     groups = neighbourhood.patches(xy, neighbourhood.PATCH_SIZE if patch_size is None
                                    else patch_size)
     auto = isinstance(regularization, str)
     bounds = training_bounds(len(frames), order, lag, auto)
+    systems = [patch_system(hoods, outputs, order) for outputs in groups]
+    bar = tqdm(total=len(systems), desc="local fit", unit="patch",
+               disable=None if progress else True, leave=False)
+    try:
+        if client is not None:
+            from .distributed_fit import solve_patches
+
+            solutions = solve_patches(frames, systems, order=order, lag=lag, bounds=bounds,
+                                      regularization=regularization, prior=prior, client=client,
+                                      progress=lambda n: bar.update(n - bar.n))
+        else:
+            solutions = []
+            for system in systems:
+                parts = patch_normal_equations(frames, system, order, lag, bounds)
+                solutions.append(solve_patch(system, parts[0], parts[1] if auto else None,
+                                             order, regularization, prior))
+                bar.update()
+    finally:
+        bar.close()
     values = np.zeros((hoods.nnz, order))
-    chosen, identity = [], 0
-    for outputs in tqdm(groups, desc="local fit", unit="patch", disable=None if progress else True,
-                        leave=False):
-        system = patch_system(hoods, outputs, order)
-        parts = patch_normal_equations(frames, system, order, lag, bounds)
-        solution = solve_patch(system, parts[0], parts[1] if auto else None, order,
-                               regularization, prior)
-        for k, rows in zip(outputs, solution.rows):
+    for system, solution in zip(systems, solutions):
+        for k, rows in zip(system.outputs, solution.rows):
             values[hoods.indptr[k]:hoods.indptr[k + 1]] = rows.T
-        chosen.append((solution.regularization, solution.prior))
-        identity += int(solution.identity.sum())
-    lams = np.array([c[0] for c in chosen])
-    priors = {c[1] for c in chosen}
+    lams = np.array([sol.regularization for sol in solutions])
+    priors = {sol.prior for sol in solutions}
+    identity = int(sum(sol.identity.sum() for sol in solutions))
     if identity == m_out:
         method = "identity"
     elif auto:
         method = "local"
+    elif regularization == 0:
+        method = "least-squares"
     else:
         method = "tikhonov-integrator" if priors == {"integrator"} else "tikhonov"
     start, stop = bounds[0], bounds[-1]
@@ -239,6 +267,6 @@ def fit_local(frames: np.ndarray, m_out: int, *, order: int, lag: float, positio
                   regularization=float(np.median(lams)), n_train=stop - start, method=method,
                   radius=radius)
     summary = {"patches": len(groups), "identity_outputs": identity,
-               "regularization": lams.tolist(), "prior": [c[1] for c in chosen],
+               "regularization": lams.tolist(), "prior": [sol.prior for sol in solutions],
                "neighbours_mean": hoods.mean_size}
     return filt, summary

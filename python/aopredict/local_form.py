@@ -20,12 +20,17 @@ import scipy.sparse
 
 from .errors import FilterError
 
+#: Most inputs per frame a local filter takes (the real-time history holds 2·order of each).
+MAX_INPUTS = 1 << 22
+
 
 def from_sparse(matrix, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """``(indptr, indices, values, m_in)`` of a scipy.sparse ``(m_out, order·m_in)`` matrix.
 
     Each row's neighbourhood is the set of inputs it holds at any delay; the block form
     stores the other delays of those inputs as zeros."""
+    if len(matrix.shape) != 2:
+        raise FilterError(f"filter matrix must be 2-D, got shape {matrix.shape}")
     m_out, n_cols = matrix.shape
     if n_cols % order:
         raise FilterError(f"filter matrix has {n_cols} columns, not a multiple of order {order}")
@@ -53,6 +58,11 @@ def check(indptr, indices, values, m_out: int, m_in: int, order: int):
     if indptr.shape != (m_out + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0):
         raise FilterError(f"local filter: indptr must be ({m_out + 1},), from 0, non-decreasing")
     nnz = int(indptr[-1])
+    if np.any(np.diff(indptr) < 1):
+        raise FilterError("local filter: every output needs at least one input")
+    if nnz * order >= 2**31 or m_in > MAX_INPUTS:
+        raise FilterError(f"local filter: {nnz} neighbours × order {order} and m_in {m_in} must "
+                          f"stay below 2^31 coefficients and {MAX_INPUTS} inputs")
     if indices.shape != (nnz,) or values.shape != (nnz, order):
         raise FilterError(f"local filter: {nnz} neighbours need indices ({nnz},) and values "
                           f"({nnz}, {order}), got {indices.shape} and {values.shape}")
@@ -100,6 +110,9 @@ def from_file_rows(data: np.ndarray, m_out: int, m_in: int, order: int):
             or np.any(ids[:, 0] >= m_out) or np.any(ids[:, 1] >= m_in):
         raise FilterError(f"local filter: output and input columns must be integers in "
                           f"[0, {m_out}) and [0, {m_in})")
+    if m_out > len(data) or m_in > MAX_INPUTS:  # before allocating anything of their size
+        raise FilterError(f"local filter: AOPMOUT = {m_out} outputs need at least as many rows "
+                          f"(found {len(data)}), and AOPMIN at most {MAX_INPUTS}")
     rows = ids[:, 0].astype(np.int64)
     if np.any(np.diff(rows) < 0):
         raise FilterError("local filter: rows must be sorted by output")

@@ -63,6 +63,12 @@ def _fit_arguments(p: argparse.ArgumentParser, required: bool) -> None:
     p.add_argument("--prior", default="auto", choices=("auto", "zero", "integrator"))
     p.add_argument("--rank", type=int, default=None, help="truncated SVD rank")
     p.add_argument("--solver", default="gram", choices=("gram", "svd"))
+    p.add_argument("--neighbourhood", type=float, default=None, metavar="R",
+                   help="train a local filter (§5.2): each value from the values within R "
+                        "pitches (2 is the documented default)")
+    p.add_argument("--positions", default=None, metavar="FILE",
+                   help="with --neighbourhood: (m, 2) .npy or FITS array of (x, y) in pitch "
+                        "units, one per value; default with --mask: its valid pixels")
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
@@ -128,8 +134,23 @@ def _regularization(value):
         raise ValueError(f'--regularization must be "auto" or a number, got {value!r}') from None
 
 
+def _positions(args, m: int):
+    """Positions for a local filter, or None without --neighbourhood."""
+    if args.neighbourhood is None:
+        if args.positions is not None:
+            raise ValueError("--positions is for a local filter: give --neighbourhood R")
+        return None
+    if args.positions is not None:
+        return telemetry_files.read_positions(args.positions, m)
+    if args.mask is not None:
+        return telemetry_files.mask_positions(telemetry_files.read_mask(args.mask))
+    raise ValueError("--neighbourhood needs --positions FILE (or --mask, whose valid pixels "
+                     "are the positions)")
+
+
 def _train(frames, inputs, args) -> Filter:
     t0 = time.perf_counter()
+    positions = _positions(args, frames.shape[1])
     print(f"fitting order {args.order}, lag {args.lag:g} on {len(frames)} frames of "
           f"{frames.shape[1]} values{'' if inputs is None else f' + {inputs.shape[1]} inputs'}",
           file=sys.stderr, flush=True)
@@ -137,7 +158,8 @@ def _train(frames, inputs, args) -> Filter:
         warnings.simplefilter("always", UserWarning)
         filt = fit(frames, order=args.order, lag=args.lag, inputs=inputs,
                    regularization=_regularization(args.regularization), prior=args.prior,
-                   rank=args.rank, solver=args.solver, progress=True)
+                   rank=args.rank, solver=args.solver, progress=True,
+                   neighbourhood=args.neighbourhood, positions=positions)
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
     print(f"fit took {time.perf_counter() - t0:.1f} s", file=sys.stderr)
@@ -152,6 +174,9 @@ def _describe(filt: Filter) -> str:
         parts.append(f"rank {filt.rank}")
     if filt.input_weight is not None:
         parts.append(f"input weight {filt.input_weight:.3g}")
+    if filt.is_local:
+        parts.append(f"local, R {filt.radius:g}, {filt.neighbours[1].size / filt.m_out:.1f} "
+                     f"inputs per output")
     if filt.n_train:
         parts.append(f"{filt.n_train} training rows")
     if filt.pol_delay is not None:
@@ -164,7 +189,7 @@ def _with_delay(filt: Filter, delay) -> Filter:
         return filt
     return Filter(filt.matrix, filt.order, filt.lag, regularization=filt.regularization,
                   rank=filt.rank, n_train=filt.n_train, method=filt.method,
-                  input_weight=filt.input_weight, pol_delay=delay)
+                  input_weight=filt.input_weight, pol_delay=delay, radius=filt.radius)
 
 
 def fit_main(args) -> int:

@@ -31,7 +31,10 @@ class Predictor(_core.Predictor):
     """
 
     def __new__(cls, filter):
-        if cls is Predictor and getattr(filter, "is_local", False):
+        if getattr(filter, "is_local", False):
+            if cls is not Predictor:
+                raise TypeError(f"{cls.__name__} applies dense filters: use LocalPredictor, or "
+                                f"filter.dense()")
             return LocalPredictor(filter)
         return super().__new__(cls)
 

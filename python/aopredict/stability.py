@@ -113,7 +113,7 @@ def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None
     if steps < 100:
         raise ValueError(f"steps must be ≥ 100, got {steps}")
     m, order = filt.m_out, filt.order
-    blocks = filt.matrix.reshape(m, order, filt.m_in)[:, :, :m]
+    blocks = filt.blocks()[:, :, :m]  # dense, a local filter's too
     if projection is not None:
         projection = np.asarray(projection, dtype=np.float64)
         if projection.shape != (m, m) or not np.isfinite(projection).all():

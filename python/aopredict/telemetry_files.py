@@ -112,6 +112,36 @@ def read_mask(path) -> np.ndarray:
     return mask
 
 
+def read_positions(path, m: int) -> np.ndarray:
+    """Element or actuator positions ``(m, 2)`` (x, y in pitch units) from a ``.npy`` or FITS
+    file, for a local filter.
+
+    Raises
+    ------
+    TelemetryFileError
+        Unreadable, not numeric, not (m, 2), or NaN or Inf.
+    """
+    try:
+        xy = np.load(path, allow_pickle=False) if _suffix(path) == ".npy" else fits.getdata(path)
+    except (OSError, ValueError, TypeError) as exc:
+        _fail(path, "positions", f"not readable ({exc})")
+    xy = np.asarray(xy)
+    if xy.dtype.kind not in "iuf" or xy.shape != (m, 2):
+        _fail(path, "positions", f"need a numeric ({m}, 2) array of (x, y) in pitch units, one per "
+                                 f"value of a frame; found {xy.dtype} {xy.shape}")
+    if not np.isfinite(xy).all():
+        _fail(path, "positions", "hold NaN or Inf")
+    return xy.astype(np.float64)
+
+
+def mask_positions(mask: np.ndarray) -> np.ndarray:
+    """(x, y) in pixels of a 2-D mask's valid values, in the order :func:`read_cube` keeps
+    them (row-major)."""
+    if mask.ndim != 2:
+        raise TelemetryFileError(f"positions from a mask need a 2-D mask, got {mask.ndim}-D")
+    return np.argwhere(mask)[:, ::-1].astype(np.float64)
+
+
 def read_cube(path, *, time_axis: int = 0, hdu=None, mask=None) -> np.ndarray:
     """Frames of one FITS or ``.npy`` cube, shape (T, m).
 

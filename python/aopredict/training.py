@@ -12,7 +12,7 @@ from tqdm.auto import tqdm
 from .filter import Filter, average
 from .gram import NormalEquations, data_matrix, normal_equations, penalty_weights, row_range
 from .solve import PRIORS, solve, tikhonov_priors, truncated_path
-from .telemetry import join_inputs
+from .telemetry import as_frames, join_inputs
 from .tuning import search_lambda
 
 #: Fraction of the most recent training rows held out to choose λ.
@@ -52,6 +52,7 @@ def fit(
     progress: bool = False,
     neighbourhood: float | None = None,
     positions=None,
+    client=None,
 ) -> Filter:
     """Train a predictive filter on telemetry.
 
@@ -103,6 +104,10 @@ def fit(
         ``blocks`` or ``solver="svd"``.
     positions : array_like (m_out, 2), optional
         Element or actuator coordinates in pitch units, with ``neighbourhood``.
+    client : distributed.Client, str or None
+        With ``neighbourhood``: solve the patches on Dask (:mod:`aopredict.distributed_fit`):
+        a client, a scheduler address, or ``"local"`` for a LocalCluster. None: in this
+        process, unless ``telemetry`` is a dask array, which gets a LocalCluster.
 
     Returns
     -------
@@ -114,7 +119,9 @@ def fit(
     lag = _lag(lag)
     if neighbourhood is not None or positions is not None:
         return _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks,
-                          solver, progress, neighbourhood, positions)
+                          solver, progress, neighbourhood, positions, client)
+    if client is not None:
+        raise ValueError("client (Dask) trains local filters: give neighbourhood and positions")
     w, m_out = join_inputs(telemetry, inputs)
     n_frames, m_in = w.shape
     q = order * m_in
@@ -182,7 +189,7 @@ def fit(
 
 
 def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks, solver,
-               progress, neighbourhood, positions) -> Filter:
+               progress, neighbourhood, positions, client) -> Filter:
     """fit(..., neighbourhood=R, positions=xy): checks, then :func:`local_fit.fit_local`."""
     from .local_fit import MIN_ROWS, fit_local
 
@@ -191,14 +198,17 @@ def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, block
                          "positions ((m_out, 2) in pitch units)")
     for name, value, default in (("inputs", inputs, None), ("rank", rank, None),
                                  ("blocks", blocks, None), ("solver", solver, "gram")):
-        if value is not default:
+        if (value is not None) if default is None else (value != default):
             raise ValueError(f"a local filter (neighbourhood) does not take {name}")
     auto = _is_auto(regularization)
     if not auto:
         regularization = _nonnegative(regularization, "regularization")
     if prior != "auto" and prior not in PRIORS:
         raise ValueError(f'prior must be "auto" or one of {PRIORS}, got {prior!r}')
-    w, m_out = join_inputs(telemetry, None)
+    w = _local_frames(telemetry)
+    m_out = w.shape[1]
+    if client is None and not isinstance(w, np.ndarray):
+        client = "local"  # a dask array: a LocalCluster by default
     start, stop = row_range(len(w), order, lag)
     needed = MIN_ROWS if auto else 1
     if stop - start < needed:
@@ -207,12 +217,32 @@ def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, block
                          f"{' with regularization=auto' if auto else ''}, got {len(w)}")
     filt, summary = fit_local(w, m_out, order=order, lag=lag, positions=positions,
                               radius=neighbourhood, regularization=regularization,
-                              prior=prior, progress=progress)
+                              prior=prior, progress=progress, client=client)
     if summary["identity_outputs"] == m_out:
         warnings.warn(f"fit: no output's local filter beats the integrator on the held-out "
                       f"rows; returning the integrator in local form", UserWarning,
                       stacklevel=3)
     return filt
+
+
+def _local_frames(telemetry):
+    """Telemetry for a local fit: a dask array as it is (its chunks are checked where they
+    are read), float32 or float64 frames checked in blocks without a copy, anything else
+    through :func:`~aopredict.telemetry.as_frames`."""
+    if hasattr(telemetry, "dask") and hasattr(telemetry, "chunks"):
+        if telemetry.ndim != 2 or telemetry.dtype.kind not in "iuf":
+            raise ValueError(f"telemetry must be real frames (T, m), got a {telemetry.dtype} "
+                             f"dask array of shape {telemetry.shape}")
+        return telemetry
+    arr = np.asarray(telemetry)
+    if arr.dtype not in (np.float32, np.float64) or arr.ndim != 2:
+        return as_frames(arr, "telemetry")
+    for a in range(0, len(arr), 4096):
+        block = arr[a:a + 4096]
+        if not np.isfinite(block).all():
+            frame = a + int(np.flatnonzero(~np.isfinite(block).all(axis=1))[0])
+            raise ValueError(f"telemetry frame {frame} holds NaN or Inf")
+    return arr
 
 
 def _method_name(regularization: float, rank: int | None, prior: str) -> str:

@@ -11,7 +11,7 @@ from ..training import fit
 from ..sim.paper_phase import paper_phase_nm
 from ..sim.loop import AOLoop, OpenLoopIntegrator, PredictiveController
 from ..sim.pupil import Pupil
-from . import wavefront_plots as figures
+from . import local, wavefront_plots as figures
 from .report import Result
 
 
@@ -43,8 +43,8 @@ def wfe_nm(x: np.ndarray) -> np.ndarray:
 def simulate(case: WavefrontCase, pupil: Pupil | None = None) -> dict:
     """Train on ``train_s`` of open-loop telemetry, then close the loop for ``eval_s``.
 
-    Returns the phase and the residuals (nm, frames × elements) of both controllers, the
-    filter, and timings.
+    Returns the evaluation phase, the training telemetry and the residuals (nm, frames ×
+    elements) of both controllers, the filter, and timings.
     """
     pupil = pupil or Pupil()
     n_train = int(case.train_s * case.rate_hz)
@@ -68,7 +68,7 @@ def simulate(case: WavefrontCase, pupil: Pupil | None = None) -> dict:
     predictive = loop.run(evaluation, PredictiveController(filt))
     t_loop = time.perf_counter() - t0
     return {
-        "pupil": pupil, "filter": filt, "phase": evaluation,
+        "pupil": pupil, "filter": filt, "phase": evaluation, "telemetry": telemetry,
         "integrator": integrator.residual, "predictive": predictive.residual,
         "timing_s": {"atmosphere": t_atm, "fit": t_fit, "loops": t_loop},
     }
@@ -86,6 +86,7 @@ def run(out_dir: Path, quick: bool = False) -> tuple[list[Result], dict]:
     figures.residual_maps(sim["pupil"], sim["integrator"], sim["predictive"],
                           out_dir / "wavefront_residual_maps.png")
     figures.kernel(sim["pupil"], sim["filter"], out_dir / "wavefront_kernel.png")
+    local_results = local.run(case, sim, out_dir, quick=quick)
     figures.residual_std_maps(sim["pupil"], sim["integrator"][skip:], sim["predictive"][skip:],
                               out_dir / "wavefront_residual_std.png")
     results = [
@@ -101,5 +102,5 @@ def run(out_dir: Path, quick: bool = False) -> tuple[list[Result], dict]:
                f"{sim['filter'].method}", sim["filter"].regularization, "—", "", "§2.4"),
         Result("wavefront_fit_s", "training time (60 s × 404 values)" if not quick
                else "training time (quick)", sim["timing_s"]["fit"], "—", "s", "§5.1.1"),
-    ]
+    ] + local_results
     return results, sim

@@ -119,3 +119,24 @@ def residual_std_maps(pupil: Pupil, integ: np.ndarray, pred: np.ndarray, path: P
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def local_radius(curves: dict, dense: dict, integrator_nm: float, full_s: float, short_s: float,
+                 path: Path) -> None:
+    """Residual of local filters against their radius R, beside the dense filter (§5.2)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    styles = {"full": (f"{full_s:g} s training", "C0"), "short": (f"{short_s:g} s training", "C1")}
+    for name, (label, colour) in styles.items():
+        r, v = zip(*curves[name])
+        ax.semilogy(r, v, "o-", color=colour, label=f"local, {label}")
+        ax.axhline(dense[name], color=colour, ls="--", lw=1,
+                   label=f"dense, {label}: {dense[name]:.2f} nm")
+    ax.axhline(integrator_nm, color="k", ls=":", lw=1, label=f"integrator: {integrator_nm:.1f} nm")
+    ax.set_xlabel("neighbourhood radius R [pitches]")
+    ax.set_ylabel("residual WFE [nm RMS]")
+    ax.set_title("Local filters (§5.2): each element from its neighbours within R", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

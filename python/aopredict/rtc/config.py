@@ -413,7 +413,9 @@ def _filter_matrix(config: LoopConfig) -> np.ndarray:
                          f"loop's pol_delay is {pol_delay}")
     if filt.loop is not None and filt.loop != config.name:
         raise ValueError(f"filter {config.filter}: trained for loop {filt.loop!r}, not {config.name!r}")
-    return np.ascontiguousarray(filt.matrix, dtype=np.float32)
+    # The daemon applies dense filters: a local one (Filter.is_local) is sent as its dense
+    # equivalent, within the daemon's filter size limit.
+    return np.ascontiguousarray(filt.dense().matrix, dtype=np.float32)
 
 
 def installed_program(name: str) -> str:

@@ -1,0 +1,149 @@
+"""Local filters trained on Dask (issue 11, §3): ELT-sized telemetry, bounded memory per process.
+
+The telemetry is cut into chunks of frames (:data:`CHUNK_FRAMES`). For every patch of outputs
+(:mod:`aopredict.neighbourhood`) and chunk, a task sums the lagged products of the patch's halo
+over the chunk's frames (:func:`aopredict.gram.lagged_products`); the sums of one patch add up
+to its core products, and a last task per patch assembles the normal equations with the few
+frames at the ends of each row range (:func:`aopredict.gram.assemble`), then tunes and solves
+the patch (:func:`aopredict.local_fit.solve_patch`). A process holds at most its chunk of
+frames and one patch's products and systems. Every task is a pure function of its inputs, so
+Dask recomputes the work of a worker that dies.
+
+The telemetry may be a numpy array or a ``dask.array`` (FITS files on shared disk, zarr, ...);
+the client a ``distributed.Client``, a scheduler address, or ``"local"`` for a LocalCluster.
+"""
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+
+from .gram import EdgeFrames, assemble, core_range, edge_windows, lagged_products, max_delay
+
+#: Frames per chunk of telemetry (one task per chunk and patch).
+CHUNK_FRAMES = 8192
+
+
+@contextlib.contextmanager
+def connect(client):
+    """A ``distributed.Client`` for ``client``: itself, a new one on a scheduler address, or on
+    a new LocalCluster for ``"local"`` (closed on exit when made here)."""
+    from distributed import Client, LocalCluster
+
+    if isinstance(client, Client):
+        yield client
+        return
+    if client == "local":
+        with LocalCluster(processes=True, threads_per_worker=1, dashboard_address=None) as cluster, \
+                Client(cluster) as made:
+            yield made
+        return
+    if isinstance(client, str):
+        with Client(client) as made:
+            yield made
+        return
+    raise TypeError(f"client must be a distributed.Client, a scheduler address or 'local', "
+                    f"got {type(client).__name__}")
+
+
+def _pieces(bounds, order: int, lag: float, chunk_frames: int):
+    """``[(part, a, b)]``: the frames ``[a, b)`` of each part's core range, in chunks."""
+    out = []
+    for part, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
+        c0, c1 = core_range(order, lag, start, stop)
+        for a in range(c0, c1, chunk_frames):
+            out.append((part, a, min(a + chunk_frames, c1)))
+    return out
+
+
+def _finite(frames: np.ndarray, first: int) -> np.ndarray:
+    if not np.isfinite(frames).all():
+        row = int(np.argwhere(~np.isfinite(frames))[0, 0])
+        raise ValueError(f"telemetry holds NaN or Inf (first at frame {first + row})")
+    return frames
+
+
+def _halo_products(chunk: np.ndarray, first: int, halo: np.ndarray, d_max: int) -> np.ndarray:
+    """The lagged products of the halo's inputs over a chunk of frames from ``first`` (its
+    first d_max frames are the history of the rest)."""
+    return lagged_products(_finite(chunk[:, halo], first), d_max, d_max, len(chunk))
+
+
+def _solve(system, order, lag, bounds, regularization, prior, edges, *cores):
+    from .local_fit import solve_patch
+
+    frames = EdgeFrames([(lo, _finite(x[:, system.halo], lo)) for lo, x in edges])
+    n = len(system.outputs)
+    neqs = [assemble(core, frames, n, order, lag, a, b)
+            for core, a, b in zip(cores, bounds[:-1], bounds[1:])]
+    return solve_patch(system, neqs[0], neqs[1] if len(neqs) > 1 else None, order,
+                       regularization, prior)
+
+
+def _total(*parts):
+    return np.sum(parts, axis=0) if len(parts) > 1 else parts[0]
+
+
+def solve_patches(telemetry, systems, *, order: int, lag: float, bounds, regularization,
+                  prior: str, client, chunk_frames: int | None = None, progress=None):
+    """:class:`~aopredict.local_fit.PatchSolution` of every patch system, computed on Dask.
+
+    ``telemetry`` (T, m) numpy or dask array; ``bounds`` the row bounds of
+    :func:`~aopredict.local_fit.training_bounds`; ``chunk_frames`` default
+    :data:`CHUNK_FRAMES`. ``progress``, if given, is called with the number of patches
+    finished."""
+    import dask.array as da
+    from distributed import as_completed
+
+    chunk_frames = CHUNK_FRAMES if chunk_frames is None else int(chunk_frames)
+    tel = telemetry if isinstance(telemetry, da.Array) else da.from_array(
+        telemetry, chunks=(chunk_frames, telemetry.shape[1]))
+    d_max = max_delay(order, lag)
+    pieces = _pieces(bounds, order, lag, chunk_frames)
+    windows = sorted({w for a, b in zip(bounds[:-1], bounds[1:])
+                      for w in edge_windows(order, lag, a, b)})
+    with connect(client) as c:
+        chunk_futures = c.compute([tel[a - d_max:b] for _, a, b in pieces])
+        edge_futures = c.compute([tel[lo:hi] for lo, hi in windows])
+        edges = [(lo, f) for (lo, _), f in zip(windows, edge_futures)]
+        results = {}
+        for index, system in enumerate(systems):
+            by_part = [[] for _ in range(len(bounds) - 1)]
+            for (part, a, _), chunk in zip(pieces, chunk_futures):
+                by_part[part].append(c.submit(_halo_products, chunk, a - d_max, system.halo,
+                                              d_max, pure=True, priority=-index))
+            cores = [c.submit(_total, *parts, pure=True, priority=-index) for parts in by_part]
+            results[c.submit(_solve, system, order, lag, tuple(bounds), regularization, prior,
+                             edges, *cores, pure=True, priority=-index)] = index
+        solutions = [None] * len(systems)
+        done = 0
+        for future in as_completed(results):
+            solutions[results[future]] = future.result()
+            future.release()
+            done += 1
+            if progress is not None:
+                progress(done)
+        for f in chunk_futures + edge_futures:
+            f.release()
+    return solutions
+
+
+def npy_array(path, chunk_frames: int = CHUNK_FRAMES):
+    """A ``dask.array`` over a ``.npy`` file of frames (time first), read a chunk at a time by
+    whichever process computes it (the file on disk that every worker sees): the graph holds
+    only the path, so memory stays bounded and any chunk can be read again."""
+    import dask
+    import dask.array as da
+
+    head = np.load(path, mmap_mode="r")
+    if head.ndim != 2:
+        raise ValueError(f"{path}: expected frames (T, m), got shape {head.shape}")
+    n, m = head.shape
+
+    def read(a, b):
+        return np.array(np.load(path, mmap_mode="r")[a:b])
+
+    blocks = [da.from_delayed(dask.delayed(read, pure=True)(a, min(a + chunk_frames, n)),
+                              (min(a + chunk_frames, n) - a, m), dtype=head.dtype)
+              for a in range(0, n, chunk_frames)]
+    return da.concatenate(blocks, axis=0)
