@@ -204,6 +204,16 @@ py::array_t<float> pol_run(PolReconstructor& p, const Array& residuals, const Ar
   return out;
 }
 
+py::dict times_dict(const aopredict::PredictorTimes& r) {
+  py::dict d;
+  d["predict_us"] = py::array(py::cast(r.predict_us));
+  d["prepare_us"] = py::array(py::cast(r.prepare_us));
+  d["frame_us"] = py::array(py::cast(r.frame_us));
+  d["memory_floor_us"] = py::array(py::cast(r.memory_floor_us));
+  d["hot_f0_us"] = py::array(py::cast(r.hot_f0_us));
+  return d;
+}
+
 py::dict time_predictor(const Array& matrix, int order, int n_frames) {
   if (n_frames < 1) fail("n_frames must be >= 1");
   Predictor p(make_filter(matrix, order));
@@ -212,13 +222,19 @@ py::dict time_predictor(const Array& matrix, int order, int n_frames) {
     py::gil_scoped_release nogil;
     r = aopredict::time_predictor(p, n_frames);
   }
-  py::dict d;
-  d["predict_us"] = py::array(py::cast(r.predict_us));
-  d["prepare_us"] = py::array(py::cast(r.prepare_us));
-  d["frame_us"] = py::array(py::cast(r.frame_us));
-  d["memory_floor_us"] = py::array(py::cast(r.memory_floor_us));
-  d["hot_f0_us"] = py::array(py::cast(r.hot_f0_us));
-  return d;
+  return times_dict(r);
+}
+
+py::dict time_local_predictor(const IndexArray& indptr, const IndexArray& indices, const Array& values, int m_in,
+                              int n_frames) {
+  if (n_frames < 1) fail("n_frames must be >= 1");
+  LocalPredictor p(make_local(indptr, indices, values, m_in));
+  aopredict::PredictorTimes r;
+  {
+    py::gil_scoped_release nogil;
+    r = aopredict::time_predictor(p, n_frames);
+  }
+  return times_dict(r);
 }
 
 }  // namespace
@@ -292,6 +308,10 @@ identity_scale : float, non-zero; -1 for a loop whose residual grows with the co
   mod.def("time_predictor", &time_predictor, py::arg("matrix"), py::arg("order"), py::arg("n_frames"),
           "Per-frame timings in microseconds (predict, prepare, full frame, memory floor, hot F_0) "
           "of a C++ Predictor on synthetic frames; for benchmarks.");
+
+  mod.def("time_local_predictor", &time_local_predictor, py::arg("indptr"), py::arg("indices"), py::arg("values"),
+          py::arg("m_in"), py::arg("n_frames"),
+          "time_predictor for a local filter (block form); memory_floor_us reads its coefficients once.");
 
   bind_shm(mod);
   bind_isio(mod);

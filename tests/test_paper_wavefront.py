@@ -27,3 +27,18 @@ def test_small_case_high_contrast_gains(tmp_path):
     assert got["hci_raw_contrast_gain_2_5_lod"] >= 10
     assert got["hci_contrast_noise_gain_2_lod"] >= 10
     assert got["decorrelation_time_ratio"] >= 3
+
+
+def test_small_case_local_filters_figure_and_keys(tmp_path, monkeypatch):
+    """§5.2 in small: the residual-against-R figure and the local_* keys of results.json."""
+    from aopredict.paper import local
+
+    monkeypatch.setattr(local, "SHORT_TRAIN_S", 5.0)
+    case = WavefrontCase(train_s=10.0, eval_s=3.0)
+    sim = simulate(case, pupil=Pupil(n_across=10))
+    results = {r.key: r.value for r in local.run(case, sim, tmp_path, quick=True)}
+    assert (tmp_path / "wavefront_local_radius.png").stat().st_size > 10_000
+    assert set(results) == {"local_residual_nm", "local_to_dense_60s", "local_to_dense_15s",
+                            "local_fit_s"}
+    assert results["local_to_dense_15s"] < 1.0  # 5 s of training: local beats dense
+    assert results["local_to_dense_60s"] < 1.1

@@ -1,5 +1,6 @@
 #include "aopredict/local_filter.hpp"
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <stdexcept>
@@ -35,17 +36,18 @@ LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int6
     }
   if (!all_finite(values, std::size_t(nnz) * std::size_t(order))) refuse("values hold NaN or Inf");
   newest_.resize(Eigen::Index(nnz));
-  older_.resize(Eigen::Index(nnz) * (order - 1));
+  const int stride = older_stride();
+  older_ = Eigen::VectorXf::Zero(Eigen::Index(nnz) * stride);
   for (std::int64_t p = 0; p < nnz; ++p) {
     newest_[Eigen::Index(p)] = values[p * order];
-    for (int d = 1; d < order; ++d) older_[Eigen::Index(p) * (order - 1) + d - 1] = values[p * order + d];
+    for (int d = 1; d < order; ++d) older_[Eigen::Index(p) * stride + d - 1] = values[p * order + d];
   }
 }
 
 void LocalFilterMatrix::copy_values_to(float* values) const noexcept {
   for (Eigen::Index p = 0; p < newest_.size(); ++p) {
     values[p * order_] = newest_[p];
-    for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[p * (order_ - 1) + d - 1];
+    for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[p * older_stride() + d - 1];
   }
 }
 
@@ -62,7 +64,7 @@ void LocalFilterMatrix::swap(LocalFilterMatrix& o) noexcept {
 LocalPredictor::LocalPredictor(LocalFilterMatrix filter)
     : f_(std::move(filter)),
       frame_(Eigen::VectorXf::Zero(f_.m_in())),
-      hist_(Eigen::VectorXf::Zero(Eigen::Index(f_.m_in()) * 2 * f_.order())),
+      hist_(Eigen::VectorXf::Zero(Eigen::Index(f_.m_in()) * 2 * f_.order() + 4)),
       partial_(Eigen::VectorXf::Zero(f_.m_out())),
       last_(Eigen::VectorXf::Zero(f_.m_out())) {}
 
@@ -79,22 +81,57 @@ void LocalPredictor::enter_pending() noexcept {
   pending_ = false;
 }
 
+namespace {
+typedef float v4 __attribute__((vector_size(16)));
+
+// sum_{p in [p0, p1)} sum_{q < 4*NC} c[p*stride + q] * line_p[q], line_p = h + idx[p]*step:
+// NC independent 4-wide accumulators (registers, no reassociation needed).
+template <int NC>
+float rows_dot(const float* c, int stride, const float* h, std::ptrdiff_t step, const std::int32_t* idx,
+               std::int32_t p0, std::int32_t p1) noexcept {
+  v4 acc[NC] = {};
+  for (std::int32_t p = p0; p < p1; ++p) {
+    const float* line = h + std::ptrdiff_t(idx[p]) * step;
+    const float* cp = c + std::ptrdiff_t(p) * stride;
+    for (int q = 0; q < NC; ++q) {
+      v4 a, b;
+      __builtin_memcpy(&a, cp + 4 * q, sizeof a);
+      __builtin_memcpy(&b, line + 4 * q, sizeof b);
+      acc[q] += a * b;
+    }
+  }
+  for (int q = 1; q < NC; ++q) acc[0] += acc[q];
+  return (acc[0][0] + acc[0][1]) + (acc[0][2] + acc[0][3]);
+}
+
+float rows_dot_any(int chunks, const float* c, int stride, const float* h, std::ptrdiff_t step,
+                   const std::int32_t* idx, std::int32_t p0, std::int32_t p1) noexcept {
+  switch (chunks) {
+    case 0: return 0.f;
+    case 1: return rows_dot<1>(c, stride, h, step, idx, p0, p1);
+    case 2: return rows_dot<2>(c, stride, h, step, idx, p0, p1);
+    case 3: return rows_dot<3>(c, stride, h, step, idx, p0, p1);
+    case 4: return rows_dot<4>(c, stride, h, step, idx, p0, p1);
+    case 5: return rows_dot<5>(c, stride, h, step, idx, p0, p1);
+    case 6: return rows_dot<6>(c, stride, h, step, idx, p0, p1);
+    case 7: return rows_dot<7>(c, stride, h, step, idx, p0, p1);
+    default: return rows_dot<8>(c, stride, h, step, idx, p0, p1) +
+                    rows_dot_any(chunks - 8, c + 32, stride, h + 32, step, idx, p0, p1);
+  }
+}
+}  // namespace
+
 void LocalPredictor::compute_partial() noexcept {
   enter_pending();
-  const int order = f_.order(), mo = f_.m_out(), older = order - 1;
+  // Rows of older() are padded to 4-float chunks with zeros; the history line read past
+  // order-1 values (at most 3 floats, into the next line or the final pad) is finite.
+  const int order = f_.order(), mo = f_.m_out(), stride = f_.older_stride();
   const std::int32_t* ptr = f_.indptr();
   const std::int32_t* idx = f_.indices();
   const float* c = f_.older();
   const float* h = hist_.data() + head_;
-  for (int k = 0; k < mo; ++k) {
-    float acc = 0.f;
-    for (std::int32_t p = ptr[k]; p < ptr[k + 1]; ++p) {
-      const float* line = h + std::ptrdiff_t(idx[p]) * 2 * order;
-      const float* cp = c + std::ptrdiff_t(p) * older;
-      for (int d = 0; d < older; ++d) acc += cp[d] * line[d];
-    }
-    partial_[k] = acc;
-  }
+  for (int k = 0; k < mo; ++k)
+    partial_[k] = rows_dot_any(stride / 4, c, stride, h, std::ptrdiff_t(2) * order, idx, ptr[k], ptr[k + 1]);
   prepared_ = true;
 }
 
@@ -120,10 +157,18 @@ Status LocalPredictor::predict(const float* frame, std::size_t n, float* out, st
     const std::int32_t* ptr = f_.indptr();
     const std::int32_t* idx = f_.indices();
     const float* c = f_.newest();
-    for (int k = 0; k < mo; ++k) {
-      float acc = partial_[k];
-      for (std::int32_t p = ptr[k]; p < ptr[k + 1]; ++p) acc += c[p] * frame[idx[p]];
-      out[k] = acc;
+    for (int k = 0; k < mo; ++k) {  // four independent chains: the gathers overlap
+      float a0 = 0.f, a1 = 0.f, a2 = 0.f, a3 = 0.f;
+      std::int32_t p = ptr[k];
+      const std::int32_t end = ptr[k + 1];
+      for (; p + 4 <= end; p += 4) {
+        a0 += c[p] * frame[idx[p]];
+        a1 += c[p + 1] * frame[idx[p + 1]];
+        a2 += c[p + 2] * frame[idx[p + 2]];
+        a3 += c[p + 3] * frame[idx[p + 3]];
+      }
+      for (; p < end; ++p) a0 += c[p] * frame[idx[p]];
+      out[k] = partial_[k] + ((a0 + a1) + (a2 + a3));
     }
   }
   frame_ = Eigen::Map<const Eigen::VectorXf>(frame, m);  // after the output: off the critical path

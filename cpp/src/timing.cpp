@@ -15,6 +15,8 @@ double us(clk::time_point a, clk::time_point b) {
 // Sum of n floats read as kStreams interleaved sequential streams, 8 floats a
 // load: one stream alone leaves this VM's prefetchers idle (measured 2.6x
 // slower than 8), so the floor is the fastest plain read pass we could write.
+constexpr int kFrames = 64;  // distinct synthetic frames, cycled
+
 float read_pass(const float* p, std::size_t n) noexcept {
   typedef float v8 __attribute__((vector_size(32)));
   constexpr int kStreams = 8;
@@ -32,14 +34,15 @@ float read_pass(const float* p, std::size_t n) noexcept {
   for (std::size_t i = kStreams * seg; i < n; ++i) r += p[i];
   return r;
 }
-}  // namespace
 
-PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed) {
+// predict/prepare and push timings, shared by both kinds of predictor.
+template <class P>
+PredictorTimes time_frames(P& p, int n_frames, unsigned seed, std::vector<float>& frames) {
   const int m = p.m_in(), mo = p.m_out();
   std::mt19937 rng(seed);
   std::normal_distribution<float> normal(0.0f, 1.0f);
-  constexpr int kFrames = 64;
-  std::vector<float> frames(std::size_t(kFrames) * m), out(mo);
+  frames.resize(std::size_t(kFrames) * m);
+  std::vector<float> out(mo);
   for (auto& x : frames) x = normal(rng);
   auto frame = [&](int t) { return frames.data() + std::size_t(t % kFrames) * m; };
 
@@ -63,6 +66,31 @@ PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed) {
     p.push(frame(t), m, out.data(), mo);
     r.frame_us[t] = us(a, clk::now());
   }
+  return r;
+}
+}  // namespace
+
+PredictorTimes time_predictor(LocalPredictor& p, int n_frames, unsigned seed) {
+  std::vector<float> frames;
+  PredictorTimes r = time_frames(p, n_frames, seed, frames);
+  const auto& f = p.filter();
+  const auto n = std::size_t(f.nnz());
+  const int passes = std::max(200, n_frames / 10);
+  volatile float sink = 0.0f;
+  for (int k = 0; k < passes; ++k) {
+    const auto a = clk::now();
+    sink = sink + read_pass(f.newest(), n) + read_pass(f.older(), n * std::size_t(f.order() - 1));
+    r.memory_floor_us.push_back(us(a, clk::now()));
+  }
+  p.reset();
+  return r;
+}
+
+PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed) {
+  std::vector<float> frames;
+  PredictorTimes r = time_frames(p, n_frames, seed, frames);
+  const int m = p.m_in(), mo = p.m_out();
+  auto frame = [&](int t) { return frames.data() + std::size_t(t % kFrames) * m; };
   const auto& f = p.filter();
   const int passes = std::max(200, n_frames / 10);
   volatile float sink = 0.0f;

@@ -28,6 +28,27 @@ def _bench_core_arguments(p) -> None:
     p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
 
 
+def _bench_scale(args) -> int:
+    from . import bench_scale
+
+    result = bench_scale.scale(quick=args.quick, repeats=args.repeats,
+                               progress=lambda line: print(line, file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "runs"}))
+    else:
+        for key, value in result.items():
+            if key != "runs":
+                print(f"{key:20s} {value}")
+    return 0
+
+
+def _bench_scale_arguments(p) -> None:
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quick", action="store_true", help="m = 1,000 and 2,000 on 10 s only")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="runs of the m = 5,000 case (min/median/max)")
+
+
 def _study_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output directory for figures and results")
     p.add_argument("--quick", action="store_true", help="shorter runs and coarser sweeps")
@@ -65,6 +86,8 @@ def _exit_code(main):
 #: (command words, help, add_arguments, main).
 COMMANDS = [
     (("bench", "core"), "training and predictor latency", _bench_core_arguments, _bench_core),
+    (("bench", "scale"), "local filters from m = 1,000 to 10,000 on a Dask LocalCluster",
+     _bench_scale_arguments, _bench_scale),
     (("bench", "rtc"), "daemon latency: WFS frame written -> DM command visible",
      rtc_bench.add_arguments, rtc_bench.main),
     (("demo",), "plant, daemon and live trainer together for ~90 s", demo.add_arguments, demo.main),

@@ -2,12 +2,13 @@
 
 The telemetry is cut into chunks of frames (:data:`CHUNK_FRAMES`). For every patch of outputs
 (:mod:`aopredict.neighbourhood`) and chunk, a task sums the lagged products of the patch's halo
-over the chunk's frames (:func:`aopredict.gram.lagged_products`); the sums of one patch add up
-to its core products, and a last task per patch assembles the normal equations with the few
-frames at the ends of each row range (:func:`aopredict.gram.assemble`), then tunes and solves
-the patch (:func:`aopredict.local_fit.solve_patch`). A process holds at most its chunk of
-frames and one patch's products and systems. Every task is a pure function of its inputs, so
-Dask recomputes the work of a worker that dies.
+over the chunk's frames (:func:`aopredict.gram.lagged_products`) and adds them to the patch's
+running sum; the sums are its core products, and a last task per patch assembles the normal
+equations with the few frames at the ends of each row range (:func:`aopredict.gram.assemble`),
+then tunes and solves the patch (:func:`aopredict.local_fit.solve_patch`). Chunks go in order,
+so a process holds a chunk or two of frames, the patches' running sums (a few hundred kB
+each) and one patch's systems. Every task is a pure function of its inputs, so Dask
+recomputes the work of a worker that dies.
 
 The telemetry may be a numpy array or a ``dask.array`` (FITS files on shared disk, zarr, ...);
 the client a ``distributed.Client``, a scheduler address, or ``"local"`` for a LocalCluster.
@@ -103,18 +104,26 @@ def solve_patches(telemetry, systems, *, order: int, lag: float, bounds, regular
     windows = sorted({w for a, b in zip(bounds[:-1], bounds[1:])
                       for w in edge_windows(order, lag, a, b)})
     with connect(client) as c:
-        chunk_futures = c.compute([tel[a - d_max:b] for _, a, b in pieces])
+        # Chunk by chunk (earlier first): each chunk's products for every patch are added to
+        # the patch's running sum of its row range, so a chunk's frames are freed once its
+        # patches have read them, and a patch's partial sums do not pile up.
         edge_futures = c.compute([tel[lo:hi] for lo, hi in windows])
         edges = [(lo, f) for (lo, _), f in zip(windows, edge_futures)]
+        sums = [[None] * (len(bounds) - 1) for _ in systems]
+        for rank, (part, a, b) in enumerate(pieces):
+            chunk = c.compute(tel[a - d_max:b], priority=-rank)
+            for index, system in enumerate(systems):
+                term = c.submit(_halo_products, chunk, a - d_max, system.halo, d_max,
+                                pure=True, priority=-rank)
+                previous = sums[index][part]
+                sums[index][part] = term if previous is None else c.submit(
+                    _total, previous, term, pure=True, priority=-rank)
+            del chunk
         results = {}
         for index, system in enumerate(systems):
-            by_part = [[] for _ in range(len(bounds) - 1)]
-            for (part, a, _), chunk in zip(pieces, chunk_futures):
-                by_part[part].append(c.submit(_halo_products, chunk, a - d_max, system.halo,
-                                              d_max, pure=True, priority=-index))
-            cores = [c.submit(_total, *parts, pure=True, priority=-index) for parts in by_part]
             results[c.submit(_solve, system, order, lag, tuple(bounds), regularization, prior,
-                             edges, *cores, pure=True, priority=-index)] = index
+                             edges, *sums[index], pure=True, priority=-len(pieces))] = index
+        del sums
         solutions = [None] * len(systems)
         done = 0
         for future in as_completed(results):
@@ -123,7 +132,7 @@ def solve_patches(telemetry, systems, *, order: int, lag: float, bounds, regular
             done += 1
             if progress is not None:
                 progress(done)
-        for f in chunk_futures + edge_futures:
+        for f in edge_futures:
             f.release()
     return solutions
 

@@ -135,12 +135,15 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
         lams = 10.0 ** LOG_LAMBDA_GRID
         totals = {p: np.zeros(len(lams)) for p in priors}
         per_output = {p: np.zeros((n, len(lams))) for p in priors}
+        integrator = np.zeros(n)
         for k in range(n):
             g, c, _ = _local(train, system, k)
             gv, cv, pv = _local(held_out, system, k)
+            e0 = system.newest_self[k]
+            integrator[k] = pv - 2.0 * cv[e0] + gv[e0, e0]  # the identity row, held out
             val, vec = np.linalg.eigh(g)
             a = vec.T @ c
-            b = vec[system.newest_self[k]]  # Vᵀ e₀: the integrator in the eigenbasis
+            b = vec[e0]  # Vᵀ e₀: the integrator in the eigenbasis
             gvp = vec.T @ gv @ vec
             cvp = vec.T @ cv
             denominator = np.maximum(val, 0.0)[None, :] + (lams * scale)[:, None]
@@ -148,18 +151,13 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
                 num = a[None, :] + ((lams * scale)[:, None] * b[None, :] if p == "integrator"
                                     else 0.0)
                 coef = num / denominator  # (grid, q): the solution in the eigenbasis
-                r = pv - 2.0 * coef @ cvp + np.einsum("lq,qr,lr->l", coef, gvp, coef)
+                r = pv - 2.0 * coef @ cvp + np.sum((coef @ gvp) * coef, axis=1)
                 per_output[p][k] = r
                 totals[p] += r
         best = min(((totals[p].min(), p, int(np.argmin(totals[p]))) for p in priors))
         _, chosen, at = best
         regularization = float(lams[at])
         scores = per_output[chosen][:, at]
-        integrator = np.array([_local(held_out, system, k)[2]
-                               - 2.0 * _local(held_out, system, k)[1][system.newest_self[k]]
-                               + _local(held_out, system, k)[0][system.newest_self[k],
-                                                                 system.newest_self[k]]
-                               for k in range(n)])
         identity = ~(scores < integrator)
         holdout = float(np.sum(np.where(identity, integrator, scores)))
         holdout_integrator = float(np.sum(integrator))
@@ -181,12 +179,11 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
             a = g.copy()
             a.flat[:: q + 1] += weight
             rhs = c + (weight * f if chosen == "integrator" else 0.0)
-            try:  # as aopredict.solve.tikhonov: Cholesky, the minimum-norm solution at λ = 0
+            try:  # Cholesky; where it fails (λ = 0, or a λ below the rounding of a singular
+                # Gram matrix), the minimum-norm solution, as aopredict.solve.tikhonov at λ = 0
                 f = scipy.linalg.cho_solve(scipy.linalg.cho_factor(a, check_finite=False), rhs,
                                            check_finite=False)
             except np.linalg.LinAlgError:
-                if weight > 0:
-                    raise
                 f = scipy.linalg.lstsq(a, rhs, cond=1e-12, check_finite=False)[0]
         rows.append(f.reshape(order, -1))
     return PatchSolution(rows, float(regularization), chosen, identity, holdout,

@@ -3,7 +3,8 @@
 // neighbourhood N(k), the inputs indices[indptr[k] .. indptr[k+1]), at every
 // delay. Coefficient p (a neighbour of one output) has one value per delay;
 // they are held split as in FilterMatrix: the delay-0 values (the
-// latency-critical part) and, row-major (nnz, order-1), delays 1..order-1.
+// latency-critical part) and, row-major (nnz, older_stride()), delays
+// 1..order-1, each row padded with zeros to a multiple of 4 (one SIMD load).
 // aopredict.local_form documents the same form in Python and in files.
 #include <cstddef>
 #include <cstdint>
@@ -31,7 +32,9 @@ class LocalFilterMatrix {
   const std::int32_t* indptr() const noexcept { return indptr_.data(); }
   const std::int32_t* indices() const noexcept { return indices_.data(); }
   const float* newest() const noexcept { return newest_.data(); }  // (nnz): delay 0
-  const float* older() const noexcept { return older_.data(); }    // (nnz, order-1) row-major
+  const float* older() const noexcept { return older_.data(); }    // (nnz, older_stride()) row-major
+  // Floats per row of older(): order-1 rounded up to a multiple of 4 (the rest zeros).
+  int older_stride() const noexcept { return (order_ - 1 + 3) / 4 * 4; }
   bool same_structure(const LocalFilterMatrix& o) const noexcept {
     return m_out_ == o.m_out_ && m_in_ == o.m_in_ && order_ == o.order_ && indptr_ == o.indptr_ &&
            indices_ == o.indices_;
@@ -81,7 +84,7 @@ class LocalPredictor {
 
   LocalFilterMatrix f_;
   Eigen::VectorXf frame_;    // the newest frame entered (or held, for a bad one)
-  Eigen::VectorXf hist_;     // m_in lines of 2*order: line j, slots k and k+order equal
+  Eigen::VectorXf hist_;     // m_in lines of 2*order (+4 floats): line j, slots k and k+order equal
   Eigen::VectorXf partial_;  // sum_{d>=1} F_d w(t+1-d), for the next frame
   Eigen::VectorXf last_;
   int head_ = 0;             // w(t-d) of input j at hist_[j*2*order + head_ + d]

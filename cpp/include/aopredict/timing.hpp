@@ -3,6 +3,7 @@
 // micro-benchmark and `aopredict bench core` (through the bindings).
 #include <vector>
 
+#include "aopredict/local_filter.hpp"
 #include "aopredict/predictor.hpp"
 
 namespace aopredict {
@@ -17,5 +18,8 @@ struct PredictorTimes {
 
 // Time n_frames frames of each kind on the predictor (which is reset first).
 PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed = 1);
+// The same for a local filter; the memory floor is one read pass over its
+// coefficients (delay 0 and the older delays), and hot_f0_us is left empty.
+PredictorTimes time_predictor(LocalPredictor& p, int n_frames, unsigned seed = 1);
 
 }  // namespace aopredict
