@@ -90,6 +90,16 @@ def test_a_dask_array_read_from_a_file(client, tmp_path):
     there = fit(frames, order=4, lag=2.0, neighbourhood=1.5, positions=xy, client=client)
     np.testing.assert_allclose(there.coefficients, here.coefficients, rtol=0,
                                atol=1e-7 * np.abs(here.coefficients).max())
+    # The file read a chunk's rows at a time, with a LocalCluster by default.
+    rows = distributed_fit.NpyFrames(path)
+    assert rows.shape == w.shape
+    np.testing.assert_array_equal(rows[100:250], np.load(path)[100:250])
+    again = fit(rows, order=4, lag=2.0, neighbourhood=1.5, positions=xy, client=client)
+    np.testing.assert_allclose(again.coefficients, here.coefficients, rtol=0,
+                               atol=1e-7 * np.abs(here.coefficients).max())
+    np.save(tmp_path / "ints.npy", np.zeros((10, 3), np.int32))
+    with pytest.raises(ValueError, match="float frames"):
+        distributed_fit.NpyFrames(tmp_path / "ints.npy")
 
 
 def test_nan_in_a_chunk_is_refused_with_its_frame(client, tmp_path):

@@ -397,6 +397,12 @@ def test_fit_command_trains_a_local_filter_from_a_masked_cube(tmp_path, capsys):
                      "--order", "3", "--lag", "1", "--neighbourhood", "1.5", "--positions",
                      str(tmp_path / "xy.npy"), "-o", str(out), "--overwrite"]) == 0
     np.testing.assert_array_equal(ao.Filter.load(out).coefficients, direct.coefficients)
+    # On a LocalCluster: the same filter, to float rounding.
+    assert cli.main(["fit", str(tmp_path / "t.npy"), "--mask", str(tmp_path / "mask.npy"),
+                     "--order", "3", "--lag", "1", "--neighbourhood", "1.5", "--scheduler",
+                     "local", "-o", str(out), "--overwrite"]) == 0
+    np.testing.assert_allclose(ao.Filter.load(out).coefficients, direct.coefficients, rtol=0,
+                               atol=1e-7 * np.abs(direct.coefficients).max())
     capsys.readouterr()
     np.save(tmp_path / "flat.npy", w)
     for extra, reason in (([], "needs --positions"),
@@ -405,3 +411,6 @@ def test_fit_command_trains_a_local_filter_from_a_masked_cube(tmp_path, capsys):
         assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
                          "--neighbourhood", "1.5", "-o", str(tmp_path / "x.fits"), *extra]) == 2
         assert reason in capsys.readouterr().err
+    assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
+                     "--scheduler", "local", "-o", str(tmp_path / "x.fits")]) == 2
+    assert "--scheduler is for a local filter" in capsys.readouterr().err

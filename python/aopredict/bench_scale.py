@@ -68,7 +68,7 @@ def fit_child(path: str, positions: str, workers: int) -> dict:
     from .training import fit
 
     xy = np.load(positions)
-    frames = distributed_fit.npy_array(path)
+    frames = distributed_fit.NpyFrames(path)
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster, Client(cluster) as client:
         t0 = time.perf_counter()

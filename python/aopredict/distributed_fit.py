@@ -10,7 +10,8 @@ so a process holds a chunk or two of frames, the patches' running sums (a few hu
 each) and one patch's systems. Every task is a pure function of its inputs, so Dask
 recomputes the work of a worker that dies.
 
-The telemetry may be a numpy array or a ``dask.array`` (FITS files on shared disk, zarr, ...);
+The telemetry may be a numpy array, a ``dask.array`` (FITS files on shared disk, zarr, ...) or
+an ``.npy`` file on a shared disk (:class:`NpyFrames`, read a chunk's rows at a time);
 the client a ``distributed.Client``, a scheduler address, or ``"local"`` for a LocalCluster.
 """
 from __future__ import annotations
@@ -97,21 +98,30 @@ def solve_patches(telemetry, systems, *, order: int, lag: float, bounds, regular
     from distributed import as_completed
 
     chunk_frames = CHUNK_FRAMES if chunk_frames is None else int(chunk_frames)
-    tel = telemetry if isinstance(telemetry, da.Array) else da.from_array(
-        telemetry, chunks=(chunk_frames, telemetry.shape[1]))
+    if isinstance(telemetry, NpyFrames):
+        def load(c, a, b, priority=0):
+            return c.submit(read_rows, telemetry.path, telemetry.offset, telemetry.dtype.str,
+                            telemetry.shape[1], a, b, pure=True, priority=priority)
+    else:
+        tel = telemetry if isinstance(telemetry, da.Array) else da.from_array(
+            telemetry, chunks=(chunk_frames, telemetry.shape[1]))
+
+        def load(c, a, b, priority=0):
+            return c.compute(tel[a:b], priority=priority)
     d_max = max_delay(order, lag)
     pieces = _pieces(bounds, order, lag, chunk_frames)
-    windows = sorted({w for a, b in zip(bounds[:-1], bounds[1:])
-                      for w in edge_windows(order, lag, a, b)})
+    n_frames = len(telemetry)
+    windows = sorted({(lo, min(hi, n_frames)) for a, b in zip(bounds[:-1], bounds[1:])
+                      for lo, hi in edge_windows(order, lag, a, b)})
     with connect(client) as c:
         # Chunk by chunk (earlier first): each chunk's products for every patch are added to
         # the patch's running sum of its row range, so a chunk's frames are freed once its
         # patches have read them, and a patch's partial sums do not pile up.
-        edge_futures = c.compute([tel[lo:hi] for lo, hi in windows])
+        edge_futures = [load(c, lo, hi) for lo, hi in windows]
         edges = [(lo, f) for (lo, _), f in zip(windows, edge_futures)]
         sums = [[None] * (len(bounds) - 1) for _ in systems]
         for rank, (part, a, b) in enumerate(pieces):
-            chunk = c.compute(tel[a - d_max:b], priority=-rank)
+            chunk = load(c, a - d_max, b, priority=-rank)
             for index, system in enumerate(systems):
                 term = c.submit(_halo_products, chunk, a - d_max, system.halo, d_max,
                                 pure=True, priority=-rank)
@@ -137,22 +147,57 @@ def solve_patches(telemetry, systems, *, order: int, lag: float, bounds, regular
     return solutions
 
 
+class NpyFrames:
+    """Frames ``(T, m)`` in a ``.npy`` file on a disk every worker sees, read a range of rows
+    at a time with plain file reads (no memory map: a process's memory holds only the rows it
+    asked for). ``frames[a:b]`` reads rows a … b − 1; :func:`solve_patches` gives each chunk
+    task its own read."""
+
+    def __init__(self, path):
+        self.path = str(path)
+        with open(self.path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(f)
+            self.offset = f.tell()
+        if len(shape) != 2 or fortran or dtype.kind != "f" or dtype.hasobject:
+            raise ValueError(f"{path}: expected float frames (T, m) in C order, got "
+                             f"{dtype} {shape}{' (Fortran order)' if fortran else ''}")
+        self.shape, self.dtype, self.ndim = tuple(shape), dtype, 2
+
+    def __len__(self):
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        if not isinstance(key, slice) or key.step not in (None, 1):
+            raise TypeError("NpyFrames takes a slice of rows")
+        a, b, _ = key.indices(self.shape[0])
+        return read_rows(self.path, self.offset, self.dtype.str, self.shape[1], a, max(a, b))
+
+
+def read_rows(path: str, offset: int, dtype: str, m: int, a: int, b: int) -> np.ndarray:
+    """Rows [a, b) of an ``.npy`` file of ``m`` columns whose data start at ``offset``."""
+    dt = np.dtype(dtype)
+    with open(path, "rb") as f:
+        f.seek(offset + a * m * dt.itemsize)
+        out = np.fromfile(f, dtype=dt, count=(b - a) * m)
+    if out.size != (b - a) * m:
+        raise ValueError(f"{path}: rows [{a}, {b}) are past the end of the file")
+    return out.reshape(b - a, m)
+
+
 def npy_array(path, chunk_frames: int = CHUNK_FRAMES):
-    """A ``dask.array`` over a ``.npy`` file of frames (time first), read a chunk at a time by
-    whichever process computes it (the file on disk that every worker sees): the graph holds
-    only the path, so memory stays bounded and any chunk can be read again."""
+    """A ``dask.array`` over a ``.npy`` file of frames, read a chunk at a time (plain reads)
+    by whichever process computes it; the graph holds only the path. For training,
+    :class:`NpyFrames` reads exactly each chunk's rows instead."""
     import dask
     import dask.array as da
 
-    head = np.load(path, mmap_mode="r")
-    if head.ndim != 2:
-        raise ValueError(f"{path}: expected frames (T, m), got shape {head.shape}")
-    n, m = head.shape
-
-    def read(a, b):
-        return np.array(np.load(path, mmap_mode="r")[a:b])
-
-    blocks = [da.from_delayed(dask.delayed(read, pure=True)(a, min(a + chunk_frames, n)),
-                              (min(a + chunk_frames, n) - a, m), dtype=head.dtype)
-              for a in range(0, n, chunk_frames)]
+    frames = NpyFrames(path)
+    n, m = frames.shape
+    blocks = [da.from_delayed(dask.delayed(read_rows, pure=True)(
+        frames.path, frames.offset, frames.dtype.str, m, a, min(a + chunk_frames, n)),
+        (min(a + chunk_frames, n) - a, m), dtype=frames.dtype)
+        for a in range(0, n, chunk_frames)]
     return da.concatenate(blocks, axis=0)

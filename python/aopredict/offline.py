@@ -69,6 +69,9 @@ def _fit_arguments(p: argparse.ArgumentParser, required: bool) -> None:
     p.add_argument("--positions", default=None, metavar="FILE",
                    help="with --neighbourhood: (m, 2) .npy or FITS array of (x, y) in pitch "
                         "units, one per value; default with --mask: its valid pixels")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="with --neighbourhood: train on Dask, on the scheduler at ADDRESS "
+                        "(tcp://host:port) or on a new LocalCluster ('local')")
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
@@ -137,8 +140,9 @@ def _regularization(value):
 def _positions(args, m: int):
     """Positions for a local filter, or None without --neighbourhood."""
     if args.neighbourhood is None:
-        if args.positions is not None:
-            raise ValueError("--positions is for a local filter: give --neighbourhood R")
+        for flag in ("positions", "scheduler"):
+            if getattr(args, flag) is not None:
+                raise ValueError(f"--{flag} is for a local filter: give --neighbourhood R")
         return None
     if args.positions is not None:
         return telemetry_files.read_positions(args.positions, m)
@@ -159,7 +163,8 @@ def _train(frames, inputs, args) -> Filter:
         filt = fit(frames, order=args.order, lag=args.lag, inputs=inputs,
                    regularization=_regularization(args.regularization), prior=args.prior,
                    rank=args.rank, solver=args.solver, progress=True,
-                   neighbourhood=args.neighbourhood, positions=positions)
+                   neighbourhood=args.neighbourhood, positions=positions,
+                   client=args.scheduler)
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
     print(f"fit took {time.perf_counter() - t0:.1f} s", file=sys.stderr)

@@ -208,7 +208,7 @@ def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, block
     w = _local_frames(telemetry)
     m_out = w.shape[1]
     if client is None and not isinstance(w, np.ndarray):
-        client = "local"  # a dask array: a LocalCluster by default
+        client = "local"  # a dask array or a file: a LocalCluster by default
     start, stop = row_range(len(w), order, lag)
     needed = MIN_ROWS if auto else 1
     if stop - start < needed:
@@ -229,6 +229,10 @@ def _local_frames(telemetry):
     """Telemetry for a local fit: a dask array as it is (its chunks are checked where they
     are read), float32 or float64 frames checked in blocks without a copy, anything else
     through :func:`~aopredict.telemetry.as_frames`."""
+    from .distributed_fit import NpyFrames
+
+    if isinstance(telemetry, NpyFrames):
+        return telemetry
     if hasattr(telemetry, "dask") and hasattr(telemetry, "chunks"):
         if telemetry.ndim != 2 or telemetry.dtype.kind not in "iuf":
             raise ValueError(f"telemetry must be real frames (T, m), got a {telemetry.dtype} "
