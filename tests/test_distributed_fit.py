@@ -53,6 +53,15 @@ def test_local_cluster_gives_the_in_process_filter(client, monkeypatch):
                                atol=1e-7 * np.abs(a.coefficients).max())
 
 
+def test_a_held_out_part_shorter_than_the_history(client):
+    """80 frames, order 12: the held-out rows have no core range, only end corrections."""
+    w, xy = _telemetry(n_across=6, seconds=0.08, seed=9)
+    here = fit(w, order=12, lag=2.0, neighbourhood=1.5, positions=xy)
+    there = fit(w, order=12, lag=2.0, neighbourhood=1.5, positions=xy, client=client)
+    np.testing.assert_allclose(there.coefficients, here.coefficients, rtol=0,
+                               atol=1e-6 * np.abs(here.coefficients).max())
+
+
 def test_a_worker_killed_mid_fit_changes_nothing(client, monkeypatch):
     w, xy = _telemetry(n_across=14, seconds=12.0, seed=5)
     monkeypatch.setattr(distributed_fit, "CHUNK_FRAMES", 1000)

@@ -6,14 +6,13 @@ layers, :class:`aopredict.sim.atmosphere.FrozenFlowAtmosphere`, on a circular pu
 ``n_across`` elements: 80 across gives m = 5,024), then, in a fresh process, trains a local
 filter of the default radius from that file on a LocalCluster (:mod:`aopredict.distributed_fit`)
 and times its C++ predictor. Peak RSS is summed over the process and every worker (each
-process's own peak: an upper bound of the peak of the whole). The per-frame cost is compared
+process's own VmHWM: an upper bound of the peak of the whole). The per-frame cost is compared
 with the memory floor of the same coefficients, measured in the same run.
 """
 from __future__ import annotations
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -57,6 +56,16 @@ def record_telemetry(n_across: int, n_frames: int, path, seed: int = 0) -> tuple
     return pupil.n_elements, positions
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM, MB): of its own memory since it started, unlike
+    ``ru_maxrss``, which Linux carries over from the parent across fork and exec."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    raise OSError("no VmHWM in /proc/self/status")
+
+
 def fit_child(path: str, positions: str, workers: int) -> dict:
     """Train from the file on a LocalCluster of ``workers`` processes, time the predictor;
     run in a fresh process (:func:`measure`)."""
@@ -75,14 +84,14 @@ def fit_child(path: str, positions: str, workers: int) -> dict:
         filt = fit(frames, order=ORDER, lag=LAG, neighbourhood=DEFAULT_RADIUS, positions=xy,
                    client=client)
         fit_s = time.perf_counter() - t0
-        worker_rss = client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        worker_rss = client.run(peak_rss_mb)
+    own = peak_rss_mb()
     indptr, indices = filt.neighbours
     values = np.ascontiguousarray(filt.coefficients, np.float32)
     times = _core.time_local_predictor(indptr, indices, values, filt.m_in, 20000)
     return {
         "m": filt.m_out, "fit_s": fit_s,
-        "fit_peak_rss_mb": (own + sum(worker_rss.values())) / 1024.0,
+        "fit_peak_rss_mb": own + sum(worker_rss.values()),
         "neighbours_mean": indices.size / filt.m_out, "method": filt.method,
         "predict_p50_us": float(np.percentile(times["predict_us"], 50)),
         "frame_cost_us": float(np.percentile(times["frame_us"], 50)),

@@ -75,7 +75,10 @@ def _solve(system, order, lag, bounds, regularization, prior, edges, *cores):
     from .local_fit import solve_patch
 
     frames = EdgeFrames([(lo, _finite(x[:, system.halo], lo)) for lo, x in edges])
-    n = len(system.outputs)
+    n, h = len(system.outputs), len(system.halo)
+    # A row range too short for a core (no chunk) is all edge corrections.
+    cores = [np.zeros((max_delay(order, lag) + 1, h, h)) if core is None else core
+             for core in cores]
     neqs = [assemble(core, frames, n, order, lag, a, b)
             for core, a, b in zip(cores, bounds[:-1], bounds[1:])]
     return solve_patch(system, neqs[0], neqs[1] if len(neqs) > 1 else None, order,
