@@ -107,7 +107,8 @@ def fit(
     client : distributed.Client, str or None
         With ``neighbourhood``: solve the patches on Dask (:mod:`aopredict.distributed_fit`):
         a client, a scheduler address, or ``"local"`` for a LocalCluster. None: in this
-        process, unless ``telemetry`` is a dask array, which gets a LocalCluster.
+        process, unless ``telemetry`` is a dask array or an
+        :class:`~aopredict.distributed_fit.NpyFrames` file, which get a LocalCluster.
 
     Returns
     -------
