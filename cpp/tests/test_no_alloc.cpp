@@ -121,6 +121,17 @@ Counts count_in(F&& f) {
   return {b.news - a.news, b.mallocs - a.mallocs};
 }
 
+// A predictor loop of T frames allocated nothing, met good, bad and (once a frame)
+// wrong-sized frames, and left finite outputs.
+void expect_allocation_free(const Counts& c, const long (&statuses)[3], int T, const std::vector<float>& out) {
+  EXPECT_EQ(c.news, 0) << "operator new called on the per-frame path";
+  EXPECT_EQ(c.mallocs, 0) << "malloc called on the per-frame path";
+  EXPECT_GT(statuses[int(Status::ok)], 0);
+  EXPECT_GT(statuses[int(Status::bad_frame)], 0);
+  EXPECT_EQ(statuses[int(Status::size_mismatch)], T);
+  for (float x : out) EXPECT_TRUE(std::isfinite(x));
+}
+
 TEST(NoAlloc, CountersAreLive) {
   const Counts c = count_in([] {
     Eigen::internal::set_is_malloc_allowed(true);
@@ -182,12 +193,7 @@ TEST(NoAlloc, PerFramePathAllocatesNothing) {
       if (t % 500 == 0) pred.reset();
     }
   });
-  EXPECT_EQ(c.news, 0) << "operator new called on the per-frame path";
-  EXPECT_EQ(c.mallocs, 0) << "malloc called on the per-frame path";
-  EXPECT_GT(statuses[int(Status::ok)], 0);
-  EXPECT_GT(statuses[int(Status::bad_frame)], 0);
-  EXPECT_EQ(statuses[int(Status::size_mismatch)], T);
-  for (float x : out) EXPECT_TRUE(std::isfinite(x));
+  expect_allocation_free(c, statuses, T, out);
 }
 
 // A local filter's predictor: predict, prepare, push, fill, swap, bad frames, reset.
@@ -221,12 +227,7 @@ TEST(NoAlloc, LocalPredictorAllocatesNothing) {
       if (t % 500 == 0) pred.reset();
     }
   });
-  EXPECT_EQ(c.news, 0) << "operator new called on the per-frame path";
-  EXPECT_EQ(c.mallocs, 0) << "malloc called on the per-frame path";
-  EXPECT_GT(statuses[int(Status::ok)], 0);
-  EXPECT_GT(statuses[int(Status::bad_frame)], 0);
-  EXPECT_EQ(statuses[int(Status::size_mismatch)], T);
-  for (float x : out) EXPECT_TRUE(std::isfinite(x));
+  expect_allocation_free(c, statuses, T, out);
 }
 
 // The daemon's helper thread polls the filter channel, fills its preallocated

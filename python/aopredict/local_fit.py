@@ -25,13 +25,10 @@ import scipy.linalg
 
 from .gram import NormalEquations, normal_equations, row_range
 from .neighbourhood import Neighbourhoods, halo
+from .training import holdout_split
 
 #: log10 of the relative λ tried when tuning (0.25 decade steps).
 LOG_LAMBDA_GRID = np.arange(-12.0, 2.0 + 1e-9, 0.25)
-#: Fraction of the most recent training rows held out (as :func:`aopredict.fit`).
-HOLDOUT_FRACTION = 0.2
-#: Fewest training rows for ``regularization="auto"``.
-MIN_ROWS = 10
 
 
 @dataclass(frozen=True)
@@ -191,12 +188,10 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
 
 
 def training_bounds(n_frames: int, order: int, lag: float, auto: bool) -> tuple[int, ...]:
-    """Row bounds ``(start, split, stop)`` with a held-out part, or ``(start, stop)``."""
+    """Row bounds ``(start, split, stop)`` with a held-out part (as :func:`aopredict.fit`), or
+    ``(start, stop)``."""
     start, stop = row_range(n_frames, order, lag)
-    if not auto:
-        return start, stop
-    split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
-    return start, split, stop
+    return (start, holdout_split(start, stop), stop) if auto else (start, stop)
 
 
 def fit_local(frames, m_out: int, *, order: int, lag: float, positions, radius,

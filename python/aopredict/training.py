@@ -130,11 +130,7 @@ def fit(
         rank = _positive_int(rank, "rank")
         if rank > q:
             raise ValueError(f"rank must be at most order*m_in = {q}, got {rank}")
-    auto = _is_auto(regularization)
-    if not auto:
-        regularization = _nonnegative(regularization, "regularization")
-    if prior != "auto" and prior not in PRIORS:
-        raise ValueError(f'prior must be "auto" or one of {PRIORS}, got {prior!r}')
+    auto, regularization = _tuning_settings(regularization, prior)
     if rank is not None and prior == "integrator":
         raise ValueError("a truncated SVD (rank) shrinks toward zero: prior must be "
                          "'zero' or 'auto' with a rank")
@@ -160,7 +156,7 @@ def fit(
     input_weight, chosen = 1.0, priors[0]
     fusion = m_in > m_out
     if auto:
-        split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
+        split = holdout_split(start, stop)
         problem.rank_search = rank is None and prior == "auto" and q <= RANK_SEARCH_MAX_Q
         try:
             candidates = problem.tune(start, split, stop, n_blocks, priors)
@@ -192,7 +188,7 @@ def fit(
 def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks, solver,
                progress, neighbourhood, positions, client) -> Filter:
     """fit(..., neighbourhood=R, positions=xy): checks, then :func:`local_fit.fit_local`."""
-    from .local_fit import MIN_ROWS, fit_local
+    from .local_fit import fit_local
 
     if neighbourhood is None or positions is None:
         raise ValueError("a local filter needs both neighbourhood (a radius in pitches) and "
@@ -201,17 +197,13 @@ def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, block
                                  ("blocks", blocks, None), ("solver", solver, "gram")):
         if (value is not None) if default is None else (value != default):
             raise ValueError(f"a local filter (neighbourhood) does not take {name}")
-    auto = _is_auto(regularization)
-    if not auto:
-        regularization = _nonnegative(regularization, "regularization")
-    if prior != "auto" and prior not in PRIORS:
-        raise ValueError(f'prior must be "auto" or one of {PRIORS}, got {prior!r}')
+    auto, regularization = _tuning_settings(regularization, prior)
     w = _local_frames(telemetry)
     m_out = w.shape[1]
     if client is None and not isinstance(w, np.ndarray):
         client = "local"  # a dask array or a file: a LocalCluster by default
     start, stop = row_range(len(w), order, lag)
-    needed = MIN_ROWS if auto else 1
+    needed = MIN_ROWS_AUTO if auto else 1
     if stop - start < needed:
         raise ValueError(f"too few frames: order={order} and lag={lag} need at least "
                          f"{order + math.ceil(lag) + needed - 1} frames for a local filter"
@@ -488,6 +480,22 @@ def _tuning_outputs(m_out: int) -> np.ndarray:
     if m_out <= TUNING_OUTPUTS:
         return np.arange(m_out)
     return np.sort(np.random.default_rng(0).choice(m_out, TUNING_OUTPUTS, replace=False))
+
+
+def holdout_split(start: int, stop: int) -> int:
+    """The first held-out row of training rows ``[start, stop)``: the most recent
+    :data:`HOLDOUT_FRACTION` of them, at least one."""
+    return stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
+
+
+def _tuning_settings(regularization, prior: str) -> tuple[bool, object]:
+    """``(auto, regularization)`` checked, and the prior checked: ValueError otherwise."""
+    auto = _is_auto(regularization)
+    if not auto:
+        regularization = _nonnegative(regularization, "regularization")
+    if prior != "auto" and prior not in PRIORS:
+        raise ValueError(f'prior must be "auto" or one of {PRIORS}, got {prior!r}')
+    return auto, regularization
 
 
 def _is_auto(regularization) -> bool:

@@ -22,7 +22,7 @@ from ..sim.loop import AOLoop, OpenLoopIntegrator, PredictiveController
 from ..sim.pupil import Pupil
 from ..stability import check, least_regularised_stable
 from ..solve import PRIORS
-from ..training import HOLDOUT_FRACTION, fit, fit_normal_equations
+from ..training import fit, fit_normal_equations, holdout_split
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ def deployed_filter(pol: np.ndarray, case: RobustnessCase,
     m = pol.shape[1]
     neq = normal_equations(pol, m, case.order, case.lag, start, stop)
     # Held out as fit does: each λ fitted on the oldest 80% of the rows, scored on the rest.
-    split = stop - max(1, round(HOLDOUT_FRACTION * (stop - start)))
+    split = holdout_split(start, stop)
     early = normal_equations(pol, m, case.order, case.lag, start, split)
     held = normal_equations(pol, m, case.order, case.lag, split, stop)
     identity = Filter.identity(m, case.order, case.lag)
