@@ -82,6 +82,8 @@ _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_cl
               "dm_ack", "catch_up_frames", "dm_stroke", "watchdog_factor", "watchdog_frames",
               "probe_rms", "probe_seed"}
 _MATRIX_KEYS = {"interaction", "control", "filter"}
+#: The daemon's largest filter, n_wfs · n_wfs · order values (kFilterMaxElems, filter_channel.hpp).
+FILTER_MAX_ELEMS = 1 << 26
 _STREAM_KEYS = {"wfs", "dm", "wfs_mask", "isio_owners", "isio_groups", "isio_world_writable"}
 
 
@@ -143,6 +145,9 @@ class LoopConfig:
             raise ValueError(f"loop.pol_delay must be 1..1000 frames, got {self.pol_delay!r}")
         if self.wait not in ("futex", "spin"):
             raise ValueError(f'loop.wait must be "futex" or "spin", got {self.wait!r}')
+        if self.n_wfs * self.n_wfs * self.order > FILTER_MAX_ELEMS:
+            raise ValueError(f"loop.n_wfs² × loop.order = {self.n_wfs}² × {self.order} exceeds the "
+                             f"daemon's filter limit of {FILTER_MAX_ELEMS} values")
         self._check_daemon_settings()
         self._check_streams()
         self._check_matrices()
