@@ -299,6 +299,10 @@ def test_config_file_round_trip_and_refusals(tmp_path):
             "finite, non-zero number",
         '[loop]\nname = "abc"\nn_wfs = 10\nn_act = 6\ncommand_clip = 1.0\n[matrices]\n'
         'interaction = -1\n': "needs n_act = n_wfs",
+        '[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 1.0\n[matrices]\ninteraction = -1\n':
+            "opposite signs",
+        '[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 1.0\n[matrices]\n'
+        'interaction = 2.0\ncontrol = -0.5\n': "opposite signs",
         # Refused before a filter is read or densified (a local filter of this size is small).
         '[loop]\nname = "abc"\nn_wfs = 5000\norder = 12\ncommand_clip = 1.0\n':
             "exceeds the daemon's filter limit",

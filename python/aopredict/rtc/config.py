@@ -164,6 +164,13 @@ class LoopConfig:
             if self.actuators != self.n_wfs:
                 raise ValueError(f"matrices.{key} = {value!r} is a scaled identity, which needs "
                                  f"n_act = n_wfs ({self.actuators} and {self.n_wfs})")
+        # Both scaled identities (1 when unset): CM·IM = control·interaction·I must be positive,
+        # or the integrator and every filter near it push the residual up (positive feedback).
+        scales = [1.0 if v is None else v for v in (self.interaction, self.control)]
+        if not any(isinstance(v, (str, Path)) for v in scales) and scales[0] * scales[1] < 0:
+            raise ValueError(f"matrices.interaction = {scales[0]!r} and matrices.control = "
+                             f"{scales[1]!r} have opposite signs: CM·IM < 0 is positive feedback "
+                             f"(cacao's modal loop takes -1 and -1)")
 
     def _check_streams(self) -> None:
         """Refuse a bad ImageStreamIO stream setting, by key."""
