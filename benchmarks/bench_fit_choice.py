@@ -12,8 +12,8 @@ of the telemetry it predicts. Target: auto within 5% of the best in hindsight.
 Cases (the project's own §4–§5 recipes, seeds unseen by the tests):
 - §4 tip-tilt vibrations, m_H = 9.05 and 14.05, order 300 (the paper's quick order), lag 3;
 - the same at m_H = 14.05 with the §4.4 accelerometer as extra input;
-- §5 frozen flow on a 100-element pupil (the robustness loop's), order 12, lag 2, open-loop
-  telemetry with 1.51 nm WFS noise.
+- §5 frozen flow on a 100-element pupil (the robustness loop's) and on the paper's 404-element
+  pupil (issue 9's own case), order 12, lag 2, open-loop telemetry with 1.51 nm WFS noise.
 
 Usage: python benchmarks/bench_fit_choice.py [--quick] [--out BENCHMARKS.md]
 """
@@ -65,8 +65,8 @@ def tiptilt_case(magnitude: float, accelerometer: bool, n_frames: int, seed: int
     return w, acc, clean, 300, 3.0
 
 
-def wavefront_case(n_frames: int, seed: int = 11):
-    case = RobustnessCase(seed=seed)
+def wavefront_case(n_frames: int, n_across: int = 12, seed: int = 11):
+    case = RobustnessCase(seed=seed, n_across=n_across)
     phase = phases_nm(case, n_frames).astype(float)
     noise = case.noise_nm * np.random.default_rng(seed + 1).standard_normal(phase.shape)
     return phase + noise, None, phase, case.order, case.lag
@@ -77,6 +77,7 @@ CASES = {
     "§4 tip-tilt, m_H 14.05": lambda n: tiptilt_case(14.05, False, n),
     "§4.4 tip-tilt, m_H 14.05 + accelerometer": lambda n: tiptilt_case(14.05, True, n),
     "§5 frozen flow, 100 elements": wavefront_case,
+    "§5 frozen flow, 404 elements": lambda n: wavefront_case(n, n_across=24),
 }
 
 
@@ -172,11 +173,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="4 s and 15 s of training only")
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
+    ap.add_argument("--case", help="only the cases whose name contains this (no file written)")
     args = ap.parse_args()
     lengths = (4.0, 15.0) if args.quick else (4.0, 15.0, 60.0)
     commit = head_commit(ROOT)
     rows = []
-    for name in CASES:
+    names = [n for n in CASES if args.case is None or args.case in n]
+    for name in names:
         for train_s in lengths:
             r = one(name, train_s)
             print(f"{name}, {train_s:g} s: auto {r['auto']:.4g} ({r['auto_method']}), best "
@@ -184,6 +187,9 @@ def main() -> None:
                   f"ratio {r['auto'] / r['best']:.3f}, fit {r['fit_s']:.1f} s", flush=True)
             rows.append(r)
     text = section(rows, commit, args.quick)
+    if args.case is not None:
+        print(text)
+        return
     path = pathlib.Path(args.out)
     path.write_text(replace_section(path.read_text() if path.exists() else "", HEADING, text))
     print(text)
