@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <stdexcept>
 #include <string>
@@ -13,6 +14,25 @@ namespace aopredict {
 
 namespace {
 [[noreturn]] void refuse(const std::string& why) { throw std::invalid_argument("local filter: " + why); }
+
+constexpr int L = LocalFilterMatrix::kLanes;
+typedef float v8 __attribute__((vector_size(32)));
+
+inline v8 load8(const float* p) noexcept {
+  v8 x;
+  std::memcpy(&x, p, sizeof x);
+  return x;
+}
+inline void store8(float* p, v8 x) noexcept { std::memcpy(p, &x, sizeof x); }
+
+// base[idx[0..8)]: the 8 lanes' inputs, by scalar loads. AVX2's vgatherdps
+// was slower on the development VM (AMD EPYC, m = 5024: predict 53 against
+// 35 us, prepare 108 against 86 us), so it is not used.
+inline v8 gather8(const float* base, const std::int32_t* idx) noexcept {
+  v8 x;
+  for (int l = 0; l < L; ++l) x[l] = base[idx[l]];
+  return x;
+}
 }  // namespace
 
 LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int64_t* indices, const float* values,
@@ -26,7 +46,8 @@ LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int6
   const std::int64_t nnz = indptr[m_out];
   if (nnz < 1 || nnz > std::numeric_limits<std::int32_t>::max() / std::max(order, 1))
     refuse("need 1 .. 2^31/order coefficients, got " + std::to_string(nnz));
-  indptr_.assign(indptr, indptr + m_out + 1);
+  indptr_.resize(std::size_t(m_out) + 1);
+  for (int k = 0; k <= m_out; ++k) indptr_[std::size_t(k)] = std::int32_t(indptr[k]);
   indices_.resize(std::size_t(nnz));
   for (int k = 0; k < m_out; ++k)
     for (std::int64_t p = indptr[k]; p < indptr[k + 1]; ++p) {
@@ -35,104 +56,166 @@ LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int6
       indices_[std::size_t(p)] = std::int32_t(indices[p]);
     }
   if (!all_finite(values, std::size_t(nnz) * std::size_t(order))) refuse("values hold NaN or Inf");
-  newest_.resize(Eigen::Index(nnz));
-  const int stride = older_stride();
-  older_ = Eigen::VectorXf::Zero(Eigen::Index(nnz) * stride);
-  for (std::int64_t p = 0; p < nnz; ++p) {
-    newest_[Eigen::Index(p)] = values[p * order];
-    for (int d = 1; d < order; ++d) older_[Eigen::Index(p) * stride + d - 1] = values[p * order + d];
+
+  // Blocks of kLanes outputs, each as many slots as its largest neighbourhood.
+  const int n_blocks = (m_out + L - 1) / L;
+  block_ptr_.assign(std::size_t(n_blocks) + 1, 0);
+  std::int64_t slots = 0;
+  for (int b = 0; b < n_blocks; ++b) {
+    int k_b = 0;
+    for (int k = b * L; k < std::min(m_out, (b + 1) * L); ++k)
+      k_b = std::max(k_b, indptr_[std::size_t(k) + 1] - indptr_[std::size_t(k)]);
+    max_k_ = std::max(max_k_, k_b);
+    slots += k_b;
+    if (slots * L * order > std::numeric_limits<std::int32_t>::max())
+      refuse("the blocked form needs more than 2^31 values");
+    block_ptr_[std::size_t(b) + 1] = std::int32_t(slots);
+  }
+  const int nd = order - 1;
+  lane_index_.assign(std::size_t(slots) * L, 0);
+  newest_ = Eigen::VectorXf::Zero(Eigen::Index(slots) * L);
+  older_ = Eigen::VectorXf::Zero(Eigen::Index(slots) * L * nd);
+  for (int k = 0; k < m_out; ++k) {
+    const std::int64_t s0 = block_ptr_[std::size_t(k / L)];
+    const int lane = k % L;
+    for (std::int64_t p = indptr[k]; p < indptr[k + 1]; ++p) {
+      const std::int64_t s = s0 + (p - indptr[k]);
+      lane_index_[std::size_t(s * L + lane)] = std::int32_t(indices[p]);
+      newest_[Eigen::Index(s * L + lane)] = values[p * order];
+      for (int d = 1; d < order; ++d) older_[Eigen::Index((s * nd + d - 1) * L + lane)] = values[p * order + d];
+    }
   }
 }
 
 void LocalFilterMatrix::copy_values_to(float* values) const noexcept {
-  for (Eigen::Index p = 0; p < newest_.size(); ++p) {
-    values[p * order_] = newest_[p];
-    for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[p * older_stride() + d - 1];
+  const int nd = order_ - 1;
+  for (int k = 0; k < m_out_; ++k) {
+    const std::int64_t s0 = block_ptr_[std::size_t(k / L)];
+    const int lane = k % L;
+    for (std::int64_t p = indptr_[std::size_t(k)]; p < indptr_[std::size_t(k) + 1]; ++p) {
+      const std::int64_t s = s0 + (p - indptr_[std::size_t(k)]);
+      values[p * order_] = newest_[Eigen::Index(s * L + lane)];
+      for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[Eigen::Index((s * nd + d - 1) * L + lane)];
+    }
   }
 }
 
 void LocalFilterMatrix::swap(LocalFilterMatrix& o) noexcept {
   indptr_.swap(o.indptr_);
   indices_.swap(o.indices_);
+  block_ptr_.swap(o.block_ptr_);
+  lane_index_.swap(o.lane_index_);
   newest_.swap(o.newest_);
   older_.swap(o.older_);
   std::swap(m_out_, o.m_out_);
   std::swap(m_in_, o.m_in_);
   std::swap(order_, o.order_);
+  std::swap(max_k_, o.max_k_);
 }
 
 LocalPredictor::LocalPredictor(LocalFilterMatrix filter)
     : f_(std::move(filter)),
+      lanes_out_(f_.blocks() * L),
       frame_(Eigen::VectorXf::Zero(f_.m_in())),
-      hist_(Eigen::VectorXf::Zero(Eigen::Index(f_.m_in()) * 2 * f_.order() + 4)),
-      partial_(Eigen::VectorXf::Zero(f_.m_out())),
-      last_(Eigen::VectorXf::Zero(f_.m_out())) {}
-
-void LocalPredictor::enter_pending() noexcept {
-  if (!pending_) return;
-  const int order = f_.order(), m = f_.m_in();
-  head_ = (head_ - 1 + order) % order;
-  float* h = hist_.data();
-  const float* w = frame_.data();
-  for (int j = 0; j < m; ++j) {
-    float* line = h + std::ptrdiff_t(j) * 2 * order;
-    line[head_] = line[head_ + order] = w[j];
-  }
-  pending_ = false;
+      partials_(Eigen::VectorXf::Zero(Eigen::Index(f_.order()) * lanes_out_)),
+      past_(Eigen::VectorXf::Zero(Eigen::Index(f_.order() - 1) * f_.m_in())),
+      scratch_(Eigen::VectorXf::Zero(Eigen::Index(std::max(1, f_.max_slots_per_block())) * L)),
+      block_out_(Eigen::VectorXf::Zero(L)),
+      last_(Eigen::VectorXf::Zero(f_.m_out())),
+      rows_(std::size_t(f_.order()), nullptr) {
+  reset();
 }
 
 namespace {
-typedef float v4 __attribute__((vector_size(16)));
+// For delays d0 .. d0+DC-1 (0-based among the order-1 older delays, nd of
+// them): rows[d] of one block (col) += sum over its K slots of the older
+// coefficient times the gathered value xs[slot]; the last delay's row is
+// assigned (it was a consumed frame's).
+template <int DC>
+void scatter_chunk(const float* c, int nd, int d0, const float* xs, int k, float* const* rows, int col) noexcept {
+  v8 acc[DC] = {};
+  for (int s = 0; s < k; ++s) {
+    const v8 x = load8(xs + s * L);
+    const float* cs = c + (std::ptrdiff_t(s) * nd + d0) * L;
+    for (int q = 0; q < DC; ++q) acc[q] += load8(cs + q * L) * x;
+  }
+  for (int q = 0; q < DC; ++q) {
+    float* r = rows[d0 + q] + col;
+    store8(r, d0 + q == nd - 1 ? acc[q] : load8(r) + acc[q]);
+  }
+}
 
-// sum_{p in [p0, p1)} sum_{q < 4*NC} c[p*stride + q] * line_p[q], line_p = h + idx[p]*step:
-// NC independent 4-wide accumulators (registers, no reassociation needed).
-template <int NC>
-float rows_dot(const float* c, int stride, const float* h, std::ptrdiff_t step, const std::int32_t* idx,
-               std::int32_t p0, std::int32_t p1) noexcept {
-  v4 acc[NC] = {};
-  for (std::int32_t p = p0; p < p1; ++p) {
-    const float* line = h + std::ptrdiff_t(idx[p]) * step;
-    const float* cp = c + std::ptrdiff_t(p) * stride;
-    for (int q = 0; q < NC; ++q) {
-      v4 a, b;
-      __builtin_memcpy(&a, cp + 4 * q, sizeof a);
-      __builtin_memcpy(&b, line + 4 * q, sizeof b);
-      acc[q] += a * b;
+void scatter_any(int dc, const float* c, int nd, int d0, const float* xs, int k, float* const* rows, int col) noexcept {
+  switch (dc) {
+    case 1: return scatter_chunk<1>(c, nd, d0, xs, k, rows, col);
+    case 2: return scatter_chunk<2>(c, nd, d0, xs, k, rows, col);
+    case 3: return scatter_chunk<3>(c, nd, d0, xs, k, rows, col);
+    case 4: return scatter_chunk<4>(c, nd, d0, xs, k, rows, col);
+    case 5: return scatter_chunk<5>(c, nd, d0, xs, k, rows, col);
+    case 6: return scatter_chunk<6>(c, nd, d0, xs, k, rows, col);
+    case 7: return scatter_chunk<7>(c, nd, d0, xs, k, rows, col);
+    case 8: return scatter_chunk<8>(c, nd, d0, xs, k, rows, col);
+    case 9: return scatter_chunk<9>(c, nd, d0, xs, k, rows, col);
+    case 10: return scatter_chunk<10>(c, nd, d0, xs, k, rows, col);
+    case 11: return scatter_chunk<11>(c, nd, d0, xs, k, rows, col);
+    default: return scatter_chunk<12>(c, nd, d0, xs, k, rows, col);
+  }
+}
+constexpr int kChunk = 12;  // delays a pass: accumulators in registers
+}  // namespace
+
+void LocalPredictor::enter_pending() noexcept {
+  if (!pending_) return;
+  const int order = f_.order(), nd = order - 1;
+  if (nd > 0) {
+    // The head row (this frame's) is consumed: frame t's delay d joins frame t+d's row.
+    for (int d = 1; d < order; ++d) rows_[std::size_t(d - 1)] = partials_.data() + std::ptrdiff_t((head_ + d) % order) * lanes_out_;
+    const std::int32_t* bp = f_.block_ptr();
+    const std::int32_t* li = f_.lane_index();
+    const float* x = frame_.data();
+    float* xs = scratch_.data();
+    for (int b = 0; b < f_.blocks(); ++b) {
+      const int k = bp[b + 1] - bp[b];
+      for (int s = 0; s < k; ++s) store8(xs + s * L, gather8(x, li + std::ptrdiff_t(bp[b] + s) * L));
+      const float* c = f_.older() + std::ptrdiff_t(bp[b]) * nd * L;
+      for (int d0 = 0; d0 < nd; d0 += kChunk) scatter_any(std::min(kChunk, nd - d0), c, nd, d0, xs, k, rows_.data(), b * L);
+    }
+    past_head_ = (past_head_ + 1) % nd;
+    past_.segment(Eigen::Index(past_head_) * f_.m_in(), f_.m_in()) = frame_;
+    fresh_ = std::min(fresh_ + 1, nd);
+  }
+  head_ = (head_ + 1) % order;
+  head_complete_ = fresh_ >= nd;
+  pending_ = false;
+}
+
+const float* LocalPredictor::past(int d) const noexcept {
+  const int nd = f_.order() - 1;
+  return past_.data() + std::ptrdiff_t((past_head_ - (d - 1) + nd * d) % nd) * f_.m_in();
+}
+
+void LocalPredictor::complete_head() noexcept {
+  if (head_complete_) return;
+  // Delays older than the frames entered under this filter, from the kept frames.
+  const int nd = f_.order() - 1;
+  const std::int32_t* bp = f_.block_ptr();
+  const std::int32_t* li = f_.lane_index();
+  float* row = partials_.data() + std::ptrdiff_t(head_) * lanes_out_;
+  for (int d = fresh_ + 1; d <= nd; ++d) {
+    const float* x = past(d);
+    for (int b = 0; b < f_.blocks(); ++b) {
+      v8 acc = {};
+      for (std::int32_t s = bp[b]; s < bp[b + 1]; ++s)
+        acc += load8(f_.older() + (std::ptrdiff_t(s) * nd + d - 1) * L) * gather8(x, li + std::ptrdiff_t(s) * L);
+      store8(row + b * L, load8(row + b * L) + acc);
     }
   }
-  for (int q = 1; q < NC; ++q) acc[0] += acc[q];
-  return (acc[0][0] + acc[0][1]) + (acc[0][2] + acc[0][3]);
+  head_complete_ = true;
 }
-
-float rows_dot_any(int chunks, const float* c, int stride, const float* h, std::ptrdiff_t step,
-                   const std::int32_t* idx, std::int32_t p0, std::int32_t p1) noexcept {
-  switch (chunks) {
-    case 0: return 0.f;
-    case 1: return rows_dot<1>(c, stride, h, step, idx, p0, p1);
-    case 2: return rows_dot<2>(c, stride, h, step, idx, p0, p1);
-    case 3: return rows_dot<3>(c, stride, h, step, idx, p0, p1);
-    case 4: return rows_dot<4>(c, stride, h, step, idx, p0, p1);
-    case 5: return rows_dot<5>(c, stride, h, step, idx, p0, p1);
-    case 6: return rows_dot<6>(c, stride, h, step, idx, p0, p1);
-    case 7: return rows_dot<7>(c, stride, h, step, idx, p0, p1);
-    default: return rows_dot<8>(c, stride, h, step, idx, p0, p1) +
-                    rows_dot_any(chunks - 8, c + 32, stride, h + 32, step, idx, p0, p1);
-  }
-}
-}  // namespace
 
 void LocalPredictor::compute_partial() noexcept {
   enter_pending();
-  // Rows of older() are padded to 4-float chunks with zeros; the history line read past
-  // order-1 values (at most 3 floats, into the next line or the final pad) is finite.
-  const int order = f_.order(), mo = f_.m_out(), stride = f_.older_stride();
-  const std::int32_t* ptr = f_.indptr();
-  const std::int32_t* idx = f_.indices();
-  const float* c = f_.older();
-  const float* h = hist_.data() + head_;
-  for (int k = 0; k < mo; ++k)
-    partial_[k] = rows_dot_any(stride / 4, c, stride, h, std::ptrdiff_t(2) * order, idx, ptr[k], ptr[k + 1]);
-  prepared_ = true;
+  complete_head();
 }
 
 void LocalPredictor::prepare() noexcept { compute_partial(); }
@@ -141,10 +224,9 @@ Status LocalPredictor::predict(const float* frame, std::size_t n, float* out, st
   const int m = f_.m_in(), mo = f_.m_out();
   if (!frame || !out || n != std::size_t(m) || n_out != std::size_t(mo)) return Status::size_mismatch;
   const bool bad = !all_finite(frame, n);
-  if (!prepared_) compute_partial();
-  pending_ = true;  // frame_ enters the history at prepare(): this one, or the previous again
+  compute_partial();  // a no-op after prepare()
+  pending_ = true;    // frame_ enters at prepare(): this one, or the previous again
   ++frames_;
-  prepared_ = false;
   Eigen::Map<Eigen::VectorXf> o(out, mo);
   if (bad) {
     ++bad_frames_;
@@ -154,21 +236,25 @@ Status LocalPredictor::predict(const float* frame, std::size_t n, float* out, st
   if (!ready()) {
     o = Eigen::Map<const Eigen::VectorXf>(frame, mo);
   } else {
-    const std::int32_t* ptr = f_.indptr();
-    const std::int32_t* idx = f_.indices();
+    const std::int32_t* bp = f_.block_ptr();
+    const std::int32_t* li = f_.lane_index();
     const float* c = f_.newest();
-    for (int k = 0; k < mo; ++k) {  // four independent chains: the gathers overlap
-      float a0 = 0.f, a1 = 0.f, a2 = 0.f, a3 = 0.f;
-      std::int32_t p = ptr[k];
-      const std::int32_t end = ptr[k + 1];
-      for (; p + 4 <= end; p += 4) {
-        a0 += c[p] * frame[idx[p]];
-        a1 += c[p + 1] * frame[idx[p + 1]];
-        a2 += c[p + 2] * frame[idx[p + 2]];
-        a3 += c[p + 3] * frame[idx[p + 3]];
+    const float* head = partials_.data() + std::ptrdiff_t(head_) * lanes_out_;
+    for (int b = 0; b < f_.blocks(); ++b) {  // two chains: the gathers overlap
+      v8 a0 = load8(head + b * L), a1 = {};
+      std::int32_t s = bp[b];
+      for (; s + 2 <= bp[b + 1]; s += 2) {
+        a0 += load8(c + std::ptrdiff_t(s) * L) * gather8(frame, li + std::ptrdiff_t(s) * L);
+        a1 += load8(c + std::ptrdiff_t(s + 1) * L) * gather8(frame, li + std::ptrdiff_t(s + 1) * L);
       }
-      for (; p < end; ++p) a0 += c[p] * frame[idx[p]];
-      out[k] = partial_[k] + ((a0 + a1) + (a2 + a3));
+      if (s < bp[b + 1]) a0 += load8(c + std::ptrdiff_t(s) * L) * gather8(frame, li + std::ptrdiff_t(s) * L);
+      a0 += a1;
+      if ((b + 1) * L <= mo) {
+        store8(out + b * L, a0);
+      } else {
+        store8(block_out_.data(), a0);
+        std::memcpy(out + b * L, block_out_.data(), sizeof(float) * std::size_t(mo - b * L));
+      }
     }
   }
   frame_ = Eigen::Map<const Eigen::VectorXf>(frame, m);  // after the output: off the critical path
@@ -189,25 +275,31 @@ Status LocalPredictor::fill(const float* frame, std::size_t n) noexcept {
   frame_ = Eigen::Map<const Eigen::VectorXf>(frame, f_.m_in());
   pending_ = true;
   ++frames_;
-  prepared_ = false;
   return Status::ok;
 }
 
 Status LocalPredictor::swap_filter(LocalFilterMatrix& other) noexcept {
   if (!f_.same_structure(other)) return Status::size_mismatch;
   f_.swap(other);
-  prepared_ = false;
+  // The partial sums were the old filter's: rebuild them from the kept frames, the head
+  // row now (when its frame is not pending), the others as they come to the head.
+  partials_.setZero();
+  fresh_ = 0;
+  head_complete_ = f_.order() == 1;
+  if (!pending_) complete_head();
   return Status::ok;
 }
 
 void LocalPredictor::reset() noexcept {
   frame_.setZero();
-  hist_.setZero();
-  partial_.setZero();
+  partials_.setZero();
+  past_.setZero();
   last_.setZero();
   head_ = 0;
+  past_head_ = 0;
+  fresh_ = f_.order() - 1;  // a zero history: nothing to rebuild
+  head_complete_ = true;
   pending_ = false;
-  prepared_ = false;
   frames_ = 0;
   bad_frames_ = 0;
 }

@@ -96,7 +96,63 @@ TEST_P(LocalParity, MatchesDensePredictorAndReference) {
   EXPECT_LT(worst_ref, 1e-5);
 }
 
-INSTANTIATE_TEST_SUITE_P(Orders, LocalParity, ::testing::Values(1, 2, 5, 12));
+INSTANTIATE_TEST_SUITE_P(Orders, LocalParity, ::testing::Values(1, 2, 5, 12, 15, 27));
+
+// A filter swapped mid-stream applies to every delay from the next prediction,
+// as in the dense Predictor: whether the swap comes before or after prepare(),
+// after a skipped prepare, a fill or a bad frame, and twice within order frames.
+class LocalSwapParity : public ::testing::TestWithParam<int> {};
+
+TEST_P(LocalSwapParity, MatchesDensePredictorThroughSwaps) {
+  const int order = GetParam(), m_out = 21, m_in = 25;
+  std::mt19937 rng(9 + order);
+  Local f(m_out, m_in, order, rng);
+  std::vector<Local> alts;
+  for (int i = 0; i < 2; ++i) {
+    Local g = f;
+    g.values = ref::randn(f.values.size(), rng, 0.2f);
+    for (int k = 0; k < m_out; ++k)
+      for (auto p = g.indptr[k]; p < g.indptr[k + 1]; ++p)
+        for (int d = 0; d < order; ++d)
+          g.dense[std::size_t(k) * m_in * order + std::size_t(d) * m_in + g.indices[p]] = g.values[p * order + d];
+    alts.push_back(g);
+  }
+  LocalPredictor lp(f.matrix());
+  Predictor dp(f.dense.data(), m_out, m_in, order);
+  std::vector<float> a(m_out), b(m_out);
+  double worst = 0;
+  int swaps = 0;
+  for (int t = 0; t < 300; ++t) {
+    auto w = ref::randn(m_in, rng);
+    if (t % 13 == 6) w[2] = std::numeric_limits<float>::quiet_NaN();
+    if (t % 17 == 9) {
+      ASSERT_EQ(lp.fill(w.data(), w.size()), dp.fill(w.data(), w.size()));
+    } else {
+      ASSERT_EQ(lp.predict(w.data(), w.size(), a.data(), a.size()), dp.predict(w.data(), w.size(), b.data(), b.size()));
+      worst = std::max(worst, ref::rel_err(a.data(), b.data(), m_out));
+    }
+    // Swap between predict and prepare, or after prepare, or before a skipped prepare.
+    const int phase = t % 3;
+    const bool swap_now = t % 23 == 11 || t % 23 == 11 + std::max(1, order / 2);
+    auto swap = [&] {
+      const Local& g = alts[std::size_t(swaps++ % 2)];
+      LocalFilterMatrix nl = g.matrix();
+      aopredict::FilterMatrix nd(g.dense.data(), m_out, m_in, order);
+      ASSERT_EQ(lp.swap_filter(nl), Status::ok);
+      ASSERT_EQ(dp.swap_filter(nd), Status::ok);
+    };
+    if (swap_now && phase == 0) swap();
+    if (phase != 2) {
+      lp.prepare();
+      dp.prepare();
+    }
+    if (swap_now && phase != 0) swap();
+  }
+  EXPECT_GT(swaps, 10);
+  EXPECT_LT(worst, 1e-5);
+}
+
+INSTANTIATE_TEST_SUITE_P(Orders, LocalSwapParity, ::testing::Values(1, 2, 4, 12, 15));
 
 TEST(LocalPredictor, SwapNeedsTheSameStructure) {
   std::mt19937 rng(3);

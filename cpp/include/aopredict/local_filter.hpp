@@ -1,11 +1,15 @@
 #pragma once
 // A local filter (paper §5.2) in block form: output k is predicted from its
 // neighbourhood N(k), the inputs indices[indptr[k] .. indptr[k+1]), at every
-// delay. Coefficient p (a neighbour of one output) has one value per delay;
-// they are held split as in FilterMatrix: the delay-0 values (the
-// latency-critical part) and, row-major (nnz, older_stride()), delays
-// 1..order-1, each row padded with zeros to a multiple of 4 (one SIMD load).
-// aopredict.local_form documents the same form in Python and in files.
+// delay. aopredict.local_form documents the same form in Python and in files.
+//
+// Stored for SIMD across outputs (sliced ELLPACK, 8 outputs a block): block b
+// holds outputs 8b .. 8b+7 and K_b slots, K_b its largest neighbourhood; slot
+// s of a block holds, for each of its 8 lanes (outputs), the input index and
+// the coefficients of that output's s-th neighbour (index 0 and coefficient 0
+// past a lane's own neighbours, and for lanes past m_out). The delay-0 values
+// (the latency-critical part) and delays 1..order-1 are held apart:
+// newest[(slot, lane)], older[(slot, delay-1, lane)].
 #include <cstddef>
 #include <cstdint>
 #include <vector>
@@ -18,6 +22,8 @@ namespace aopredict {
 
 class LocalFilterMatrix {
  public:
+  static constexpr int kLanes = 8;  // outputs per block
+
   // indptr: m_out+1 values from 0, non-decreasing; indices: indptr[m_out]
   // input indices, increasing within each output, below m_in; values:
   // row-major (nnz, order), values[p*order + d] for delay d. Throws
@@ -29,12 +35,15 @@ class LocalFilterMatrix {
   int m_in() const noexcept { return m_in_; }
   int order() const noexcept { return order_; }
   std::int64_t nnz() const noexcept { return std::int64_t(indices_.size()); }
-  const std::int32_t* indptr() const noexcept { return indptr_.data(); }
-  const std::int32_t* indices() const noexcept { return indices_.data(); }
-  const float* newest() const noexcept { return newest_.data(); }  // (nnz): delay 0
-  const float* older() const noexcept { return older_.data(); }    // (nnz, older_stride()) row-major
-  // Floats per row of older(): order-1 rounded up to a multiple of 4 (the rest zeros).
-  int older_stride() const noexcept { return (order_ - 1 + 3) / 4 * 4; }
+  int blocks() const noexcept { return int(block_ptr_.size()) - 1; }
+  // Slots of block b: [block_ptr()[b], block_ptr()[b+1]).
+  const std::int32_t* block_ptr() const noexcept { return block_ptr_.data(); }
+  std::int64_t slots() const noexcept { return block_ptr_.back(); }
+  const std::int32_t* lane_index() const noexcept { return lane_index_.data(); }  // (slots, kLanes)
+  const float* newest() const noexcept { return newest_.data(); }                // (slots, kLanes)
+  const float* older() const noexcept { return older_.data(); }  // (slots, order-1, kLanes)
+  // Largest K_b: the predictor's scratch size.
+  int max_slots_per_block() const noexcept { return max_k_; }
   bool same_structure(const LocalFilterMatrix& o) const noexcept {
     return m_out_ == o.m_out_ && m_in_ == o.m_in_ && order_ == o.order_ && indptr_ == o.indptr_ &&
            indices_ == o.indices_;
@@ -45,18 +54,23 @@ class LocalFilterMatrix {
   void swap(LocalFilterMatrix& o) noexcept;
 
  private:
-  std::vector<std::int32_t> indptr_, indices_;
+  std::vector<std::int32_t> indptr_, indices_;  // the block form, as given
+  std::vector<std::int32_t> block_ptr_, lane_index_;
   Eigen::VectorXf newest_, older_;
-  int m_out_, m_in_, order_;
+  int m_out_, m_in_, order_, max_k_ = 0;
 };
 
 // The predictor for a LocalFilterMatrix, with Predictor's interface and
 // latency split: predict() is the newest frame's sparse product (nnz
-// multiply-adds, gathered from the frame) plus the partial sum prepare()
-// computed; prepare() also enters the frame into the history, which is
-// held input-major (each input's last order values contiguous, twice) so
-// that each coefficient row is one short contiguous dot product. The
-// per-frame calls allocate nothing, lock nothing and never throw.
+// multiply-adds over 8 outputs at a time, the frame gathered) plus the
+// partial sum for that frame. prepare() enters the frame forward in time
+// rather than reading the history back: delay d of the new frame w(t) is
+// added to the partial sum of frame t+d, for d = 1..order-1, so that one
+// gather of w(t) serves every delay. The last order-1 frames are kept too:
+// after swap_filter(), the partial sums are rebuilt under the new filter,
+// one frame's missing delays at a time, so the new filter applies exactly
+// from the next prediction. The per-frame calls allocate nothing, lock
+// nothing and never throw.
 class LocalPredictor {
  public:
   explicit LocalPredictor(LocalFilterMatrix filter);
@@ -81,15 +95,23 @@ class LocalPredictor {
  private:
   void enter_pending() noexcept;
   void compute_partial() noexcept;
+  void complete_head() noexcept;
+  const float* past(int d) const noexcept;  // w(t+1-d) of the head frame t+1, d >= 1
 
   LocalFilterMatrix f_;
+  int lanes_out_;            // m_out rounded up to a whole block
   Eigen::VectorXf frame_;    // the newest frame entered (or held, for a bad one)
-  Eigen::VectorXf hist_;     // m_in lines of 2*order (+4 floats): line j, slots k and k+order equal
-  Eigen::VectorXf partial_;  // sum_{d>=1} F_d w(t+1-d), for the next frame
+  Eigen::VectorXf partials_; // order rows of lanes_out_: the partial sum of frames, a ring
+  Eigen::VectorXf past_;     // order-1 rows of m_in: the last frames entered, a ring
+  Eigen::VectorXf scratch_;  // one block's gathered frame values (max K_b, kLanes)
+  Eigen::VectorXf block_out_;
   Eigen::VectorXf last_;
-  int head_ = 0;             // w(t-d) of input j at hist_[j*2*order + head_ + d]
-  bool pending_ = false;     // frame_ not yet in hist_
-  bool prepared_ = false;
+  std::vector<float*> rows_; // the order partial-sum rows of one scatter, by delay
+  int head_ = 0;             // partials_ row of the next frame to predict
+  int past_head_ = 0;        // past_ row of the frame entered last
+  int fresh_ = 0;            // frames entered under this filter, at most order-1
+  bool head_complete_ = true;  // the head row holds every delay under this filter
+  bool pending_ = false;     // frame_ not yet entered
   std::uint64_t frames_ = 0;
   std::uint64_t bad_frames_ = 0;
 };
