@@ -33,6 +33,11 @@ inline v8 gather8(const float* base, const std::int32_t* idx) noexcept {
   for (int l = 0; l < L; ++l) x[l] = base[idx[l]];
   return x;
 }
+
+// A slot's 8 inputs: one load in a shifted block (consecutive inputs), else a gather.
+inline v8 inputs8(bool shifted, const float* base, const std::int32_t* idx) noexcept {
+  return shifted ? load8(base + idx[0]) : gather8(base, idx);
+}
 }  // namespace
 
 LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int64_t* indices, const float* values,
@@ -57,53 +62,75 @@ LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int6
     }
   if (!all_finite(values, std::size_t(nnz) * std::size_t(order))) refuse("values hold NaN or Inf");
 
-  // Blocks of kLanes outputs, each as many slots as its largest neighbourhood.
-  const int n_blocks = (m_out + L - 1) / L;
-  block_ptr_.assign(std::size_t(n_blocks) + 1, 0);
+  // Blocks of at most kLanes consecutive outputs, each as many slots as its largest
+  // neighbourhood. Where kLanes consecutive outputs have the same neighbourhood shifted by
+  // one input each (the interior of a row of a grid, in row order), they form a shifted
+  // block: each slot's 8 inputs are consecutive, one load instead of a gather.
+  std::vector<int> run(std::size_t(m_out), 1);  // run[k]: outputs from k on, each k's shifted
+  for (int k = m_out - 2; k >= 0; --k) {
+    const std::int32_t a = indptr_[std::size_t(k)], b = indptr_[std::size_t(k) + 1], c = indptr_[std::size_t(k) + 2];
+    bool same = c - b == b - a && b > a;
+    for (std::int32_t p = 0; same && p < b - a; ++p) same = indices_[std::size_t(b + p)] == indices_[std::size_t(a + p)] + 1;
+    if (same) run[std::size_t(k)] = run[std::size_t(k) + 1] + 1;
+  }
+  block_first_.assign(1, 0);
+  block_ptr_.assign(1, 0);
   std::int64_t slots = 0;
-  for (int b = 0; b < n_blocks; ++b) {
+  for (int k0 = 0; k0 < m_out;) {
+    int end = k0 + 1;
+    const bool shifted = run[std::size_t(k0)] >= L;
+    if (shifted)
+      end = k0 + L;
+    else  // up to kLanes outputs, stopping where a shifted block can start
+      while (end < std::min(m_out, k0 + L) && run[std::size_t(end)] < L) ++end;
     int k_b = 0;
-    for (int k = b * L; k < std::min(m_out, (b + 1) * L); ++k)
-      k_b = std::max(k_b, indptr_[std::size_t(k) + 1] - indptr_[std::size_t(k)]);
+    for (int k = k0; k < end; ++k) k_b = std::max(k_b, indptr_[std::size_t(k) + 1] - indptr_[std::size_t(k)]);
     max_k_ = std::max(max_k_, k_b);
     slots += k_b;
     if (slots * L * order > std::numeric_limits<std::int32_t>::max())
       refuse("the blocked form needs more than 2^31 values");
-    block_ptr_[std::size_t(b) + 1] = std::int32_t(slots);
+    block_first_.push_back(end);
+    block_ptr_.push_back(std::int32_t(slots));
+    shifted_.push_back(shifted);
+    k0 = end;
   }
   const int nd = order - 1;
   lane_index_.assign(std::size_t(slots) * L, 0);
   newest_ = Eigen::VectorXf::Zero(Eigen::Index(slots) * L);
   older_ = Eigen::VectorXf::Zero(Eigen::Index(slots) * L * nd);
-  for (int k = 0; k < m_out; ++k) {
-    const std::int64_t s0 = block_ptr_[std::size_t(k / L)];
-    const int lane = k % L;
-    for (std::int64_t p = indptr[k]; p < indptr[k + 1]; ++p) {
-      const std::int64_t s = s0 + (p - indptr[k]);
-      lane_index_[std::size_t(s * L + lane)] = std::int32_t(indices[p]);
-      newest_[Eigen::Index(s * L + lane)] = values[p * order];
-      for (int d = 1; d < order; ++d) older_[Eigen::Index((s * nd + d - 1) * L + lane)] = values[p * order + d];
+  for (int b = 0; b < blocks(); ++b)
+    for (int k = block_first_[std::size_t(b)]; k < block_first_[std::size_t(b) + 1]; ++k) {
+      const std::int64_t s0 = block_ptr_[std::size_t(b)];
+      const int lane = k - block_first_[std::size_t(b)];
+      for (std::int64_t p = indptr[k]; p < indptr[k + 1]; ++p) {
+        const std::int64_t s = s0 + (p - indptr[k]);
+        lane_index_[std::size_t(s * L + lane)] = std::int32_t(indices[p]);
+        newest_[Eigen::Index(s * L + lane)] = values[p * order];
+        for (int d = 1; d < order; ++d) older_[Eigen::Index((s * nd + d - 1) * L + lane)] = values[p * order + d];
+      }
     }
-  }
 }
 
 void LocalFilterMatrix::copy_values_to(float* values) const noexcept {
   const int nd = order_ - 1;
-  for (int k = 0; k < m_out_; ++k) {
-    const std::int64_t s0 = block_ptr_[std::size_t(k / L)];
-    const int lane = k % L;
-    for (std::int64_t p = indptr_[std::size_t(k)]; p < indptr_[std::size_t(k) + 1]; ++p) {
-      const std::int64_t s = s0 + (p - indptr_[std::size_t(k)]);
-      values[p * order_] = newest_[Eigen::Index(s * L + lane)];
-      for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[Eigen::Index((s * nd + d - 1) * L + lane)];
+  for (int b = 0; b < blocks(); ++b)
+    for (int k = block_first_[std::size_t(b)]; k < block_first_[std::size_t(b) + 1]; ++k) {
+      const std::int64_t s0 = block_ptr_[std::size_t(b)];
+      const int lane = k - block_first_[std::size_t(b)];
+      for (std::int64_t p = indptr_[std::size_t(k)]; p < indptr_[std::size_t(k) + 1]; ++p) {
+        const std::int64_t s = s0 + (p - indptr_[std::size_t(k)]);
+        values[p * order_] = newest_[Eigen::Index(s * L + lane)];
+        for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[Eigen::Index((s * nd + d - 1) * L + lane)];
+      }
     }
-  }
 }
 
 void LocalFilterMatrix::swap(LocalFilterMatrix& o) noexcept {
   indptr_.swap(o.indptr_);
   indices_.swap(o.indices_);
   block_ptr_.swap(o.block_ptr_);
+  block_first_.swap(o.block_first_);
+  shifted_.swap(o.shifted_);
   lane_index_.swap(o.lane_index_);
   newest_.swap(o.newest_);
   older_.swap(o.older_);
@@ -115,14 +142,13 @@ void LocalFilterMatrix::swap(LocalFilterMatrix& o) noexcept {
 
 LocalPredictor::LocalPredictor(LocalFilterMatrix filter)
     : f_(std::move(filter)),
-      lanes_out_(f_.blocks() * L),
       frame_(Eigen::VectorXf::Zero(f_.m_in())),
-      partials_(Eigen::VectorXf::Zero(Eigen::Index(f_.order()) * lanes_out_)),
+      partials_(Eigen::VectorXf::Zero(Eigen::Index(f_.order()) * f_.blocks() * L)),
       past_(Eigen::VectorXf::Zero(Eigen::Index(f_.order() - 1) * f_.m_in())),
       scratch_(Eigen::VectorXf::Zero(Eigen::Index(std::max(1, f_.max_slots_per_block())) * L)),
       block_out_(Eigen::VectorXf::Zero(L)),
       last_(Eigen::VectorXf::Zero(f_.m_out())),
-      rows_(std::size_t(f_.order()), nullptr) {
+      offs_(std::size_t(f_.order()), 0) {
   reset();
 }
 
@@ -132,7 +158,7 @@ namespace {
 // coefficient times the gathered value xs[slot]; the last delay's row is
 // assigned (it was a consumed frame's).
 template <int DC>
-void scatter_chunk(const float* c, int nd, int d0, const float* xs, int k, float* const* rows, int col) noexcept {
+void scatter_chunk(const float* c, int nd, int d0, const float* xs, int k, float* block, const int* offs) noexcept {
   v8 acc[DC] = {};
   for (int s = 0; s < k; ++s) {
     const v8 x = load8(xs + s * L);
@@ -140,25 +166,25 @@ void scatter_chunk(const float* c, int nd, int d0, const float* xs, int k, float
     for (int q = 0; q < DC; ++q) acc[q] += load8(cs + q * L) * x;
   }
   for (int q = 0; q < DC; ++q) {
-    float* r = rows[d0 + q] + col;
+    float* r = block + offs[d0 + q];
     store8(r, d0 + q == nd - 1 ? acc[q] : load8(r) + acc[q]);
   }
 }
 
-void scatter_any(int dc, const float* c, int nd, int d0, const float* xs, int k, float* const* rows, int col) noexcept {
+void scatter_any(int dc, const float* c, int nd, int d0, const float* xs, int k, float* block, const int* offs) noexcept {
   switch (dc) {
-    case 1: return scatter_chunk<1>(c, nd, d0, xs, k, rows, col);
-    case 2: return scatter_chunk<2>(c, nd, d0, xs, k, rows, col);
-    case 3: return scatter_chunk<3>(c, nd, d0, xs, k, rows, col);
-    case 4: return scatter_chunk<4>(c, nd, d0, xs, k, rows, col);
-    case 5: return scatter_chunk<5>(c, nd, d0, xs, k, rows, col);
-    case 6: return scatter_chunk<6>(c, nd, d0, xs, k, rows, col);
-    case 7: return scatter_chunk<7>(c, nd, d0, xs, k, rows, col);
-    case 8: return scatter_chunk<8>(c, nd, d0, xs, k, rows, col);
-    case 9: return scatter_chunk<9>(c, nd, d0, xs, k, rows, col);
-    case 10: return scatter_chunk<10>(c, nd, d0, xs, k, rows, col);
-    case 11: return scatter_chunk<11>(c, nd, d0, xs, k, rows, col);
-    default: return scatter_chunk<12>(c, nd, d0, xs, k, rows, col);
+    case 1: return scatter_chunk<1>(c, nd, d0, xs, k, block, offs);
+    case 2: return scatter_chunk<2>(c, nd, d0, xs, k, block, offs);
+    case 3: return scatter_chunk<3>(c, nd, d0, xs, k, block, offs);
+    case 4: return scatter_chunk<4>(c, nd, d0, xs, k, block, offs);
+    case 5: return scatter_chunk<5>(c, nd, d0, xs, k, block, offs);
+    case 6: return scatter_chunk<6>(c, nd, d0, xs, k, block, offs);
+    case 7: return scatter_chunk<7>(c, nd, d0, xs, k, block, offs);
+    case 8: return scatter_chunk<8>(c, nd, d0, xs, k, block, offs);
+    case 9: return scatter_chunk<9>(c, nd, d0, xs, k, block, offs);
+    case 10: return scatter_chunk<10>(c, nd, d0, xs, k, block, offs);
+    case 11: return scatter_chunk<11>(c, nd, d0, xs, k, block, offs);
+    default: return scatter_chunk<12>(c, nd, d0, xs, k, block, offs);
   }
 }
 constexpr int kChunk = 12;  // delays a pass: accumulators in registers
@@ -169,16 +195,18 @@ void LocalPredictor::enter_pending() noexcept {
   const int order = f_.order(), nd = order - 1;
   if (nd > 0) {
     // The head row (this frame's) is consumed: frame t's delay d joins frame t+d's row.
-    for (int d = 1; d < order; ++d) rows_[std::size_t(d - 1)] = partials_.data() + std::ptrdiff_t((head_ + d) % order) * lanes_out_;
+    for (int d = 1; d < order; ++d) offs_[std::size_t(d - 1)] = (head_ + d) % order * L;
     const std::int32_t* bp = f_.block_ptr();
     const std::int32_t* li = f_.lane_index();
     const float* x = frame_.data();
     float* xs = scratch_.data();
     for (int b = 0; b < f_.blocks(); ++b) {
       const int k = bp[b + 1] - bp[b];
-      for (int s = 0; s < k; ++s) store8(xs + s * L, gather8(x, li + std::ptrdiff_t(bp[b] + s) * L));
+      const bool sh = f_.shifted(b);
+      for (int s = 0; s < k; ++s) store8(xs + s * L, inputs8(sh, x, li + std::ptrdiff_t(bp[b] + s) * L));
       const float* c = f_.older() + std::ptrdiff_t(bp[b]) * nd * L;
-      for (int d0 = 0; d0 < nd; d0 += kChunk) scatter_any(std::min(kChunk, nd - d0), c, nd, d0, xs, k, rows_.data(), b * L);
+      for (int d0 = 0; d0 < nd; d0 += kChunk) scatter_any(std::min(kChunk, nd - d0), c, nd, d0, xs, k,
+                                                       partials_.data() + std::ptrdiff_t(b) * order * L, offs_.data());
     }
     past_head_ = (past_head_ + 1) % nd;
     past_.segment(Eigen::Index(past_head_) * f_.m_in(), f_.m_in()) = frame_;
@@ -200,14 +228,16 @@ void LocalPredictor::complete_head() noexcept {
   const int nd = f_.order() - 1;
   const std::int32_t* bp = f_.block_ptr();
   const std::int32_t* li = f_.lane_index();
-  float* row = partials_.data() + std::ptrdiff_t(head_) * lanes_out_;
+  const int order = f_.order();
   for (int d = fresh_ + 1; d <= nd; ++d) {
     const float* x = past(d);
     for (int b = 0; b < f_.blocks(); ++b) {
       v8 acc = {};
+      const bool sh = f_.shifted(b);
       for (std::int32_t s = bp[b]; s < bp[b + 1]; ++s)
-        acc += load8(f_.older() + (std::ptrdiff_t(s) * nd + d - 1) * L) * gather8(x, li + std::ptrdiff_t(s) * L);
-      store8(row + b * L, load8(row + b * L) + acc);
+        acc += load8(f_.older() + (std::ptrdiff_t(s) * nd + d - 1) * L) * inputs8(sh, x, li + std::ptrdiff_t(s) * L);
+      float* row = partials_.data() + (std::ptrdiff_t(b) * order + head_) * L;
+      store8(row, load8(row) + acc);
     }
   }
   head_complete_ = true;
@@ -239,21 +269,32 @@ Status LocalPredictor::predict(const float* frame, std::size_t n, float* out, st
     const std::int32_t* bp = f_.block_ptr();
     const std::int32_t* li = f_.lane_index();
     const float* c = f_.newest();
-    const float* head = partials_.data() + std::ptrdiff_t(head_) * lanes_out_;
-    for (int b = 0; b < f_.blocks(); ++b) {  // two chains: the gathers overlap
-      v8 a0 = load8(head + b * L), a1 = {};
+    const float* head = partials_.data() + std::ptrdiff_t(head_) * L;
+    const std::ptrdiff_t block_stride = std::ptrdiff_t(f_.order()) * L;
+    const std::int32_t* first = f_.block_first();
+    for (int b = 0; b < f_.blocks(); ++b) {  // two chains: the loads overlap
+      v8 a0 = load8(head + b * block_stride), a1 = {};
       std::int32_t s = bp[b];
-      for (; s + 2 <= bp[b + 1]; s += 2) {
-        a0 += load8(c + std::ptrdiff_t(s) * L) * gather8(frame, li + std::ptrdiff_t(s) * L);
-        a1 += load8(c + std::ptrdiff_t(s + 1) * L) * gather8(frame, li + std::ptrdiff_t(s + 1) * L);
+      const std::int32_t end = bp[b + 1];
+      if (f_.shifted(b)) {
+        for (; s + 2 <= end; s += 2) {
+          a0 += load8(c + std::ptrdiff_t(s) * L) * load8(frame + li[std::ptrdiff_t(s) * L]);
+          a1 += load8(c + std::ptrdiff_t(s + 1) * L) * load8(frame + li[std::ptrdiff_t(s + 1) * L]);
+        }
+      } else {
+        for (; s + 2 <= end; s += 2) {
+          a0 += load8(c + std::ptrdiff_t(s) * L) * gather8(frame, li + std::ptrdiff_t(s) * L);
+          a1 += load8(c + std::ptrdiff_t(s + 1) * L) * gather8(frame, li + std::ptrdiff_t(s + 1) * L);
+        }
       }
-      if (s < bp[b + 1]) a0 += load8(c + std::ptrdiff_t(s) * L) * gather8(frame, li + std::ptrdiff_t(s) * L);
+      if (s < end) a0 += load8(c + std::ptrdiff_t(s) * L) * inputs8(f_.shifted(b), frame, li + std::ptrdiff_t(s) * L);
       a0 += a1;
-      if ((b + 1) * L <= mo) {
-        store8(out + b * L, a0);
+      const int n_b = first[b + 1] - first[b];
+      if (n_b == L) {
+        store8(out + first[b], a0);
       } else {
         store8(block_out_.data(), a0);
-        std::memcpy(out + b * L, block_out_.data(), sizeof(float) * std::size_t(mo - b * L));
+        std::memcpy(out + first[b], block_out_.data(), sizeof(float) * std::size_t(n_b));
       }
     }
   }

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <limits>
 #include <stdexcept>
+#include <tuple>
 
 #include "aopredict/local_filter.hpp"
 #include "aopredict/predictor.hpp"
@@ -25,11 +26,17 @@ struct Local {
   std::vector<std::int64_t> indptr{0}, indices;
   std::vector<float> values, dense;
 
-  Local(int mo, int mi, int ord, std::mt19937& rng) : m_out(mo), m_in(mi), order(ord) {
+  // Random neighbourhoods, or (width > 0) a row-major grid of width columns,
+  // every output seeing the inputs within 2 pitches: shifted blocks in the
+  // rows' interiors (m_in = m_out then).
+  Local(int mo, int mi, int ord, std::mt19937& rng, int width = 0) : m_out(mo), m_in(mi), order(ord) {
     std::bernoulli_distribution keep(0.3);
     for (int k = 0; k < m_out; ++k) {
-      for (int j = 0; j < m_in; ++j)
-        if (j == k || keep(rng)) indices.push_back(j);
+      for (int j = 0; j < m_in; ++j) {
+        const int dx = j % std::max(width, 1) - k % std::max(width, 1);
+        const int dy = j / std::max(width, 1) - k / std::max(width, 1);
+        if (width > 0 ? dx * dx + dy * dy <= 4 : (j == k || keep(rng))) indices.push_back(j);
+      }
       indptr.push_back(std::int64_t(indices.size()));
     }
     values = ref::randn(indices.size() * order, rng, 0.2f);
@@ -44,12 +51,23 @@ struct Local {
   }
 };
 
-class LocalParity : public ::testing::TestWithParam<int> {};
+int shifted_blocks(const LocalFilterMatrix& f) {
+  int n = 0;
+  for (int b = 0; b < f.blocks(); ++b) n += f.shifted(b);
+  return n;
+}
+
+// (order, grid width: 0 for random neighbourhoods)
+class LocalParity : public ::testing::TestWithParam<std::tuple<int, int>> {};
 
 TEST_P(LocalParity, MatchesDensePredictorAndReference) {
-  const int order = GetParam(), m_out = 30, m_in = 36;
+  const auto [order, width] = GetParam();
+  const int m_out = width ? 7 * width : 30, m_in = width ? m_out : 36;
   std::mt19937 rng(77 + order);
-  Local f(m_out, m_in, order, rng);
+  Local f(m_out, m_in, order, rng, width);
+  if (width) {
+    ASSERT_GT(shifted_blocks(f.matrix()), 2 * 2);
+  }
   LocalPredictor lp(f.matrix());
   Predictor dp(f.dense.data(), m_out, m_in, order);
   ref::Reference r(f.dense, m_out, m_in, order);
@@ -96,17 +114,22 @@ TEST_P(LocalParity, MatchesDensePredictorAndReference) {
   EXPECT_LT(worst_ref, 1e-5);
 }
 
-INSTANTIATE_TEST_SUITE_P(Orders, LocalParity, ::testing::Values(1, 2, 5, 12, 15, 27));
+INSTANTIATE_TEST_SUITE_P(Orders, LocalParity,
+                         ::testing::Combine(::testing::Values(1, 2, 5, 12, 15, 27), ::testing::Values(0, 21)));
 
 // A filter swapped mid-stream applies to every delay from the next prediction,
 // as in the dense Predictor: whether the swap comes before or after prepare(),
 // after a skipped prepare, a fill or a bad frame, and twice within order frames.
-class LocalSwapParity : public ::testing::TestWithParam<int> {};
+class LocalSwapParity : public ::testing::TestWithParam<std::tuple<int, int>> {};
 
 TEST_P(LocalSwapParity, MatchesDensePredictorThroughSwaps) {
-  const int order = GetParam(), m_out = 21, m_in = 25;
+  const auto [order, width] = GetParam();
+  const int m_out = width ? 5 * width : 21, m_in = width ? m_out : 25;
   std::mt19937 rng(9 + order);
-  Local f(m_out, m_in, order, rng);
+  Local f(m_out, m_in, order, rng, width);
+  if (width) {
+    ASSERT_GT(shifted_blocks(f.matrix()), 2);
+  }
   std::vector<Local> alts;
   for (int i = 0; i < 2; ++i) {
     Local g = f;
@@ -152,7 +175,8 @@ TEST_P(LocalSwapParity, MatchesDensePredictorThroughSwaps) {
   EXPECT_LT(worst, 1e-5);
 }
 
-INSTANTIATE_TEST_SUITE_P(Orders, LocalSwapParity, ::testing::Values(1, 2, 4, 12, 15));
+INSTANTIATE_TEST_SUITE_P(Orders, LocalSwapParity,
+                         ::testing::Combine(::testing::Values(1, 2, 4, 12, 15), ::testing::Values(0, 19)));
 
 TEST(LocalPredictor, SwapNeedsTheSameStructure) {
   std::mt19937 rng(3);

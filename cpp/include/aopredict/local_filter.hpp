@@ -3,13 +3,17 @@
 // neighbourhood N(k), the inputs indices[indptr[k] .. indptr[k+1]), at every
 // delay. aopredict.local_form documents the same form in Python and in files.
 //
-// Stored for SIMD across outputs (sliced ELLPACK, 8 outputs a block): block b
-// holds outputs 8b .. 8b+7 and K_b slots, K_b its largest neighbourhood; slot
-// s of a block holds, for each of its 8 lanes (outputs), the input index and
-// the coefficients of that output's s-th neighbour (index 0 and coefficient 0
-// past a lane's own neighbours, and for lanes past m_out). The delay-0 values
-// (the latency-critical part) and delays 1..order-1 are held apart:
-// newest[(slot, lane)], older[(slot, delay-1, lane)].
+// Stored for SIMD across outputs (sliced ELLPACK): block b holds up to 8
+// consecutive outputs, block_first()[b] .. block_first()[b+1]-1, and K_b
+// slots, K_b its largest neighbourhood; slot s of a block holds, for each of
+// its 8 lanes (outputs), the input index and the coefficients of that
+// output's s-th neighbour (index 0 and coefficient 0 past a lane's own
+// neighbours, and for unused lanes). A block is "shifted" when its 8 outputs
+// have the same neighbourhood shifted by one input each (a grid row's
+// interior, in row order): each slot's inputs are then consecutive, read by
+// one load. Blocks are cut so that shifted ones can start where they may.
+// The delay-0 values (the latency-critical part) and delays 1..order-1 are
+// held apart: newest[(slot, lane)], older[(slot, delay-1, lane)].
 #include <cstddef>
 #include <cstdint>
 #include <vector>
@@ -36,6 +40,9 @@ class LocalFilterMatrix {
   int order() const noexcept { return order_; }
   std::int64_t nnz() const noexcept { return std::int64_t(indices_.size()); }
   int blocks() const noexcept { return int(block_ptr_.size()) - 1; }
+  // Outputs of block b: [block_first()[b], block_first()[b+1]).
+  const std::int32_t* block_first() const noexcept { return block_first_.data(); }
+  bool shifted(int b) const noexcept { return shifted_[std::size_t(b)] != 0; }
   // Slots of block b: [block_ptr()[b], block_ptr()[b+1]).
   const std::int32_t* block_ptr() const noexcept { return block_ptr_.data(); }
   std::int64_t slots() const noexcept { return block_ptr_.back(); }
@@ -55,7 +62,8 @@ class LocalFilterMatrix {
 
  private:
   std::vector<std::int32_t> indptr_, indices_;  // the block form, as given
-  std::vector<std::int32_t> block_ptr_, lane_index_;
+  std::vector<std::int32_t> block_ptr_, block_first_, lane_index_;
+  std::vector<std::uint8_t> shifted_;
   Eigen::VectorXf newest_, older_;
   int m_out_, m_in_, order_, max_k_ = 0;
 };
@@ -99,15 +107,14 @@ class LocalPredictor {
   const float* past(int d) const noexcept;  // w(t+1-d) of the head frame t+1, d >= 1
 
   LocalFilterMatrix f_;
-  int lanes_out_;            // m_out rounded up to a whole block
   Eigen::VectorXf frame_;    // the newest frame entered (or held, for a bad one)
-  Eigen::VectorXf partials_; // order rows of lanes_out_: the partial sum of frames, a ring
+  Eigen::VectorXf partials_; // (block, ring row, lane): partial sums of the next frames
   Eigen::VectorXf past_;     // order-1 rows of m_in: the last frames entered, a ring
   Eigen::VectorXf scratch_;  // one block's gathered frame values (max K_b, kLanes)
   Eigen::VectorXf block_out_;
   Eigen::VectorXf last_;
-  std::vector<float*> rows_; // the order partial-sum rows of one scatter, by delay
-  int head_ = 0;             // partials_ row of the next frame to predict
+  std::vector<int> offs_;    // ring row (times kLanes) of each delay, for one scatter
+  int head_ = 0;             // ring row of the next frame to predict
   int past_head_ = 0;        // past_ row of the frame entered last
   int fresh_ = 0;            // frames entered under this filter, at most order-1
   bool head_complete_ = true;  // the head row holds every delay under this filter
