@@ -74,8 +74,11 @@ def report(result: dict, commit: str) -> str:
     names = {"fit_s": "fit wall time [s]", "fit_peak_rss_mb": "fit peak RSS, all processes [MB]",
              "predict_p50_us": "newest-frame critical path p50 [µs]",
              "frame_cost_us": "full per-frame cost p50 [µs]",
-             "memory_floor_us": "memory floor of the coefficients [µs]"}
+             "memory_floor_us": "memory floor of the coefficients [µs]",
+             "swap_frame_us": "swap_filter() and the next frame, p50 [µs]"}
     for key, name in names.items():
+        if key not in result:  # a result written before the key existed
+            continue
         s = result[key]
         target = ""
         if key in TARGETS:

@@ -211,6 +211,7 @@ py::dict times_dict(const aopredict::PredictorTimes& r) {
   d["frame_us"] = py::array(py::cast(r.frame_us));
   d["memory_floor_us"] = py::array(py::cast(r.memory_floor_us));
   d["hot_f0_us"] = py::array(py::cast(r.hot_f0_us));
+  d["swap_us"] = py::array(py::cast(r.swap_us));
   return d;
 }
 

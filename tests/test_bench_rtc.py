@@ -49,6 +49,7 @@ def _ours(loops_before):
 
 def test_quick_json(capsys, tmp_path):
     before = set(os.listdir("/dev/shm"))
+    children = set(_children_of(os.getpid()))  # e.g. multiprocessing's helpers, from other tests
     png = tmp_path / "lat.png"
     result = bench.main(["--quick", "--json", "--n-wfs", "16", "--order", "2",
                          "--frames", "2000", "--png", str(png)])
@@ -65,7 +66,7 @@ def test_quick_json(capsys, tmp_path):
     assert d["machine"]["cores"] >= 1
     assert png.stat().st_size > 0
     assert _ours(before) == []
-    assert _children_of(os.getpid()) == []
+    assert set(_children_of(os.getpid())) - children == set()
 
 
 def test_histogram_png(tmp_path):
@@ -91,6 +92,7 @@ def test_soak_short():
     RSS here is VmRSS with the daemon's memory locked (mlockall, MCL_FUTURE): every heap page
     it ever touches counts at once. Where mlockall is refused (the daemon warns), its shm
     rings fault in on first write and VmRSS grows for a while without any leak."""
+    children = set(_children_of(os.getpid()))
     s = bench.soak(duration_s=3, n_wfs=16, order=2, rss_period_s=0.25)
     assert s["frames"] == 3000 and s["daemon_exit_code"] == 0
     assert s["published"] >= 1 and s["swaps"] >= 1 and s["rejects"] == 0
@@ -106,4 +108,4 @@ def test_soak_short():
     assert slope < 1024 and growth < 0.01, (
         f"RSS slope {slope:.0f} kB/min, growth {100 * growth:.2f} % over {s['duration_s']} s: {samples}")
     assert not [n for n in os.listdir("/dev/shm") if n.startswith(f"aopredict.soak{os.getpid()}-")]
-    assert _children_of(os.getpid()) == []
+    assert set(_children_of(os.getpid())) - children == set()

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <functional>
 #include <limits>
 #include <stdexcept>
 #include <string>
@@ -148,7 +149,8 @@ LocalPredictor::LocalPredictor(LocalFilterMatrix filter)
       scratch_(Eigen::VectorXf::Zero(Eigen::Index(std::max(1, f_.max_slots_per_block())) * L)),
       block_out_(Eigen::VectorXf::Zero(L)),
       last_(Eigen::VectorXf::Zero(f_.m_out())),
-      offs_(std::size_t(f_.order()), 0) {
+      offs_(std::size_t(f_.order()), 0),
+      pasts_(std::size_t(f_.order()) + 1, nullptr) {
   reset();
 }
 
@@ -217,28 +219,33 @@ void LocalPredictor::enter_pending() noexcept {
   pending_ = false;
 }
 
-const float* LocalPredictor::past(int d) const noexcept {
-  const int nd = f_.order() - 1;
-  return past_.data() + std::ptrdiff_t((past_head_ - (d - 1) + nd * d) % nd) * f_.m_in();
-}
-
 void LocalPredictor::complete_head() noexcept {
   if (head_complete_) return;
-  // Delays older than the frames entered under this filter, from the kept frames.
-  const int nd = f_.order() - 1;
+  // Delays older than the frames entered under this filter, from the kept frames; block by
+  // block, so that each block's coefficients are read from memory once for all delays.
+  const int order = f_.order(), nd = order - 1;
   const std::int32_t* bp = f_.block_ptr();
   const std::int32_t* li = f_.lane_index();
-  const int order = f_.order();
-  for (int d = fresh_ + 1; d <= nd; ++d) {
-    const float* x = past(d);
-    for (int b = 0; b < f_.blocks(); ++b) {
-      v8 acc = {};
-      const bool sh = f_.shifted(b);
-      for (std::int32_t s = bp[b]; s < bp[b + 1]; ++s)
-        acc += load8(f_.older() + (std::ptrdiff_t(s) * nd + d - 1) * L) * inputs8(sh, x, li + std::ptrdiff_t(s) * L);
-      float* row = partials_.data() + (std::ptrdiff_t(b) * order + head_) * L;
-      store8(row, load8(row) + acc);
+  const float* c = f_.older();
+  const float** past = pasts_.data();  // past[d]: w(t+1-d), the head frame being t+1
+  for (int d = 1; d <= nd; ++d) past[d] = past_.data() + std::ptrdiff_t((past_head_ - (d - 1) + nd) % nd) * f_.m_in();
+  for (int b = 0; b < f_.blocks(); ++b) {
+    const bool sh = f_.shifted(b);
+    v8 a0 = {}, a1 = {}, a2 = {}, a3 = {};  // independent chains
+    for (std::int32_t s = bp[b]; s < bp[b + 1]; ++s) {  // the coefficients in memory order
+      const std::int32_t* idx = li + std::ptrdiff_t(s) * L;
+      const float* cs = c + std::ptrdiff_t(s) * nd * L;
+      int d = fresh_ + 1;
+      for (; d + 3 <= nd; d += 4) {
+        a0 += load8(cs + (d - 1) * L) * inputs8(sh, past[d], idx);
+        a1 += load8(cs + d * L) * inputs8(sh, past[d + 1], idx);
+        a2 += load8(cs + (d + 1) * L) * inputs8(sh, past[d + 2], idx);
+        a3 += load8(cs + (d + 2) * L) * inputs8(sh, past[d + 3], idx);
+      }
+      for (; d <= nd; ++d) a0 += load8(cs + (d - 1) * L) * inputs8(sh, past[d], idx);
     }
+    float* row = partials_.data() + (std::ptrdiff_t(b) * order + head_) * L;
+    store8(row, load8(row) + ((a0 + a1) + (a2 + a3)));
   }
   head_complete_ = true;
 }
@@ -262,6 +269,14 @@ Status LocalPredictor::predict(const float* frame, std::size_t n, float* out, st
     ++bad_frames_;
     o = last_;
     return Status::bad_frame;
+  }
+  // The frame is read after outputs are written: where out overlaps it (in place), read a
+  // copy; else copy it after the outputs, off the critical path.
+  const std::less<const float*> before;  // a total order, for unrelated arrays too
+  const bool overlap = before(out, frame + m) && before(frame, out + mo);
+  if (overlap) {
+    frame_ = Eigen::Map<const Eigen::VectorXf>(frame, m);
+    frame = frame_.data();
   }
   if (!ready()) {
     o = Eigen::Map<const Eigen::VectorXf>(frame, mo);
@@ -298,7 +313,7 @@ Status LocalPredictor::predict(const float* frame, std::size_t n, float* out, st
       }
     }
   }
-  frame_ = Eigen::Map<const Eigen::VectorXf>(frame, m);  // after the output: off the critical path
+  if (!overlap) frame_ = Eigen::Map<const Eigen::VectorXf>(frame, m);
   last_ = o;
   return Status::ok;
 }

@@ -26,13 +26,16 @@ struct Local {
   std::vector<std::int64_t> indptr{0}, indices;
   std::vector<float> values, dense;
 
-  // Random neighbourhoods, or (width > 0) a row-major grid of width columns,
-  // every output seeing the inputs within 2 pitches: shifted blocks in the
-  // rows' interiors (m_in = m_out then).
+  // Random neighbourhoods (outputs 16..23, a whole block, and every k % 9 == 4
+  // seeing nothing), or (width > 0) a row-major grid of width columns over
+  // the m_in inputs, output k at input k's place, seeing the inputs within 2
+  // pitches: shifted blocks in the rows' interiors, and with m_in > m_out the
+  // last rows' shifted loads reach the extra inputs.
   Local(int mo, int mi, int ord, std::mt19937& rng, int width = 0) : m_out(mo), m_in(mi), order(ord) {
     std::bernoulli_distribution keep(0.3);
     for (int k = 0; k < m_out; ++k) {
-      for (int j = 0; j < m_in; ++j) {
+      const bool empty = width == 0 && ((k >= 16 && k < 24) || k % 9 == 4);
+      for (int j = 0; j < m_in && !empty; ++j) {
         const int dx = j % std::max(width, 1) - k % std::max(width, 1);
         const int dy = j / std::max(width, 1) - k / std::max(width, 1);
         if (width > 0 ? dx * dx + dy * dy <= 4 : (j == k || keep(rng))) indices.push_back(j);
@@ -51,6 +54,16 @@ struct Local {
   }
 };
 
+// Largest error of any one output, relative to the largest reference value.
+double max_err(const float* a, const float* b, int n) {
+  double e = 0, scale = 1e-3;
+  for (int i = 0; i < n; ++i) {
+    e = std::max(e, std::abs(double(a[i]) - double(b[i])));
+    scale = std::max(scale, std::abs(double(b[i])));
+  }
+  return e / scale;
+}
+
 int shifted_blocks(const LocalFilterMatrix& f) {
   int n = 0;
   for (int b = 0; b < f.blocks(); ++b) n += f.shifted(b);
@@ -62,7 +75,7 @@ class LocalParity : public ::testing::TestWithParam<std::tuple<int, int>> {};
 
 TEST_P(LocalParity, MatchesDensePredictorAndReference) {
   const auto [order, width] = GetParam();
-  const int m_out = width ? 7 * width : 30, m_in = width ? m_out : 36;
+  const int m_out = width ? 7 * width : 30, m_in = width ? 9 * width : 36;
   std::mt19937 rng(77 + order);
   Local f(m_out, m_in, order, rng, width);
   if (width) {
@@ -94,7 +107,7 @@ TEST_P(LocalParity, MatchesDensePredictorAndReference) {
     ASSERT_EQ(sa, sb) << "t=" << t;
     ASSERT_EQ(lp.frames(), dp.frames());
     ASSERT_EQ(lp.ready(), dp.ready());
-    worst = std::max(worst, ref::rel_err(a.data(), b.data(), m_out));
+    worst = std::max(worst, max_err(a.data(), b.data(), m_out));
   }
   EXPECT_LT(worst, 1e-5);
   EXPECT_EQ(lp.bad_frames(), dp.bad_frames());
@@ -115,16 +128,17 @@ TEST_P(LocalParity, MatchesDensePredictorAndReference) {
 }
 
 INSTANTIATE_TEST_SUITE_P(Orders, LocalParity,
-                         ::testing::Combine(::testing::Values(1, 2, 5, 12, 15, 27), ::testing::Values(0, 21)));
+                         ::testing::Combine(::testing::Values(1, 2, 5, 12, 13, 14, 25, 27), ::testing::Values(0, 21)));
 
 // A filter swapped mid-stream applies to every delay from the next prediction,
 // as in the dense Predictor: whether the swap comes before or after prepare(),
-// after a skipped prepare, a fill or a bad frame, and twice within order frames.
+// after a skipped prepare, a fill or a bad frame, before the first frame, just
+// after reset(), twice with no frame between, and twice within order frames.
 class LocalSwapParity : public ::testing::TestWithParam<std::tuple<int, int>> {};
 
 TEST_P(LocalSwapParity, MatchesDensePredictorThroughSwaps) {
   const auto [order, width] = GetParam();
-  const int m_out = width ? 5 * width : 21, m_in = width ? m_out : 25;
+  const int m_out = width ? 5 * width : 30, m_in = width ? 6 * width : 34;
   std::mt19937 rng(9 + order);
   Local f(m_out, m_in, order, rng, width);
   if (width) {
@@ -145,38 +159,67 @@ TEST_P(LocalSwapParity, MatchesDensePredictorThroughSwaps) {
   std::vector<float> a(m_out), b(m_out);
   double worst = 0;
   int swaps = 0;
-  for (int t = 0; t < 300; ++t) {
+  auto swap = [&] {
+    const Local& g = alts[std::size_t(swaps++ % 2)];
+    LocalFilterMatrix nl = g.matrix();
+    aopredict::FilterMatrix nd(g.dense.data(), m_out, m_in, order);
+    ASSERT_EQ(lp.swap_filter(nl), Status::ok);
+    ASSERT_EQ(dp.swap_filter(nd), Status::ok);
+  };
+  swap();  // before any frame
+  for (int t = 0; t < 320; ++t) {
+    if (t == 150) {  // reset, then swap at once
+      lp.reset();
+      dp.reset();
+      swap();
+    }
     auto w = ref::randn(m_in, rng);
     if (t % 13 == 6) w[2] = std::numeric_limits<float>::quiet_NaN();
-    if (t % 17 == 9) {
+    const bool fill = t % 17 == 9 || (t >= 200 && t < 200 + order + 2);  // and a run of fills
+    if (fill) {
       ASSERT_EQ(lp.fill(w.data(), w.size()), dp.fill(w.data(), w.size()));
     } else {
       ASSERT_EQ(lp.predict(w.data(), w.size(), a.data(), a.size()), dp.predict(w.data(), w.size(), b.data(), b.size()));
-      worst = std::max(worst, ref::rel_err(a.data(), b.data(), m_out));
+      worst = std::max(worst, max_err(a.data(), b.data(), m_out));
     }
     // Swap between predict and prepare, or after prepare, or before a skipped prepare.
     const int phase = t % 3;
-    const bool swap_now = t % 23 == 11 || t % 23 == 11 + std::max(1, order / 2);
-    auto swap = [&] {
-      const Local& g = alts[std::size_t(swaps++ % 2)];
-      LocalFilterMatrix nl = g.matrix();
-      aopredict::FilterMatrix nd(g.dense.data(), m_out, m_in, order);
-      ASSERT_EQ(lp.swap_filter(nl), Status::ok);
-      ASSERT_EQ(dp.swap_filter(nd), Status::ok);
-    };
+    const bool swap_now = t % 23 == 11 || t % 23 == 11 + std::max(1, order / 2) || t == 201;
     if (swap_now && phase == 0) swap();
     if (phase != 2) {
       lp.prepare();
       dp.prepare();
     }
     if (swap_now && phase != 0) swap();
+    if (t % 29 == 20) {  // twice, no frame between
+      swap();
+      swap();
+    }
   }
-  EXPECT_GT(swaps, 10);
+  EXPECT_GT(swaps, 20);
   EXPECT_LT(worst, 1e-5);
 }
 
 INSTANTIATE_TEST_SUITE_P(Orders, LocalSwapParity,
-                         ::testing::Combine(::testing::Values(1, 2, 4, 12, 15), ::testing::Values(0, 19)));
+                         ::testing::Combine(::testing::Values(1, 2, 4, 12, 13, 14, 25), ::testing::Values(0, 19)));
+
+// out may be the frame itself, as for the dense Predictor (the frame is read before
+// any output is written).
+TEST(LocalPredictor, InPlaceMatchesDense) {
+  const int order = 6, width = 17, m = 6 * width;
+  std::mt19937 rng(12);
+  Local f(m, m, order, rng, width);
+  LocalPredictor lp(f.matrix());
+  Predictor dp(f.dense.data(), m, m, order);
+  double worst = 0;
+  for (int t = 0; t < 60; ++t) {
+    auto a = ref::randn(m, rng);
+    auto b = a;
+    ASSERT_EQ(lp.push(a.data(), m, a.data(), m), dp.push(b.data(), m, b.data(), m));
+    worst = std::max(worst, max_err(a.data(), b.data(), m));
+  }
+  EXPECT_LT(worst, 1e-5);
+}
 
 TEST(LocalPredictor, SwapNeedsTheSameStructure) {
   std::mt19937 rng(3);

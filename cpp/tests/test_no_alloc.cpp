@@ -184,8 +184,9 @@ TEST(NoAlloc, PerFramePathAllocatesNothing) {
       statuses[int(pol_id.push(fr.data(), m_out, u.data(), m_out, w.data(), m_out))]++;
       statuses[int(pol_im.push(fr.data(), m_out, u.data(), n_act, w.data(), m_out))]++;
       statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;
-      if (t == T / 2) statuses[int(pred.swap_filter(next))]++;
+      if (t == T / 2) statuses[int(pred.swap_filter(next))]++;  // a frame pending
       pred.prepare();
+      if (t == T / 4) statuses[int(pred.swap_filter(next))]++;  // none pending: rebuilt now
       statuses[int(pred.push(fr.data(), m_in, out.data(), m_out))]++;
       statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;  // prepare skipped
       statuses[int(pred1.push(fr.data(), m_in, out.data(), m_out))]++;
@@ -198,7 +199,7 @@ TEST(NoAlloc, PerFramePathAllocatesNothing) {
 
 // A local filter's predictor: predict, prepare, push, fill, swap, bad frames, reset.
 TEST(NoAlloc, LocalPredictorAllocatesNothing) {
-  const int m_out = 50, m_in = 50, order = 5, T = 2000;
+  const int m_out = 50, m_in = 50, order = 14, T = 2000;  // two chunks of delays
   std::mt19937 rng(4);
   std::vector<std::int64_t> indptr{0}, indices;
   for (int k = 0; k < m_out; ++k) {  // a 1-D chain: neighbours k-2 .. k+2
@@ -218,8 +219,9 @@ TEST(NoAlloc, LocalPredictorAllocatesNothing) {
     for (int t = 0; t < T; ++t) {
       const auto& fr = frames[t % frames.size()];
       statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;
-      if (t == T / 2) statuses[int(pred.swap_filter(next))]++;
+      if (t == T / 2) statuses[int(pred.swap_filter(next))]++;  // a frame pending
       pred.prepare();
+      if (t == T / 4) statuses[int(pred.swap_filter(next))]++;  // none pending: rebuilt now
       statuses[int(pred.push(fr.data(), m_in, out.data(), m_out))]++;
       statuses[int(pred.fill(fr.data(), m_in))]++;
       statuses[int(pred.predict(fr.data(), m_in, out.data(), m_out))]++;  // prepare skipped

@@ -96,6 +96,7 @@ def fit_child(path: str, positions: str, workers: int) -> dict:
         "predict_p50_us": float(np.percentile(times["predict_us"], 50)),
         "frame_cost_us": float(np.percentile(times["frame_us"], 50)),
         "memory_floor_us": float(np.percentile(times["memory_floor_us"], 50)),
+        "swap_frame_us": float(np.percentile(times["swap_us"], 50)),
         "coefficient_mb": values.nbytes / 2**20,
     }
 
@@ -128,7 +129,8 @@ def scale(quick: bool = False, repeats: int = 1, workdir=None, progress=print) -
                      f"frame {runs[nominal][0]['frame_cost_us']:.0f} µs")
             path.unlink()
     main = runs[target]
-    keys = ("fit_s", "fit_peak_rss_mb", "predict_p50_us", "frame_cost_us", "memory_floor_us")
+    keys = ("fit_s", "fit_peak_rss_mb", "predict_p50_us", "frame_cost_us", "memory_floor_us",
+            "swap_frame_us")
     out = {"m": main[0]["m"], "order": ORDER, "lag": LAG, "train_s": n_frames / RATE_HZ,
            "neighbours_mean": main[0]["neighbours_mean"], "dask_workers": WORKERS}
     out.update({k: min_median_max([r[k] for r in main]) for k in keys})

@@ -104,7 +104,6 @@ class LocalPredictor {
   void enter_pending() noexcept;
   void compute_partial() noexcept;
   void complete_head() noexcept;
-  const float* past(int d) const noexcept;  // w(t+1-d) of the head frame t+1, d >= 1
 
   LocalFilterMatrix f_;
   Eigen::VectorXf frame_;    // the newest frame entered (or held, for a bad one)
@@ -114,6 +113,7 @@ class LocalPredictor {
   Eigen::VectorXf block_out_;
   Eigen::VectorXf last_;
   std::vector<int> offs_;    // ring row (times kLanes) of each delay, for one scatter
+  std::vector<const float*> pasts_;  // kept frame of each delay, for one rebuild
   int head_ = 0;             // ring row of the next frame to predict
   int past_head_ = 0;        // past_ row of the frame entered last
   int fresh_ = 0;            // frames entered under this filter, at most order-1

@@ -14,6 +14,7 @@ struct PredictorTimes {
   std::vector<double> frame_us;        // push(): the full per-frame cost
   std::vector<double> memory_floor_us; // one read pass over the filter matrix
   std::vector<double> hot_f0_us;       // the F_0 product with F_0 in cache
+  std::vector<double> swap_us;         // swap_filter() then the next push(), after a prepare()
 };
 
 // Time n_frames frames of each kind on the predictor (which is reset first).
