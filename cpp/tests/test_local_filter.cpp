@@ -8,6 +8,7 @@
 #include <limits>
 #include <stdexcept>
 #include <tuple>
+#include <utility>
 
 #include "aopredict/local_filter.hpp"
 #include "aopredict/predictor.hpp"
@@ -42,7 +43,11 @@ struct Local {
       }
       indptr.push_back(std::int64_t(indices.size()));
     }
-    values = ref::randn(indices.size() * order, rng, 0.2f);
+    set_values(ref::randn(indices.size() * order, rng, 0.2f));
+  }
+  // New values on the same structure, and their dense equivalent.
+  void set_values(std::vector<float> v) {
+    values = std::move(v);
     dense.assign(std::size_t(m_out) * m_in * order, 0.f);
     for (int k = 0; k < m_out; ++k)
       for (auto p = indptr[k]; p < indptr[k + 1]; ++p)
@@ -70,17 +75,23 @@ int shifted_blocks(const LocalFilterMatrix& f) {
   return n;
 }
 
+// A random case (m_out, m_in) or, for width > 0, a grid of rows_out rows of
+// outputs over rows_in rows of inputs, with at least min_shifted shifted blocks.
+Local parity_case(int order, int width, int rows_out, int rows_in, int m_out, int m_in, std::mt19937& rng,
+                  int min_shifted) {
+  Local f(width ? rows_out * width : m_out, width ? rows_in * width : m_in, order, rng, width);
+  EXPECT_TRUE(width == 0 || shifted_blocks(f.matrix()) > min_shifted);
+  return f;
+}
+
 // (order, grid width: 0 for random neighbourhoods)
 class LocalParity : public ::testing::TestWithParam<std::tuple<int, int>> {};
 
 TEST_P(LocalParity, MatchesDensePredictorAndReference) {
   const auto [order, width] = GetParam();
-  const int m_out = width ? 7 * width : 30, m_in = width ? 9 * width : 36;
   std::mt19937 rng(77 + order);
-  Local f(m_out, m_in, order, rng, width);
-  if (width) {
-    ASSERT_GT(shifted_blocks(f.matrix()), 2 * 2);
-  }
+  const Local f = parity_case(order, width, 7, 9, 30, 36, rng, 4);
+  const int m_out = f.m_out, m_in = f.m_in;
   LocalPredictor lp(f.matrix());
   Predictor dp(f.dense.data(), m_out, m_in, order);
   ref::Reference r(f.dense, m_out, m_in, order);
@@ -138,20 +149,13 @@ class LocalSwapParity : public ::testing::TestWithParam<std::tuple<int, int>> {}
 
 TEST_P(LocalSwapParity, MatchesDensePredictorThroughSwaps) {
   const auto [order, width] = GetParam();
-  const int m_out = width ? 5 * width : 30, m_in = width ? 6 * width : 34;
   std::mt19937 rng(9 + order);
-  Local f(m_out, m_in, order, rng, width);
-  if (width) {
-    ASSERT_GT(shifted_blocks(f.matrix()), 2);
-  }
+  const Local f = parity_case(order, width, 5, 6, 30, 34, rng, 2);
+  const int m_out = f.m_out, m_in = f.m_in;
   std::vector<Local> alts;
   for (int i = 0; i < 2; ++i) {
     Local g = f;
-    g.values = ref::randn(f.values.size(), rng, 0.2f);
-    for (int k = 0; k < m_out; ++k)
-      for (auto p = g.indptr[k]; p < g.indptr[k + 1]; ++p)
-        for (int d = 0; d < order; ++d)
-          g.dense[std::size_t(k) * m_in * order + std::size_t(d) * m_in + g.indices[p]] = g.values[p * order + d];
+    g.set_values(ref::randn(f.values.size(), rng, 0.2f));
     alts.push_back(g);
   }
   LocalPredictor lp(f.matrix());
@@ -226,7 +230,7 @@ TEST(LocalPredictor, SwapNeedsTheSameStructure) {
   Local f(20, 20, 4, rng), g(20, 20, 4, rng);
   LocalPredictor lp(f.matrix());
   Local same = f;
-  same.values = ref::randn(f.values.size(), rng, 0.2f);
+  same.set_values(ref::randn(f.values.size(), rng, 0.2f));
   LocalFilterMatrix other = g.matrix();
   EXPECT_EQ(lp.swap_filter(other), Status::size_mismatch);
   LocalFilterMatrix next = same.matrix();
