@@ -41,6 +41,16 @@ inline v8 inputs8(bool shifted, const float* base, const std::int32_t* idx) noex
 }
 }  // namespace
 
+template <class F>
+void LocalFilterMatrix::for_each_coefficient(F f) const {
+  for (int b = 0; b < blocks(); ++b)
+    for (int k = block_first_[std::size_t(b)]; k < block_first_[std::size_t(b) + 1]; ++k) {
+      const std::int64_t s0 = block_ptr_[std::size_t(b)] - std::int64_t(indptr_[std::size_t(k)]);
+      const int lane = k - block_first_[std::size_t(b)];
+      for (std::int64_t p = indptr_[std::size_t(k)]; p < indptr_[std::size_t(k) + 1]; ++p) f(p, (s0 + p) * L + lane);
+    }
+}
+
 LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int64_t* indices, const float* values,
                                      int m_out, int m_in, int order)
     : m_out_(m_out), m_in_(m_in), order_(order) {
@@ -99,31 +109,19 @@ LocalFilterMatrix::LocalFilterMatrix(const std::int64_t* indptr, const std::int6
   lane_index_.assign(std::size_t(slots) * L, 0);
   newest_ = Eigen::VectorXf::Zero(Eigen::Index(slots) * L);
   older_ = Eigen::VectorXf::Zero(Eigen::Index(slots) * L * nd);
-  for (int b = 0; b < blocks(); ++b)
-    for (int k = block_first_[std::size_t(b)]; k < block_first_[std::size_t(b) + 1]; ++k) {
-      const std::int64_t s0 = block_ptr_[std::size_t(b)];
-      const int lane = k - block_first_[std::size_t(b)];
-      for (std::int64_t p = indptr[k]; p < indptr[k + 1]; ++p) {
-        const std::int64_t s = s0 + (p - indptr[k]);
-        lane_index_[std::size_t(s * L + lane)] = std::int32_t(indices[p]);
-        newest_[Eigen::Index(s * L + lane)] = values[p * order];
-        for (int d = 1; d < order; ++d) older_[Eigen::Index((s * nd + d - 1) * L + lane)] = values[p * order + d];
-      }
-    }
+  for_each_coefficient([&](std::int64_t p, std::int64_t at) {
+    lane_index_[std::size_t(at)] = indices_[std::size_t(p)];
+    newest_[Eigen::Index(at)] = values[p * order];
+    for (int d = 1; d < order; ++d) older_[Eigen::Index((at / L * nd + d - 1) * L + at % L)] = values[p * order + d];
+  });
 }
 
 void LocalFilterMatrix::copy_values_to(float* values) const noexcept {
   const int nd = order_ - 1;
-  for (int b = 0; b < blocks(); ++b)
-    for (int k = block_first_[std::size_t(b)]; k < block_first_[std::size_t(b) + 1]; ++k) {
-      const std::int64_t s0 = block_ptr_[std::size_t(b)];
-      const int lane = k - block_first_[std::size_t(b)];
-      for (std::int64_t p = indptr_[std::size_t(k)]; p < indptr_[std::size_t(k) + 1]; ++p) {
-        const std::int64_t s = s0 + (p - indptr_[std::size_t(k)]);
-        values[p * order_] = newest_[Eigen::Index(s * L + lane)];
-        for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[Eigen::Index((s * nd + d - 1) * L + lane)];
-      }
-    }
+  for_each_coefficient([&](std::int64_t p, std::int64_t at) {
+    values[p * order_] = newest_[Eigen::Index(at)];
+    for (int d = 1; d < order_; ++d) values[p * order_ + d] = older_[Eigen::Index((at / L * nd + d - 1) * L + at % L)];
+  });
 }
 
 void LocalFilterMatrix::swap(LocalFilterMatrix& o) noexcept {
@@ -156,9 +154,9 @@ LocalPredictor::LocalPredictor(LocalFilterMatrix filter)
 
 namespace {
 // For delays d0 .. d0+DC-1 (0-based among the order-1 older delays, nd of
-// them): rows[d] of one block (col) += sum over its K slots of the older
-// coefficient times the gathered value xs[slot]; the last delay's row is
-// assigned (it was a consumed frame's).
+// them): the ring row block + offs[d] of one block += sum over its k slots of
+// the older coefficient times the gathered value xs[slot]; the last delay's
+// row is assigned (it was a consumed frame's).
 template <int DC>
 void scatter_chunk(const float* c, int nd, int d0, const float* xs, int k, float* block, const int* offs) noexcept {
   v8 acc[DC] = {};

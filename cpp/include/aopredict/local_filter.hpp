@@ -45,7 +45,6 @@ class LocalFilterMatrix {
   bool shifted(int b) const noexcept { return shifted_[std::size_t(b)] != 0; }
   // Slots of block b: [block_ptr()[b], block_ptr()[b+1]).
   const std::int32_t* block_ptr() const noexcept { return block_ptr_.data(); }
-  std::int64_t slots() const noexcept { return block_ptr_.back(); }
   const std::int32_t* lane_index() const noexcept { return lane_index_.data(); }  // (slots, kLanes)
   const float* newest() const noexcept { return newest_.data(); }                // (slots, kLanes)
   const float* older() const noexcept { return older_.data(); }  // (slots, order-1, kLanes)
@@ -61,6 +60,10 @@ class LocalFilterMatrix {
   void swap(LocalFilterMatrix& o) noexcept;
 
  private:
+  // f(p, at) for every coefficient p of the block form: at = slot * kLanes + lane.
+  template <class F>
+  void for_each_coefficient(F f) const;
+
   std::vector<std::int32_t> indptr_, indices_;  // the block form, as given
   std::vector<std::int32_t> block_ptr_, block_first_, lane_index_;
   std::vector<std::uint8_t> shifted_;
