@@ -35,7 +35,23 @@ float read_pass(const float* p, std::size_t n) noexcept {
   return r;
 }
 
-// predict/prepare and push timings, shared by both kinds of predictor.
+// swap_filter() to a copy of the filter (the same values) and the next push(),
+// the frame after a new filter arrives, timed together; n_swaps of them.
+template <class P, class M>
+void time_swaps(P& p, M other, int n_swaps, const std::vector<float>& frames, PredictorTimes& r) {
+  const int m = p.m_in(), mo = p.m_out();
+  std::vector<float> out(mo);
+  for (int k = 0; k < n_swaps; ++k) {
+    const float* frame = frames.data() + std::size_t(k % kFrames) * m;
+    p.push(frame, m, out.data(), mo);  // prepared: nothing pending
+    const auto a = clk::now();
+    p.swap_filter(other);
+    p.push(frame, m, out.data(), mo);
+    r.swap_us.push_back(us(a, clk::now()));
+  }
+}
+
+// predict/prepare, push and swap timings, shared by both kinds of predictor.
 template <class P>
 PredictorTimes time_frames(P& p, int n_frames, unsigned seed, std::vector<float>& frames) {
   const int m = p.m_in(), mo = p.m_out();
@@ -66,30 +82,14 @@ PredictorTimes time_frames(P& p, int n_frames, unsigned seed, std::vector<float>
     p.push(frame(t), m, out.data(), mo);
     r.frame_us[t] = us(a, clk::now());
   }
+  time_swaps(p, p.filter(), std::max(50, n_frames / 100), frames, r);
   return r;
 }
 }  // namespace
 
-// swap_filter() to a copy of the filter (the same values) and the next push(),
-// the frame after a new filter arrives, timed together; n_swaps of them.
-template <class P, class M>
-void time_swaps(P& p, M other, int n_swaps, const std::vector<float>& frames, PredictorTimes& r) {
-  const int m = p.m_in(), mo = p.m_out();
-  std::vector<float> out(mo);
-  for (int k = 0; k < n_swaps; ++k) {
-    const float* frame = frames.data() + std::size_t(k % kFrames) * m;
-    p.push(frame, m, out.data(), mo);  // prepared: nothing pending
-    const auto a = clk::now();
-    p.swap_filter(other);
-    p.push(frame, m, out.data(), mo);
-    r.swap_us.push_back(us(a, clk::now()));
-  }
-}
-
 PredictorTimes time_predictor(LocalPredictor& p, int n_frames, unsigned seed) {
   std::vector<float> frames;
   PredictorTimes r = time_frames(p, n_frames, seed, frames);
-  time_swaps(p, p.filter(), std::max(50, n_frames / 100), frames, r);
   const auto& f = p.filter();
   const auto n = std::size_t(f.nnz());
   const int passes = std::max(200, n_frames / 10);
@@ -106,7 +106,6 @@ PredictorTimes time_predictor(LocalPredictor& p, int n_frames, unsigned seed) {
 PredictorTimes time_predictor(Predictor& p, int n_frames, unsigned seed) {
   std::vector<float> frames;
   PredictorTimes r = time_frames(p, n_frames, seed, frames);
-  time_swaps(p, p.filter(), std::max(50, n_frames / 100), frames, r);
   const int m = p.m_in(), mo = p.m_out();
   auto frame = [&](int t) { return frames.data() + std::size_t(t % kFrames) * m; };
   const auto& f = p.filter();
