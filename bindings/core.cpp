@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "aopredict/local_batch.hpp"
 #include "aopredict/local_filter.hpp"
 #include "aopredict/pol.hpp"
 #include "aopredict/predictor.hpp"
@@ -17,6 +18,7 @@
 #include "common.hpp"
 
 using aopredict::FilterMatrix;
+using aopredict::LocalBatchProduct;
 using aopredict::LocalFilterMatrix;
 using aopredict::LocalPredictor;
 using aopredict::PolReconstructor;
@@ -238,6 +240,42 @@ py::dict time_local_predictor(const IndexArray& indptr, const IndexArray& indice
   return times_dict(r);
 }
 
+LocalBatchProduct make_batch(const IndexArray& indptr, const IndexArray& indices, const Array& values, int m_in) {
+  if (indptr.ndim() != 1 || indptr.shape(0) < 2) fail("indptr: expected a 1-D array (m_out + 1,)");
+  if (indices.ndim() != 1 || values.ndim() != 2 || values.shape(0) != indices.shape(0))
+    fail("indices (nnz,) and values (nnz, order) must agree, got " + shape_of(indices) + " and " + shape_of(values));
+  if (indptr.at(indptr.shape(0) - 1) != indices.shape(0))
+    fail("indptr[-1] must be the number of neighbours, " + std::to_string(indices.shape(0)));
+  try {
+    return LocalBatchProduct(indptr.data(), indices.data(), values.data(), int(indptr.shape(0) - 1), m_in,
+                             int(values.shape(1)));
+  } catch (const std::invalid_argument& e) {
+    fail(e.what());
+  }
+}
+
+using OutArray = py::array_t<float, py::array::c_style>;
+
+void batch_apply(const LocalBatchProduct& f, const py::array& x_any, py::array& y_any) {
+  // Both exactly float32 and C-contiguous: no converting copy, y written in place.
+  if (!py::isinstance<OutArray>(x_any) || !py::isinstance<OutArray>(y_any) ||
+      !(x_any.flags() & py::array::c_style) || !(y_any.flags() & py::array::c_style) || !y_any.writeable())
+    fail("x and out must be C-contiguous float32 arrays, out writeable");
+  const auto x = x_any.cast<OutArray>();
+  auto y = y_any.cast<OutArray>();
+  if (x.ndim() != 3 || x.shape(0) != f.order() || x.shape(1) != f.m_in())
+    fail("x: expected (order, m_in, n) = (" + std::to_string(f.order()) + ", " + std::to_string(f.m_in()) +
+         ", n), got " + shape_of(x));
+  if (y.ndim() != 2 || y.shape(0) != f.m_out() || y.shape(1) != x.shape(2))
+    fail("out: expected (m_out, n) = (" + std::to_string(f.m_out()) + ", " + std::to_string(x.shape(2)) +
+         "), got " + shape_of(y));
+  const auto* xb = reinterpret_cast<const char*>(x.data());
+  const auto* yb = reinterpret_cast<const char*>(y.data());
+  if (yb < xb + x.nbytes() && xb < yb + y.nbytes()) fail("x and out overlap");
+  py::gil_scoped_release nogil;
+  f.apply(x.data(), int(x.shape(2)), y.mutable_data());
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_core, mod) {
@@ -305,6 +343,16 @@ identity_scale : float, non-zero; -1 for a loop whose residual grows with the co
       .def_property_readonly("n_act", &PolReconstructor::n_act)
       .def_property_readonly("delay", &PolReconstructor::delay, "Loop delay in frames.")
       .def_property_readonly("identity_scale", &PolReconstructor::identity_scale);
+
+  py::class_<LocalBatchProduct>(mod, "LocalBatchProduct",
+                                 R"(A local filter (block form) applied to many columns at once, float32:
+apply(x, out) writes out[k, b] = sum_{p in N(k), d} values[p, d] x[d, indices[p], b], x (order, m_in, n),
+out (m_out, n). For the closed-loop stability analysis (aopredict.stability).)")
+      .def(py::init(&make_batch), py::arg("indptr"), py::arg("indices"), py::arg("values"), py::arg("m_in"))
+      .def("apply", &batch_apply, py::arg("x"), py::arg("out"))
+      .def_property_readonly("m_out", &LocalBatchProduct::m_out)
+      .def_property_readonly("m_in", &LocalBatchProduct::m_in)
+      .def_property_readonly("order", &LocalBatchProduct::order);
 
   mod.def("time_predictor", &time_predictor, py::arg("matrix"), py::arg("order"), py::arg("n_frames"),
           "Per-frame timings in microseconds (predict, prepare, full frame, memory floor, hot F_0) "

@@ -1,17 +1,19 @@
 # Two libraries (static, PIC):
 #  aopredict_core  the portable compute library: FilterMatrix, Predictor, LocalFilterMatrix,
-#                  LocalPredictor, PolReconstructor, the
+#                  LocalPredictor, LocalBatchProduct, PolReconstructor, the
 #                  latency timer and the .npy reader; standard C++ and Eigen only. Installed and
 #                  exported as aopredict::core, for other RTCs.
 #  aopredict_rt    the real-time layer (Linux): shared-memory streams, the filter channel,
 #                  ImageStreamIO streams, the daemon's engine. Links aopredict_core.
 set(AOPREDICT_CORE_HEADERS
-  include/aopredict/filter_matrix.hpp include/aopredict/finite.hpp include/aopredict/local_filter.hpp
+  include/aopredict/filter_matrix.hpp include/aopredict/finite.hpp include/aopredict/local_batch.hpp
+  include/aopredict/local_filter.hpp
   include/aopredict/npy.hpp
   include/aopredict/pol.hpp include/aopredict/predictor.hpp include/aopredict/status.hpp
   include/aopredict/timing.hpp)
 add_library(aopredict_core STATIC
   src/filter_matrix.cpp
+  src/local_batch.cpp
   src/local_filter.cpp
   src/predictor.cpp
   src/pol.cpp

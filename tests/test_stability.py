@@ -218,3 +218,69 @@ def test_stabilisation_explores_the_other_prior_every_tenth_block():
     found = trainer._stabilise()
     assert set(found) == set(tr.PRIORS)
     assert found["zero"][0] is None or found["zero"][2].stable
+
+
+def _local_filter(m=30, order=4, extra=0, seed=3, scale=0.35):
+    """A random local filter (neighbourhoods of 2 to 6 inputs, some extra sensors)."""
+    import scipy.sparse
+
+    rng = np.random.default_rng(seed)
+    dense = np.zeros((m, order * (m + extra)))
+    for k in range(m):
+        hood = rng.choice(m + extra, rng.integers(2, 7), replace=False)
+        for d in range(order):
+            dense[k, d * (m + extra) + hood] = scale * rng.standard_normal(len(hood))
+    return ao.Filter(scipy.sparse.csr_array(dense), order, 2.0), ao.Filter(dense, order, 2.0)
+
+
+@pytest.mark.parametrize("extra", [0, 3])
+def test_local_radius_matches_dense_and_exact(extra):
+    # The C++ batch product (local filters) and the dense product give the same ρ, and both
+    # the exact eigenvalue radius, with and without exogenous extra inputs.
+    local, dense = _local_filter(extra=extra)
+    cases = error_cases(2.0)
+    a = closed_loop_radius(local, 2.0, cases)
+    b = closed_loop_radius(dense, 2.0, cases)
+    np.testing.assert_allclose(a, b, rtol=1e-5)
+    loop_only = ao.Filter(dense.blocks()[:, :, :30].reshape(30, -1), 4, 2.0)
+    for (d, g), rho in list(zip(cases, a))[::4]:
+        assert rho == pytest.approx(companion_radius(loop_only, 2.0, d, g), abs=2e-3)
+
+
+def test_fast_growth_falls_back_to_every_step():
+    # A loop growing ~10^5 per frame overflows float32 between renormalisations every 8 steps:
+    # the estimate is redone step by step, and stays finite and right.
+    local, dense = _local_filter(m=10, order=2, scale=4000.0)
+    cases = [(2.5, 1.2)]
+    rho = closed_loop_radius(local, 2.0, cases)
+    assert np.isfinite(rho).all() and rho[0] > 10
+    assert rho[0] == pytest.approx(closed_loop_radius(dense, 2.0, cases, renormalise_every=1)[0],
+                                   rel=1e-3)
+
+
+def test_local_batch_product_refuses_bad_input():
+    from aopredict._core import LocalBatchProduct
+
+    indptr = np.array([0, 1, 3], dtype=np.int64)
+    indices = np.array([0, 0, 1], dtype=np.int64)
+    values = np.ones((3, 2), dtype=np.float32)
+    product = LocalBatchProduct(indptr, indices, values, 2)
+    x = np.arange(2 * 2 * 5, dtype=np.float32).reshape(2, 2, 5)
+    out = np.zeros((2, 5), np.float32)
+    product.apply(x, out)
+    np.testing.assert_array_equal(out[0], x[0, 0] + x[1, 0])
+    np.testing.assert_array_equal(out[1], x[:, 0].sum(0) + x[:, 1].sum(0))
+    with pytest.raises(ValueError, match="float32"):
+        product.apply(x.astype(np.float64), out)
+    with pytest.raises(ValueError, match="float32"):
+        product.apply(x, np.zeros((5, 2), np.float32).T)  # not C-contiguous
+    with pytest.raises(ValueError, match="expected"):
+        product.apply(x[:, :1].copy(), out)
+    with pytest.raises(ValueError, match="overlap"):
+        product.apply(x, x[0])
+    with pytest.raises(ValueError, match="outside"):
+        LocalBatchProduct(indptr, np.array([0, 0, 2], dtype=np.int64), values, 2)
+    with pytest.raises(ValueError, match="finite"):
+        LocalBatchProduct(indptr, indices, np.full((3, 2), np.nan, np.float32), 2)
+    with pytest.raises(ValueError, match="agree"):
+        LocalBatchProduct(indptr, indices, values[:2], 2)

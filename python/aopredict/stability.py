@@ -37,6 +37,9 @@ GAIN_ERROR = 0.2
 TOLERANCE = 1e-3
 #: Power-iteration steps; ρ is measured over the second half.
 STEPS = 2000
+#: Steps between renormalisations of the power iteration's state: a growth of up to
+#: 10^(38/8) ≈ 5·10⁴ per frame stays inside float32 in between.
+RENORMALISE_EVERY = 8
 #: log10 of a relative λ at which a Tikhonov filter is essentially its prior.
 LOG_LAMBDA_PRIOR = 4.0
 
@@ -83,7 +86,8 @@ def integrator_radius(pol_delay: float, delay_frames: float, gain: float) -> flo
 
 
 def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None,
-                       steps: int = STEPS, seed: int = 0) -> np.ndarray:
+                       steps: int = STEPS, seed: int = 0,
+                       renormalise_every: int = RENORMALISE_EVERY) -> np.ndarray:
     """Closed-loop spectral radius of the predictive loop for each (true delay, gain) case.
 
     Parameters
@@ -102,6 +106,9 @@ def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None
         Power-iteration steps (≥ 100); ρ is the growth per frame over the second half.
     seed : int
         Seed of the random start.
+    renormalise_every : int
+        Steps between renormalisations of the state (≥ 1); when the state overflows float32
+        in between, the estimate is redone renormalising every step.
 
     Returns
     -------
@@ -112,6 +119,93 @@ def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None
     pol_delay, cases = _validate_cases(pol_delay, cases)
     if steps < 100:
         raise ValueError(f"steps must be ≥ 100, got {steps}")
+    if not 1 <= renormalise_every <= steps // 4:
+        raise ValueError(f"renormalise_every must be in [1, steps / 4], got {renormalise_every}")
+    m, order = filt.m_out, filt.order
+    loop = _Product(filt, projection)
+    taps = _error_taps(pol_delay, cases).astype(np.float32)[:, 1:]  # c_1 … c_N
+    n_real, n_u = taps.shape
+    # Cases padded to a multiple of 8 columns (the C++ product's SIMD width) with zero
+    # columns: no taps and a zero start, their state stays 0 (ρ = 0, dropped at the end).
+    n_cases = -(-n_real // 8) * 8
+    taps = np.concatenate([taps, np.zeros((n_cases - n_real, n_u), np.float32)])
+    taps_t = np.ascontiguousarray(taps.T)[:, None, :]  # (N, 1, cases)
+    rng = np.random.default_rng(seed)
+    # Doubled circular buffers: window [p, p + len) holds the newest first.
+    w = np.zeros((2 * order, m, n_cases), dtype=np.float32)
+    u = np.zeros((2 * n_u, m, n_cases), dtype=np.float32)
+    w[:order, :, :n_real] = rng.standard_normal((order, m, n_real))
+    u[:n_u, :, :n_real] = rng.standard_normal((n_u, m, n_real))
+    w[order:], u[n_u:] = w[:order], u[:n_u]
+    pw = pu = 0
+    log_norm = np.zeros(n_cases)
+    every = int(renormalise_every)
+    half = steps // 2 // every * every  # a renormalisation step
+    mark = log_norm
+    for step in range(steps):
+        pw, pu = (pw - 1) % order, (pu - 1) % n_u
+        past_u = u[pu + 1 : pu + 1 + n_u]  # u(t−1) … u(t−N)
+        np.sum(taps_t * past_u, axis=0, out=w[pw])
+        w[pw + order] = w[pw]
+        loop.apply(w[pw : pw + order], u[pu])
+        u[pu + n_u] = u[pu]
+        if (step + 1) % every and step + 1 != steps:
+            continue
+        # Both halves of each buffer are scaled: the state is their window.
+        norm = np.sqrt(np.einsum("kmb,kmb->b", w[pw : pw + order], w[pw : pw + order],
+                                 dtype=np.float64)
+                       + np.einsum("kmb,kmb->b", u[pu : pu + n_u], u[pu : pu + n_u],
+                                   dtype=np.float64))
+        if not np.isfinite(norm).all():  # grew past float32 in `every` steps: step by step
+            if every == 1:
+                return np.where(np.isfinite(norm), np.exp((log_norm - mark) / (steps - half)),
+                                np.inf)[:n_real]
+            return closed_loop_radius(filt, pol_delay, cases, projection=projection,
+                                      steps=steps, seed=seed, renormalise_every=1)
+        zero = norm == 0  # an error-free case: the state is gone, ρ = 0
+        scale = np.where(zero, 1.0, norm).astype(np.float32)
+        w /= scale
+        u /= scale
+        log_norm = log_norm + np.log(np.where(zero, 1e-300, norm))
+        if step + 1 == half:
+            mark = log_norm.copy()
+    return np.exp((log_norm - mark) / (steps - half))[:n_real]
+
+
+class _Product:
+    """``u = P·Σ_j F_j w(t − j)`` for every case at once, ``apply(window, out)`` with
+    ``window`` (order, m, cases) and ``out`` (m, cases) float32: the C++
+    :class:`~aopredict._core.LocalBatchProduct` for a local filter without a projection (it
+    costs the filter's nonzeros: 0.05 ms a step at 404 elements, R = 2, 14 cases, against
+    0.8 ms for the dense product), else a dense float32 matrix product."""
+
+    def __init__(self, filt: Filter, projection):
+        m, order = filt.m_out, filt.order
+        self._batch = self._matrix = None
+        if filt.is_local and projection is None:
+            from ._core import LocalBatchProduct
+
+            indptr, indices = filt.neighbours
+            keep = indices < m  # loop inputs only: extra sensors are exogenous
+            rows = np.repeat(np.arange(m), np.diff(indptr))[keep]
+            counts = np.bincount(rows, minlength=m)
+            self._batch = LocalBatchProduct(
+                np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                np.ascontiguousarray(indices[keep], dtype=np.int64),
+                np.ascontiguousarray(filt.coefficients[keep], dtype=np.float32), m)
+            return
+        self._matrix = _dense_loop(filt, projection)
+        self._q = order * m
+
+    def apply(self, window: np.ndarray, out: np.ndarray) -> None:
+        if self._batch is not None:
+            self._batch.apply(window, out)
+        else:
+            np.matmul(self._matrix, window.reshape(self._q, -1), out=out)
+
+
+def _dense_loop(filt: Filter, projection) -> np.ndarray:
+    """``P·[F_0 … F_{order−1}]`` on the loop inputs, float32 ``(m, order·m)``."""
     m, order = filt.m_out, filt.order
     blocks = filt.blocks()[:, :, :m]  # dense, a local filter's too
     if projection is not None:
@@ -120,39 +214,7 @@ def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None
             raise ValueError(f"projection must be a finite ({m}, {m}) matrix, got "
                              f"shape {projection.shape}")
         blocks = np.einsum("ab,bjc->ajc", projection, blocks)
-    loop = np.ascontiguousarray(blocks.reshape(m, order * m), dtype=np.float32)
-    taps = _error_taps(pol_delay, cases).astype(np.float32)[:, 1:]  # c_1 … c_N
-    n_cases, n_u = taps.shape
-    rng = np.random.default_rng(seed)
-    # Doubled circular buffers: window [p, p + len) holds the newest first.
-    w = np.zeros((2 * order, m, n_cases), dtype=np.float32)
-    u = np.zeros((2 * n_u, m, n_cases), dtype=np.float32)
-    w[:order] = rng.standard_normal((order, m, n_cases))
-    u[:n_u] = rng.standard_normal((n_u, m, n_cases))
-    w[order:], u[n_u:] = w[:order], u[:n_u]
-    pw = pu = 0
-    log_norm = np.zeros(n_cases)
-    half = steps // 2
-    mark = log_norm
-    for step in range(steps):
-        pw, pu = (pw - 1) % order, (pu - 1) % n_u
-        past_u = u[pu + 1 : pu + 1 + n_u]  # u(t−1) … u(t−N)
-        new_w = np.einsum("bk,kmb->mb", taps, past_u)
-        w[pw], w[pw + order] = new_w, new_w
-        new_u = loop @ w[pw : pw + order].reshape(order * m, n_cases)
-        u[pu], u[pu + n_u] = new_u, new_u
-        norm = np.sqrt(np.einsum("kmb,kmb->b", w[pw : pw + order], w[pw : pw + order],
-                                 dtype=np.float64)
-                       + np.einsum("kmb,kmb->b", u[pu : pu + n_u], u[pu : pu + n_u],
-                                   dtype=np.float64))
-        zero = norm == 0  # an error-free case: the state is gone, ρ = 0
-        scale = np.where(zero, 1.0, norm).astype(np.float32)
-        w /= scale
-        u /= scale
-        log_norm = log_norm + np.log(np.where(zero, 1e-300, norm))
-        if step + 1 == half:
-            mark = log_norm.copy()
-    return np.exp((log_norm - mark) / (steps - half))
+    return np.ascontiguousarray(blocks.reshape(m, order * m), dtype=np.float32)
 
 
 @dataclass(frozen=True)
