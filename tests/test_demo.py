@@ -80,3 +80,18 @@ def test_compare_counts_the_span_worse_than_the_integrator():
     gapped = compare(steps[seen], slow[seen], reference, rate, 1000)
     assert gapped["worse_than_integrator_s"] == pytest.approx(1.0)  # 4–5 s, not 1–5 s
     assert gapped["reached_target_s"] == pytest.approx(4.0)  # the window at 5 s from 1 s
+
+
+def test_filter_generations_and_their_interval():
+    """demo.json's filter_interval_s: the median time between the new generations the
+    telemetry shows (a return to 0, the identity, is not a new filter; its end is)."""
+    from aopredict.rtc.demo import filter_interval_s, new_generations
+
+    t = np.arange(10) * 1_000_000_000
+    gen = np.array([0, 0, 1, 1, 2, 2, 0, 3, 3, 3])
+    found = new_generations(t, gen, 0)
+    assert found == [(2 * 10**9, 1), (4 * 10**9, 2), (7 * 10**9, 3)]
+    assert filter_interval_s(found) == pytest.approx(2.5)
+    assert new_generations(t[:2], np.array([3, 3]), 3) == []  # continues the last one seen
+    assert filter_interval_s(found[:1]) is None
+

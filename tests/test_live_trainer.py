@@ -222,7 +222,7 @@ def test_candidate_not_better_than_the_optimal_filter_in_use_is_refused():
     w = ar1(7000, m, a, seed=7)
     optimal = np.zeros((m, order * m))
     optimal[:, :m] = a * np.eye(m)
-    trainer = LiveTrainer(m, order, lag, rate_hz=RATE,
+    trainer = LiveTrainer(m, order, lag, rate_hz=RATE, replace_margin=0.0,
                           current=Filter(optimal, order, lag))
     decisions = [d for d in feed(trainer, w) if d.filter is not None]
     assert len(decisions) == 4
@@ -230,6 +230,13 @@ def test_candidate_not_better_than_the_optimal_filter_in_use_is_refused():
         assert not d.published and "not better than the filter in use" in d.reason
         assert d.residual_rms > d.current_rms
     assert trainer.current.matrix[0, 0] == a
+    # With the default margin (5% RMS), a candidate that loses to the filter in use by less
+    # replaces it, and one that loses by more does not.
+    margin = LiveTrainer(m, order, lag, rate_hz=RATE, current=Filter(optimal, order, lag))
+    judged = [d for d in feed(margin, w) if d.filter is not None]
+    assert len(judged) == 4
+    for d in judged:
+        assert d.published == (d.residual_rms <= 1.05 * d.current_rms), d.reason
 
     control = LiveTrainer(m, order, lag, rate_hz=RATE)
     assert any(d.published for d in feed(control, w))

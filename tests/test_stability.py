@@ -284,3 +284,33 @@ def test_local_batch_product_refuses_bad_input():
         LocalBatchProduct(indptr, indices, np.full((3, 2), np.nan, np.float32), 2)
     with pytest.raises(ValueError, match="agree"):
         LocalBatchProduct(indptr, indices, values[:2], 2)
+
+
+def test_step_up_finds_a_drifted_edge_in_a_few_checks():
+    """The remembered λ fails (the stable edge moved up by less than √10): with step_up the
+    search checks √10 above it and bisects twice in between, four checks in all, and returns a
+    λ within 10^0.125 of the edge; without it, a search over decades."""
+    from aopredict.stability import Stability, least_regularised_stable
+
+    edge = 2.2e-5
+    calls = []
+
+    def solve_at(lam):
+        return lam
+
+    def is_stable(lam):
+        calls.append(lam)
+        return Stability(lam >= edge, (), np.zeros(0), np.zeros(0), 0)
+
+    filt, lam, _ = least_regularised_stable(solve_at, -8.0, is_stable, remembered=1e-5,
+                                            lower_first=False, step_up=True)
+    assert edge <= lam <= edge * 10**0.125 and filt == lam
+    assert len(calls) == 4
+    calls.clear()
+    least_regularised_stable(solve_at, -8.0, is_stable, remembered=1e-5, lower_first=False)
+    assert len(calls) == 8  # the remembered λ, the top of the range and six bisections
+    calls.clear()
+    # An edge beyond √10 of the remembered λ: the full search after the step fails.
+    filt, lam, _ = least_regularised_stable(solve_at, -8.0, is_stable, remembered=1e-6,
+                                            lower_first=False, step_up=True)
+    assert lam >= edge and len(calls) == 2 + 7

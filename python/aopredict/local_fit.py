@@ -164,18 +164,28 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
         identity = np.zeros(n, dtype=bool)
         holdout = holdout_integrator = math.nan
         full = train if held_out is None else train + held_out
-    scale = full.mean_diagonal
+    rows = refit_patch(system, full, order, regularization, chosen, identity)
+    return PatchSolution(rows, float(regularization), chosen, identity, holdout,
+                         holdout_integrator)
+
+
+def refit_patch(system: PatchSystem, total: NormalEquations, order: int, regularization: float,
+                prior: str, identity) -> list:
+    """Each output's rows ``(order, |N(k)|)`` solved on ``total`` at relative λ
+    ``regularization`` toward ``prior`` ("zero" or "integrator"); outputs where ``identity``
+    is True keep the integrator row."""
+    scale = total.mean_diagonal
     rows = []
-    for k in range(n):
+    for k in range(len(system.outputs)):
         q = len(system.columns[k])
         f = np.zeros(q)
         f[system.newest_self[k]] = 1.0
         if not identity[k]:
-            g, c, _ = _local(full, system, k)
+            g, c, _ = _local(total, system, k)
             weight = regularization * scale
             a = g.copy()
             a.flat[:: q + 1] += weight
-            rhs = c + (weight * f if chosen == "integrator" else 0.0)
+            rhs = c + (weight * f if prior == "integrator" else 0.0)
             try:  # Cholesky; where it fails (λ = 0, or a λ below the rounding of a singular
                 # Gram matrix), the minimum-norm solution, as aopredict.solve.tikhonov at λ = 0
                 f = scipy.linalg.cho_solve(scipy.linalg.cho_factor(a, check_finite=False), rhs,
@@ -183,8 +193,13 @@ def solve_patch(system: PatchSystem, train: NormalEquations, held_out: NormalEqu
             except np.linalg.LinAlgError:
                 f = scipy.linalg.lstsq(a, rhs, cond=1e-12, check_finite=False)[0]
         rows.append(f.reshape(order, -1))
-    return PatchSolution(rows, float(regularization), chosen, identity, holdout,
-                         holdout_integrator)
+    return rows
+
+
+def patch_residual(system: PatchSystem, neq: NormalEquations, rows) -> float:
+    """Residual power summed over the patch's outputs of ``rows`` (as :func:`refit_patch`
+    gives) over the rows of ``neq`` (its halo's normal equations)."""
+    return float(sum(_residual(*_local(neq, system, k), np.ravel(r)) for k, r in enumerate(rows)))
 
 
 def training_bounds(n_frames: int, order: int, lag: float, auto: bool) -> tuple[int, ...]:

@@ -289,14 +289,16 @@ def check(filt: Filter, pol_delay: float, delay_error_frames: float = DELAY_ERRO
 
 def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remembered=None,
                              lower_first: bool = True, decades: float = 8.0,
-                             bisections: int = 6):
+                             bisections: int = 6, step_up: bool = False):
     """The least-regularised filter of one Tikhonov prior that passes a stability check.
 
     As λ grows the filter tends to its prior: toward zero, to no correction at all, an open
     and stable loop; toward the integrator, to the integrator, which passes :func:`check` by
     construction (it is the reference). So a large enough λ passes. ``remembered`` (the λ
-    that passed last time) is tried first, after a step of √10 below it if ``lower_first``;
-    otherwise λ is
+    that passed last time) is tried first, after a step of √10 below it if ``lower_first``
+    (and with ``step_up``, when it fails, √10 above it, then two bisection steps in between: a
+    stable λ at the edge that drifts up costs three checks more instead of a bisection over
+    decades); otherwise λ is
     bisected in log between ``10**log_lambda`` and ``decades`` decades above it, or 10⁴
     (a filter within about 10⁻⁴ of its prior) if that is larger.
 
@@ -328,6 +330,18 @@ def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remember
             found = passing(lam)
             if found is not None:
                 return found[0], lam, found[1]
+        if step_up:
+            lo, hi = np.log10(remembered), np.log10(remembered) + 0.5
+            best = passing(10.0**hi)
+            if best is not None:
+                for _ in range(2):
+                    mid = (lo + hi) / 2
+                    found = passing(10.0**mid)
+                    if found is None:
+                        lo = mid
+                    else:
+                        hi, best = mid, found
+                return best[0], 10.0**hi, best[1]
     lo, hi = log_lambda, max(log_lambda + decades, LOG_LAMBDA_PRIOR)
     best = passing(10.0**hi)
     if best is None:

@@ -6,6 +6,10 @@ telemetry); the live trainer publishes filters as soon as they beat the one in u
 The demo watches the plant's true residual and the daemon's status, prints one
 status line, and writes ``demo.png`` and ``demo.json``.
 
+``--full`` runs the paper's §5 pupil (404 elements) with the live trainer on local filters
+(R = 2 pitches, :mod:`aopredict.rtc.local_trainer`); ``demo.json`` records ``elements`` and
+``filter_interval_s``, the median time between the filter generations the daemon applied.
+
 With changing turbulence (``--wind-change``, ``--boiling``, ``--layer-onset``), the demo
 generates the open-loop phase itself and gives it to the plant, so that it can also run the
 integrator offline on the same phase (:func:`integrator_reference`): the summary then compares
@@ -36,6 +40,8 @@ from .status import STATUS_FIELDS, read_status
 SETTLE_S = 2.0
 #: The predictive level is measured over this many final seconds.
 FINAL_S = 20.0
+#: ``demo --full``: the local filters' radius, pitches (the documented default).
+FULL_RADIUS = 2.0
 
 
 def _python(*args: str) -> list[str]:
@@ -90,6 +96,8 @@ class _Watch:
         self.steps: list[np.ndarray] = []
         self.rms_nm: list[np.ndarray] = []
         self.first_filter_ns: int | None = None
+        # (time_ns, generation) of each new filter generation the daemon applied.
+        self.generations: list[tuple[int, int]] = []
         self._truth_next = self._tele_next = 1
         self.loop = loop
         self.last_status = dict.fromkeys(STATUS_FIELDS, 0.0)
@@ -106,12 +114,30 @@ class _Watch:
             self._tele_next = int(meta[-1, 0]) + 1
             if self.first_filter_ns is None and np.any(meta[:, 4] > 0):
                 self.first_filter_ns = int(meta[np.argmax(meta[:, 4] > 0), 1])
+            self.generations += new_generations(meta[:, 1], meta[:, 4],
+                                                self.generations[-1][1] if self.generations
+                                                else 0)
         self.last_status = read_status(self.loop) or self.last_status
 
     def series(self) -> tuple[np.ndarray, np.ndarray]:
         if not self.t_ns:
             return np.zeros(0), np.zeros(0)
         return np.concatenate(self.t_ns), np.concatenate(self.rms_nm)
+
+
+def new_generations(time_ns, generation, last: int) -> list[tuple[int, int]]:
+    """``(time_ns, generation)`` of each telemetry frame whose filter generation (``aux``)
+    differs from the frame before (``last`` before the first) and is not 0 (the identity)."""
+    generation = np.asarray(generation, dtype=np.int64)
+    changed = np.flatnonzero(np.diff(generation, prepend=np.int64(last)) != 0)
+    return [(int(time_ns[i]), int(generation[i])) for i in changed if generation[i] > 0]
+
+
+def filter_interval_s(generations) -> float | None:
+    """Median seconds between consecutive new filter generations (None below two)."""
+    if len(generations) < 2:
+        return None
+    return float(np.median(np.diff([t for t, _ in generations]))) * 1e-9
 
 
 def integrator_reference(phase_nm: np.ndarray, lag: float, noise_nm: float,
@@ -162,9 +188,13 @@ def _plot(path: Path, t_s, rms, first_s, levels, reference=None) -> None:
 
 
 def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_dir=".",
-        quiet: bool = False, wind_change=None, boiling=None, onsets=()) -> dict:
+        quiet: bool = False, wind_change=None, boiling=None, onsets=(),
+        neighbourhood: float | None = None, trainer_args=()) -> dict:
     """Run the demo; returns the summary written to ``demo.json`` (``wind_change``,
-    ``boiling``, ``onsets``: changing turbulence, :mod:`aopredict.sim.evolving`)."""
+    ``boiling``, ``onsets``: changing turbulence, :mod:`aopredict.sim.evolving`;
+    ``neighbourhood``: the live trainer trains local filters of that radius, as
+    ``demo --full`` does at the §5 size; ``trainer_args``: more ``train --live`` options,
+    for experiments)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if threading.current_thread() is threading.main_thread():
@@ -209,8 +239,14 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
             watch.poll()
         # One BLAS thread, low priority: training is background work.
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        local = []
+        if neighbourhood is not None:
+            np.save(out_dir / "demo_positions.npy", pupil.grid_index[:, ::-1].astype(float))
+            local = ["--neighbourhood", str(neighbourhood),
+                     "--positions", str(out_dir / "demo_positions.npy")]
         procs["trainer"] = subprocess.Popen(
-            _python("train", "--live", "--loop", loop), stdout=logs["trainer"],
+            _python("train", "--live", "--loop", loop, *local, *trainer_args),
+            stdout=logs["trainer"],
             stderr=subprocess.STDOUT, env=env, preexec_fn=_niced(10))
         while True:
             time.sleep(0.25)
@@ -243,6 +279,7 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
             f.close()
         remove_loop(loop)
         (out_dir / "demo_phase.npy").unlink(missing_ok=True)  # the plant has it in memory
+        (out_dir / "demo_positions.npy").unlink(missing_ok=True)
     if not quiet:
         print()
     if watch is None or t0_ns is None:
@@ -275,6 +312,11 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
         "latency_p50_us": float(s["p50_us"]),
         "latency_p99_us": float(s["p99_us"]),
         "n_wfs": n_wfs,
+        "elements": n_wfs,
+        # Median seconds between the filter generations the daemon applied, and how many.
+        "filter_interval_s": filter_interval_s(watch.generations),
+        "filters_applied": len(watch.generations),
+        "neighbourhood": neighbourhood,
         "duration_s": end_s,
         "exit_codes": codes,
     }
@@ -300,8 +342,11 @@ def run(loop: str = "demo", duration_s: float = 90.0, n_across: int = 12, out_di
 def add_arguments(parser) -> None:
     parser.add_argument("--loop", default="demo", help="loop name (segments aopredict.<loop>.*)")
     parser.add_argument("--duration-s", type=float, default=90.0, help="run time (90 s)")
-    parser.add_argument("--n-across", type=int, default=12,
-                        help="WFS elements across the pupil (12: 100 elements)")
+    parser.add_argument("--n-across", type=int, default=None,
+                        help="WFS elements across the pupil (12: 100 elements; 24 with --full)")
+    parser.add_argument("--full", action="store_true",
+                        help="the paper's full §5 size: 24 across (404 elements), the live "
+                             "trainer on local filters (R = 2 pitches)")
     parser.add_argument("--out", default=".", help="where demo.png and demo.json go")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
     from .plant import add_turbulence_arguments
@@ -309,12 +354,16 @@ def add_arguments(parser) -> None:
     add_turbulence_arguments(parser)
 
 def main(args) -> int:
-    summary = run(args.loop, args.duration_s, args.n_across, args.out, args.quiet,
-                  args.wind_change, args.boiling, args.layer_onset)
-    print(json.dumps({k: summary[k] for k in ("first_filter_s", "integrator_residual_nm",
+    n_across = args.n_across if args.n_across is not None else (24 if args.full else 12)
+    summary = run(args.loop, args.duration_s, n_across, args.out, args.quiet,
+                  args.wind_change, args.boiling, args.layer_onset,
+                  neighbourhood=FULL_RADIUS if args.full else None)
+    print(json.dumps({k: summary[k] for k in ("elements", "first_filter_s",
+                                              "integrator_residual_nm",
                                               "predictive_residual_nm", "gain", "frames",
                                               "missed_frames", "spike_frames",
-                                              "worst_frame_nm")}, indent=2))
+                                              "worst_frame_nm", "filter_interval_s")},
+                     indent=2))
     if "against_integrator" in summary:
         cmp = summary["against_integrator"]
         print(json.dumps({k: cmp[k] for k in ("min_gain", "gain", "worse_than_integrator_s")}))

@@ -25,8 +25,9 @@ Each completed block (blocks ``b_0 … b_n``, newest ``b_n``):
    at most ``noise_gain_max`` on every output, its DC gain ``||Σ_j F_j||_2`` is at most
    ``dc_gain_max`` (the daemon's two checks, computed the same way on the float32 matrix that
    is published), and its residual on ``b_n`` is lower than that of the integrator (the
-   identity) and than that of the filter in use: no filter that loses to the integrator on
-   held-out data is ever published.
+   identity) and at most ``1 + replace_margin`` times that of the filter in use
+   (:data:`REPLACE_MARGIN`): no filter that loses to the integrator on held-out data is ever
+   published.
 5. Last, the closed loop with the candidate must stay stable for delay errors up to
    ``stability_delay_frames`` and optical-gain errors up to ``stability_gain``
    (:func:`aopredict.stability.check`; default ±0.5 frame, ±20%). If it does not, the
@@ -95,6 +96,12 @@ WINDOW_S = 60.0
 #: old and the new, and the recent blocks alone predict better: the window is chosen per
 #: block on the tuning block, as λ and the prior are (issue 9, point 6).
 SHORT_WINDOW_S = 10.0
+#: Default margin by which a candidate may lose to the filter in use on the newest block and
+#: still replace it (relative RMS): the newest filter has seen the most recent turbulence, and
+#: from one 1-s block to the next two filters of the same settings differ by several percent
+#: at 404 elements (measured: 4–9%, either way), so a strict comparison keeps an old filter
+#: by chance. Against the integrator the comparison stays strict.
+REPLACE_MARGIN = 0.05
 #: Default number of training blocks before the first solve (λ tuning needs at least 2).
 MIN_TRAIN_BLOCKS = 3
 #: Default number of recent block filters averaged (§3.3).
@@ -217,6 +224,10 @@ class LiveTrainer:
         default ±0.5 frame and ±20%). A candidate that fails is replaced by the better of the
         least-regularised stable filters toward zero and toward the integrator
         (:meth:`_stabilise`), if it passes the other checks.
+    replace_margin : float
+        A candidate replaces the filter in use when its residual on the newest block is at
+        most ``1 + replace_margin`` times the filter in use's (:data:`REPLACE_MARGIN`), and
+        strictly below the integrator's.
 
     Notes
     -----
@@ -239,7 +250,7 @@ class LiveTrainer:
                  current: Filter | None = None, pol_delay: float | None = None,
                  loop: str | None = None,
                  stability_delay_frames: float = DELAY_ERROR_FRAMES,
-                 stability_gain: float = GAIN_ERROR):
+                 stability_gain: float = GAIN_ERROR, replace_margin: float = REPLACE_MARGIN):
         self.m, self.order, self.lag = int(m), int(order), float(lag)
         if self.m < 1 or self.order < 1 or not (self.lag >= 0 and math.isfinite(self.lag)):
             raise ValueError(f"need m ≥ 1, order ≥ 1 and a finite lag ≥ 0, got "
@@ -274,6 +285,10 @@ class LiveTrainer:
                              f", got {short_window_blocks}")
         self.short_window_blocks = int(short_window_blocks)
         self.noise_gain_max, self.dc_gain_max = float(noise_gain_max), float(dc_gain_max)
+        if not (math.isfinite(replace_margin) and 0 <= replace_margin < 1):
+            raise ValueError(f"replace_margin must be in [0, 1), got {replace_margin}")
+        #: A candidate within this relative RMS of the filter in use may replace it.
+        self.replace_margin = float(replace_margin)
         if not 0 <= stability_delay_frames < 1 or not 0 <= stability_gain < 1:
             raise ValueError(f"need stability_delay_frames and stability_gain in [0, 1), got "
                              f"{stability_delay_frames} and {stability_gain}")
@@ -287,6 +302,7 @@ class LiveTrainer:
             self.set_current(current)
         self._outputs = _tuning_outputs(self.m)
         self._identity = Filter.identity(self.m, self.order, self.lag).matrix
+        self._identity_filter = self._make(self._identity, method="identity")
         # Each (window, prior)'s λ search starts at its choice on the last block.
         self._log_lam = {(w, p): LOG_LAMBDA_START for w in ("full", "short") for p in PRIORS}
         # The prior and λ of the last stabilised filter published (None: none yet).
@@ -306,6 +322,10 @@ class LiveTrainer:
         self._short: NormalEquations | None = None  # the newest short_window_blocks of _sum
         self._short_blocks = 0
         self._short_added = 0  # additions since the short sum was last rebuilt from frames
+        # Blocks (newest first) whose normal equations are kept: the check and tuning blocks.
+        # A local trainer keeps the short window's too (its blocks are small, and the frames
+        # would be summed again when they leave it).
+        self._kept_blocks = 2
         self._window = "full"  # the window of the last candidate ("full" or "short")
         #: Decide only the newest of the blocks one :meth:`add` completes (a trainer that fell
         #: behind catches up instead of solving every block it missed; :func:`run_live`).
@@ -318,6 +338,23 @@ class LiveTrainer:
         """A filter of this trainer's order, lag, pol_delay and loop."""
         return Filter(matrix, self.order, self.lag, pol_delay=self.pol_delay, loop=self.loop,
                       **attrs)
+
+    # --- the normal equations (a local trainer holds them per patch: local_trainer.py) ---
+
+    def _normal(self, runs):
+        """Normal equations of every complete row of ``runs``; None if there is none."""
+        return _sum_runs(runs, self.m, self.order, self.lag)
+
+    def _add(self, total, neq, sign: float = 1.0):
+        """``total + sign·neq``, in place where ``total`` exists."""
+        return _accumulate(total, neq, sign)
+
+    def _is_finite(self, neq) -> bool:
+        return _finite(neq)
+
+    def _residual(self, check, filt: Filter) -> float:
+        """Per-element RMS prediction error of ``filt`` over the rows of ``check``."""
+        return _rms(check, filt.matrix)
 
     # --- state ---
 
@@ -341,7 +378,7 @@ class LiveTrainer:
 
     def block_normal_equations(self) -> list[NormalEquations]:
         """Normal equations of every held block, oldest first (recomputed; for tests)."""
-        return [_sum_runs(b.runs, self.m, self.order, self.lag) for b in self._blocks]
+        return [self._normal(b.runs) for b in self._blocks]
 
     # --- input ---
 
@@ -406,11 +443,11 @@ class LiveTrainer:
         runs, self._runs = self._runs, []
         index = self.n_blocks
         self.n_blocks += 1
-        neq = _sum_runs(runs, self.m, self.order, self.lag)
+        neq = self._normal(runs)
         if neq is None:
             return Decision(index, False, f"block {index}: no complete training row "
                                           f"(frames lost); block skipped")
-        if not _finite(neq):
+        if not self._is_finite(neq):
             return Decision(index, False, f"block {index}: normal equations not finite "
                                           f"(telemetry values too large); block discarded")
         self._push(_Block(runs, neq))
@@ -423,17 +460,17 @@ class LiveTrainer:
         """Make ``block`` the newest; the previous newest joins the training sum."""
         if self._blocks:
             previous = self._blocks[-1]
-            self._sum = _accumulate(self._sum, previous.neq)
-            self._fresh = _accumulate(self._fresh, previous.neq)
+            self._sum = self._add(self._sum, previous.neq)
+            self._fresh = self._add(self._fresh, previous.neq)
             self._fresh_blocks += 1
-            if len(self._blocks) >= 2:
-                self._blocks[-2].neq = None  # older than the tuning block: frames suffice
+            if len(self._blocks) >= self._kept_blocks:  # older ones: their frames suffice
+                self._blocks[-self._kept_blocks].neq = None
         self._blocks.append(block)
         if len(self._blocks) > self.window_blocks + 1:
             old = self._blocks.popleft()
             if old.neq is None:  # recomputed from its frames: the same numbers as added
-                old.neq = _sum_runs(old.runs, self.m, self.order, self.lag)
-            self._sum = _accumulate(self._sum, old.neq, -1.0)
+                old.neq = self._normal(old.runs)
+            self._sum = self._add(self._sum, old.neq, -1.0)
         if self._fresh_blocks == len(self._blocks) - 1:  # covers the whole training window
             self._sum, self._fresh, self._fresh_blocks = self._fresh, None, 0
         if self.short_window_blocks and len(self._blocks) >= 2:
@@ -447,19 +484,23 @@ class LiveTrainer:
         training = list(self._blocks)[:-1]
         self._short_added += 1
         if self._short_added >= k or self._short is None:
-            self._short = _sum_runs([r for b in training[-k:] for r in b.runs], self.m,
-                                    self.order, self.lag)
+            if all(b.neq is not None for b in training[-k:]):  # kept: the same numbers
+                self._short = None
+                for b in training[-k:]:
+                    self._short = self._add(self._short, b.neq)
+            else:
+                self._short = self._normal([r for b in training[-k:] for r in b.runs])
             self._short_blocks = min(k, len(training))
             self._short_added = 0
             return
         newest = training[-1]
-        self._short = _accumulate(self._short, newest.neq if newest.neq is not None else
-                                  _sum_runs(newest.runs, self.m, self.order, self.lag))
+        self._short = self._add(self._short, newest.neq if newest.neq is not None else
+                                self._normal(newest.runs))
         self._short_blocks += 1
         if self._short_blocks > k:
             leaving = training[-k - 1]
-            self._short = _accumulate(self._short, _sum_runs(leaving.runs, self.m, self.order,
-                                                             self.lag), -1.0)
+            self._short = self._add(self._short, leaving.neq if leaving.neq is not None
+                                    else self._normal(leaving.runs), -1.0)
             self._short_blocks = k
 
     def _decide(self, index: int) -> Decision:
@@ -534,11 +575,11 @@ class LiveTrainer:
         """The checks (:meth:`_screen`), then closed-loop stability under model error; an
         unstable candidate is replaced by the better least-regularised stable one (toward zero
         or the integrator, :meth:`_stabilise`), which must pass the same checks."""
-        rms_old = _rms(check, self._current.matrix)
-        rms_integrator = _rms(check, self._identity)
+        rms_old = self._residual(check, self._current)
+        rms_integrator = self._residual(check, self._identity_filter)
         result, reason = self._screen(candidate, check, lam, rms_old, rms_integrator)
         if reason is _LOSES and rms_old > rms_integrator:  # the filter in use loses too
-            identity = self._make(self._identity, method="identity")
+            identity = self._identity_filter
             self._current = identity
             return Decision(index, True, f"published the integrator: the candidate "
                                          f"({result['residual_rms']:.4g}) and the filter in "
@@ -623,8 +664,8 @@ class LiveTrainer:
         published), then the held-out residual against the integrator and the filter in use.
         Returns the Decision fields and why it fails (None: it passes; :data:`_LOSES`: it
         loses to the integrator)."""
-        rms_new = _rms(check, candidate.matrix)
-        published = published_matrix(candidate.matrix).astype(np.float64)
+        rms_new = self._residual(check, candidate)
+        published = published_matrix(candidate).astype(np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
             gain = float(np.max(np.sum(published * published, axis=1)))
             dc = dc_gain(published, self.m, self.order)
@@ -639,9 +680,10 @@ class LiveTrainer:
             return result, f"refused: DC gain {dc:.3g} above the limit {self.dc_gain_max:.3g}"
         if not rms_new < rms_integrator:
             return result, _LOSES
-        if not rms_new < rms_old:
+        if not rms_new <= rms_old * (1.0 + self.replace_margin):
             return result, (f"refused: not better than the filter in use on the newest block "
-                            f"({rms_new:.4g} vs {rms_old:.4g} RMS)")
+                            f"({rms_new:.4g} vs {rms_old:.4g} RMS, margin "
+                            f"{100 * self.replace_margin:g}%)")
         return result, None
 
     def stability(self, filt: Filter) -> Stability:
@@ -659,7 +701,10 @@ _LOSES = "loses to the integrator"
 # --- filter checks ---
 
 def published_matrix(matrix) -> np.ndarray:
-    """``matrix`` as the filter channel carries it: C-contiguous float32."""
+    """``matrix`` (or a Filter's, a local one's dense form) as the filter channel carries it:
+    C-contiguous float32."""
+    if isinstance(matrix, Filter):
+        matrix = matrix.dense().matrix if matrix.is_local else matrix.matrix
     return np.ascontiguousarray(matrix, dtype=np.float32)
 
 
@@ -931,7 +976,9 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
              log: Callable[[str], None] = print, stop=None, poll_s: float = 0.01, core=None,
              backlog: bool = False, stability_delay_frames: float = DELAY_ERROR_FRAMES,
              stability_gain: float = GAIN_ERROR, identify_s: float = IDENTIFY_WINDOW_S,
-             interaction_matrix=None) -> dict:
+             interaction_matrix=None, neighbourhood: float | None = None, positions=None,
+             retune_every: int | None = None,
+             replace_margin: float = REPLACE_MARGIN) -> dict:
     """Train on loop ``loop``'s telemetry and publish checked filters until stopped.
 
     Parameters
@@ -980,6 +1027,18 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         when the delay differs from ``pol_delay`` by more than 0.2 frame.
     interaction_matrix : array_like (n_wfs, n_act), optional
         The daemon's IM, for the identification (the identity by default: zonal).
+    neighbourhood : float, optional
+        Train local filters of this radius [pitches] (§5.2,
+        :class:`~aopredict.rtc.local_trainer.LocalLiveTrainer`); needs ``positions``. They
+        are published in their dense form (the daemon applies dense filters).
+    positions : array_like (m_in, 2) or path, optional
+        The telemetry elements' coordinates in pitch units, with ``neighbourhood`` (or a
+        ``.npy`` / FITS file of them, :func:`aopredict.telemetry_files.read_positions`).
+    retune_every : int, optional
+        With ``neighbourhood``: decisions between tunings (default
+        :data:`~aopredict.rtc.local_trainer.RETUNE_EVERY`).
+    replace_margin : float
+        See :class:`LiveTrainer`.
 
     Returns
     -------
@@ -999,6 +1058,10 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     the trainer's lag and that POL delay, and the saved files record both and the loop name.
     The first candidate is judged against the filter the channel holds (the identity if none,
     or if it was trained for another lag or POL delay).
+
+    A thread of its own drains the telemetry ring into a queue (:class:`_Drain`) while the
+    solves run, so that a solve longer than the ring (8.2 s at 1 kHz) loses no frame; the
+    queue keeps at most :data:`BACKLOG_S` seconds (older frames are counted lost).
 
     Cost per block, on a 2-core VM with one BLAS thread: m=100, order 12 (q=1200) about 0.05 s
     of normal equations and 0.5 s of tuning, refit and checks; m=404, order 12 (q=4848) about
@@ -1041,14 +1104,31 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
                              interaction_matrix, log)
     publisher = core.FilterPublisher(loop, m_out, m_in, order, attach=True)
     current, current_generation = _filter_in_use(core, loop, m_out, m_in, order, lag, pol_delay, log)
-    trainer = LiveTrainer(m_in, order, lag, rate_hz=rate_hz, block_s=interval_s,
-                          window_blocks=max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s))),
-                          short_window_blocks=_short_blocks(short_window_s, window_s,
-                                                            interval_s),
-                          average=average, noise_gain_max=noise_gain_max,
-                          dc_gain_max=dc_gain_max, pol_delay=pol_delay, loop=loop,
-                          current=current, stability_delay_frames=stability_delay_frames,
-                          stability_gain=stability_gain)
+    settings = dict(rate_hz=rate_hz, block_s=interval_s,
+                    window_blocks=max(MIN_TRAIN_BLOCKS, int(round(window_s / interval_s))),
+                    short_window_blocks=_short_blocks(short_window_s, window_s, interval_s),
+                    average=average, noise_gain_max=noise_gain_max, dc_gain_max=dc_gain_max,
+                    pol_delay=pol_delay, loop=loop, current=current,
+                    stability_delay_frames=stability_delay_frames,
+                    stability_gain=stability_gain, replace_margin=replace_margin)
+    if neighbourhood is not None:
+        from .local_trainer import RETUNE_EVERY, LocalLiveTrainer
+
+        if positions is None:
+            raise ValueError("a local live trainer (neighbourhood) needs the elements' "
+                             "positions")
+        if isinstance(positions, (str, os.PathLike)):
+            from ..telemetry_files import read_positions
+
+            positions = read_positions(positions, m_in)
+        trainer = LocalLiveTrainer(m_in, order, lag, positions=positions, radius=neighbourhood,
+                                   retune_every=RETUNE_EVERY if retune_every is None
+                                   else retune_every, **settings)
+    elif positions is not None or retune_every is not None:
+        raise ValueError("positions and retune_every are for a local live trainer: give "
+                         "neighbourhood")
+    else:
+        trainer = LiveTrainer(m_in, order, lag, **settings)
     trainer.latest_only = True  # behind after a long solve: decide on the newest block only
     # The daemon returns to the identity when no filter came for trainer_max_age_s: publish the
     # filter in use again at a third of that, so that a trainer with nothing better is not silent.
@@ -1060,7 +1140,11 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
         f"pol_delay={pol_delay:g} frames, {trainer.block_frames} frames per block, window "
         f"{trainer.window_blocks} blocks, average {average}, noise gain <= {noise_gain_max:g}, "
         f"DC gain <= {dc_gain_max:g}, stable under ±{stability_delay_frames:g} frame and "
-        f"±{100 * stability_gain:g}% gain")
+        f"±{100 * stability_gain:g}% gain"
+        + ("" if neighbourhood is None else
+           f", local filters of radius {float(neighbourhood):g} pitches "
+           f"({len(trainer.systems)} patches, {trainer.hoods.mean_size:.1f} neighbours per "
+           f"output)"))
 
     stopped = _stopper(stop)
     deadline = None if duration_s is None else time.monotonic() + duration_s
@@ -1076,52 +1160,154 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     # Each flagged frame is skipped with the frames whose lagged products reach it.
     splitter = RunSplitter(skip_after=order + math.ceil(lag))
     report = _Reporter(trainer, publisher, counts, in_use, splitter, save_dir, log)
-    slots = telemetry.slots
     # By default start with the next frame: the ring's backlog may hold a start-up transient.
-    cursor = (max(1, telemetry.frame_counter - slots + 2) if backlog
+    cursor = (max(1, telemetry.frame_counter - telemetry.slots + 2) if backlog
               else telemetry.frame_counter + 1)
-    while not stopped() and (deadline is None or time.monotonic() < deadline):
-        newest = telemetry.frame_counter
-        if newest < cursor:
-            time.sleep(poll_s)
-            continue
-        oldest_safe = newest - slots + 2
-        if cursor < oldest_safe:  # fell behind by more than the ring
-            counts["lost_frames"] += oldest_safe - cursor
-            cursor = oldest_safe
-            splitter.frames_lost()
-        frames, meta = telemetry.read_range(cursor, newest)
-        if len(frames) == 0:
-            time.sleep(poll_s)
-            continue
-        meta = np.asarray(meta)
-        first = int(meta[0, META_FRAME])
-        if first > cursor:  # overwritten while we read
-            counts["lost_frames"] += first - cursor
-            splitter.frames_lost()
-        cursor = int(meta[-1, META_FRAME]) + 1
-        values = np.asarray(frames)[:, :m_in]
-        flags = meta[:, META_FLAGS] if meta.shape[1] > META_FLAGS else None
-        if identifier is not None:
-            for found in identifier.add(frames, meta[:, META_FRAME], flags):
-                counts["identifications"].append(dict(
-                    delay_frames=found.delay_frames, delay_uncertainty=found.delay_uncertainty,
-                    gain=found.gain, gain_uncertainty=found.gain_uncertainty))
-                log(f"identified: {found.describe()} (pol_delay {pol_delay:g})")
-                warning = identifier.warning(found)
-                if warning:
-                    log(warning)
-        feed_telemetry(trainer, splitter, values, meta[:, META_TAG], flags, report)
-        counts["invalid_frames"] = splitter.invalid_frames
-        counts["skipped_frames"] = splitter.skipped_frames
-        _follow_daemon(int(meta[-1, META_AUX]), in_use, identity, trainer, counts, log)
-        if (heartbeat_s is not None and in_use["generation"] != 0
-                and time.monotonic() - in_use["since"] > heartbeat_s):
-            report.republish()
-        time.sleep(poll_s)
+    drain = _Drain(telemetry, cursor, poll_s, int(round(BACKLOG_S * rate_hz)))
+    drain.start()
+    pending: collections.deque = collections.deque()
+    try:
+        while not stopped() and (deadline is None or time.monotonic() < deadline):
+            if not pending:  # everything queued, consecutive chunks as one: a trainer that
+                pending.extend(drain.take())  # is behind decides on the newest block only
+            item = pending.popleft() if pending else None
+            if item is None:
+                if (heartbeat_s is not None and in_use["generation"] != 0
+                        and time.monotonic() - in_use["since"] > heartbeat_s):
+                    report.republish()
+                time.sleep(poll_s)
+                continue
+            if isinstance(item, int):  # frames lost: overwritten in the ring, or dropped
+                counts["lost_frames"] += item
+                splitter.frames_lost()
+                continue
+            frames, meta = item
+            values = np.asarray(frames)[:, :m_in]
+            flags = meta[:, META_FLAGS] if meta.shape[1] > META_FLAGS else None
+            if identifier is not None:
+                for found in identifier.add(frames, meta[:, META_FRAME], flags):
+                    counts["identifications"].append(dict(
+                        delay_frames=found.delay_frames,
+                        delay_uncertainty=found.delay_uncertainty,
+                        gain=found.gain, gain_uncertainty=found.gain_uncertainty))
+                    log(f"identified: {found.describe()} (pol_delay {pol_delay:g})")
+                    warning = identifier.warning(found)
+                    if warning:
+                        log(warning)
+            feed_telemetry(trainer, splitter, values, meta[:, META_TAG], flags, report)
+            counts["invalid_frames"] = splitter.invalid_frames
+            counts["skipped_frames"] = splitter.skipped_frames
+            _follow_daemon(int(meta[-1, META_AUX]), in_use, identity, trainer, counts, log,
+                           float(meta[-1, META_TIME_NS]) * 1e-9)
+            if (heartbeat_s is not None and in_use["generation"] != 0
+                    and time.monotonic() - in_use["since"] > heartbeat_s):
+                report.republish()
+    finally:
+        drain.stop()
+    counts["lost_frames"] += drain.pending_lost() + sum(i for i in pending if isinstance(i, int))
     counts["breaks"] = trainer.n_breaks
     counts["generation"] = publisher.generation
     return counts
+
+
+#: Seconds of telemetry the drain thread keeps while the trainer is busy.
+BACKLOG_S = 30.0
+
+
+class _Drain:
+    """Reads the telemetry ring in a thread of its own (:func:`run_live`) and queues, in
+    order, ``(frames, meta)`` chunks and the counts of frames lost between them (ints).
+
+    The thread only reads the ring; while the trainer solves (numpy releases the GIL in its
+    linear algebra) it keeps reading every ``poll_s``. The queue holds at most
+    ``max_frames`` frames: beyond, the oldest chunks are dropped and counted lost."""
+
+    def __init__(self, telemetry, cursor: int, poll_s: float, max_frames: int):
+        import threading
+
+        self._telemetry, self._cursor, self._poll_s = telemetry, int(cursor), float(poll_s)
+        self._max_frames = max(1, int(max_frames))
+        self._queue: collections.deque = collections.deque()
+        self._frames = 0  # frames queued
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="telemetry-drain", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._thread.join()
+
+    def take(self) -> list:
+        """Every queued item, oldest first, runs of frame chunks joined into one; re-raises an
+        error of the reading thread once the queue is empty."""
+        with self._lock:
+            items, self._queue, self._frames = list(self._queue), collections.deque(), 0
+        if items:
+            out: list = []  # ints, and lists of consecutive (frames, meta) chunks
+            for item in items:
+                if isinstance(item, int) or not out or isinstance(out[-1], int):
+                    out.append(item if isinstance(item, int) else [item])
+                else:
+                    out[-1].append(item)
+            return [o if isinstance(o, int) else
+                    (np.concatenate([f for f, _ in o]), np.concatenate([m for _, m in o]))
+                    for o in out]
+        if self._error is not None:
+            raise RuntimeError(f"reading the telemetry ring failed: {self._error}") \
+                from self._error
+        return []
+
+    def pending_lost(self) -> int:
+        """Frames lost that were queued but not taken (at the end)."""
+        with self._lock:
+            return sum(item for item in self._queue if isinstance(item, int))
+
+    def _put(self, item) -> None:
+        with self._lock:
+            self._queue.append(item)
+            if isinstance(item, int):
+                return
+            self._frames += len(item[0])
+            dropped = 0
+            while self._frames > self._max_frames:
+                old = self._queue.popleft()
+                if isinstance(old, int):
+                    dropped += old
+                else:
+                    self._frames -= len(old[0])
+                    dropped += len(old[0])
+            if dropped:
+                self._queue.appendleft(dropped)
+
+    def _run(self) -> None:
+        telemetry, slots = self._telemetry, self._telemetry.slots
+        try:
+            while not self._stopping.is_set():
+                newest = telemetry.frame_counter
+                if newest < self._cursor:
+                    self._stopping.wait(self._poll_s)
+                    continue
+                oldest_safe = newest - slots + 2
+                if self._cursor < oldest_safe:  # fell behind by more than the ring
+                    self._put(oldest_safe - self._cursor)
+                    self._cursor = oldest_safe
+                frames, meta = telemetry.read_range(self._cursor, newest)
+                meta = np.asarray(meta)
+                if len(frames) == 0:
+                    self._stopping.wait(self._poll_s)
+                    continue
+                first = int(meta[0, META_FRAME])
+                if first > self._cursor:  # overwritten while we read
+                    self._put(first - self._cursor)
+                self._cursor = int(meta[-1, META_FRAME]) + 1
+                self._put((np.asarray(frames), meta))
+                self._stopping.wait(self._poll_s)
+        except BaseException as exc:  # noqa: BLE001 - handed to the main thread
+            self._error = exc
 
 
 def _short_blocks(short_window_s: float | None, window_s: float, interval_s: float):
@@ -1163,14 +1349,18 @@ def _identifier(status: dict, width: int, n_wfs: int, pol_delay: float, rate_hz:
 
 
 def _follow_daemon(generation: int, in_use: dict, identity: Filter, trainer: LiveTrainer,
-                   counts: dict, log) -> None:
+                   counts: dict, log, frame_s: float | None = None) -> None:
     """Judge against what the daemon applies: when the telemetry says generation 0 while the
     trainer believes a published filter is in use (the daemon reverted to the identity, or never
-    adopted the channel's filter), candidates are judged against the integrator again."""
+    adopted the channel's filter), candidates are judged against the integrator again.
+
+    ``frame_s`` is the telemetry frame's time (CLOCK_MONOTONIC, s; None or 0: now): a frame
+    made before the publication (read late, from a backlog) says nothing of it."""
+    made = frame_s if frame_s else time.monotonic()
     if generation != 0 and generation == in_use["generation"]:
         in_use["seen"] = True
     elif (generation == 0 and in_use["generation"] != 0
-          and (in_use["seen"] or time.monotonic() - in_use["since"] > 2.0)):
+          and (in_use["seen"] or made - in_use["since"] > 2.0)):
         log(f"the daemon applies generation 0, not {in_use['generation']} (reverted, or it did "
             f"not adopt it): judging against the integrator")
         trainer.set_current(identity)
@@ -1210,7 +1400,7 @@ class _Reporter:
             return
         filt = decision.filter
         try:
-            generation = self.publisher.publish(published_matrix(filt.matrix), lag=trainer.lag,
+            generation = self.publisher.publish(published_matrix(filt), lag=trainer.lag,
                                                 pol_delay=counts["pol_delay"])
         except (ValueError, RuntimeError) as exc:
             trainer.set_current(self.in_use["filter"])
@@ -1234,7 +1424,7 @@ class _Reporter:
     def republish(self) -> None:
         """Publish the filter in use again (a heartbeat for the daemon's trainer_max_age_s)."""
         try:
-            generation = self.publisher.publish(published_matrix(self.in_use["filter"].matrix),
+            generation = self.publisher.publish(published_matrix(self.in_use["filter"]),
                                                 lag=self.trainer.lag,
                                                 pol_delay=self.counts["pol_delay"])
         except (ValueError, RuntimeError) as exc:
@@ -1285,6 +1475,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--interaction", default=None,
                         help="the daemon's interaction matrix (FITS, n_wfs x n_act), for the "
                              "identification (default: identity, zonal)")
+    parser.add_argument("--neighbourhood", type=float, default=None, metavar="R",
+                        help="train local filters (§5.2): each element predicted from those "
+                             "within R pitches (needs --positions)")
+    parser.add_argument("--positions", default=None, metavar="FILE",
+                        help="with --neighbourhood: (m, 2) .npy or FITS array of the elements' "
+                             "(x, y) in pitch units")
+    parser.add_argument("--retune-every", type=int, default=None, metavar="N",
+                        help="with --neighbourhood: decisions between tunings of lambda, prior "
+                             "and identity rows (default 10; refits at the tuned settings in "
+                             "between)")
+    parser.add_argument("--replace-margin", type=float, default=REPLACE_MARGIN,
+                        help=f"a candidate may lose by this relative RMS to the filter in use "
+                             f"on the newest block and still replace it (default "
+                             f"{REPLACE_MARGIN:g}; never to the integrator)")
     parser.add_argument("--save-dir", default=None,
                         help="write each published filter to DIR/filter_<generation>.fits")
     parser.add_argument("--duration-s", type=float, default=None,
@@ -1317,6 +1521,9 @@ def main(args: argparse.Namespace) -> int:
                               stability_gain=args.stability_gain,
                               identify_s=args.identify_s,
                               interaction_matrix=_read_matrix(args.interaction),
+                              neighbourhood=args.neighbourhood, positions=args.positions,
+                              retune_every=args.retune_every,
+                              replace_margin=args.replace_margin,
                               duration_s=args.duration_s, stop=stop,
                               log=lambda line: print(line, flush=True))
     except (RuntimeError, ValueError) as exc:
