@@ -331,22 +331,20 @@ def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remember
             if found is not None:
                 return found[0], lam, found[1]
         if step_up:
-            lo, hi = np.log10(remembered), np.log10(remembered) + 0.5
-            best = passing(10.0**hi)
-            if best is not None:
-                for _ in range(2):
-                    mid = (lo + hi) / 2
-                    found = passing(10.0**mid)
-                    if found is None:
-                        lo = mid
-                    else:
-                        hi, best = mid, found
-                return best[0], 10.0**hi, best[1]
-    lo, hi = log_lambda, max(log_lambda + decades, LOG_LAMBDA_PRIOR)
+            lo = np.log10(remembered)
+            found = _bisect(passing, lo, lo + 0.5, 2)
+            if found[0] is not None:
+                return found
+    return _bisect(passing, log_lambda, max(log_lambda + decades, LOG_LAMBDA_PRIOR), bisections)
+
+
+def _bisect(passing, lo: float, hi: float, steps: int):
+    """``(filter, λ, check)`` at the least log λ in ``(lo, hi]`` found passing by ``steps``
+    bisections, if ``hi`` passes; else ``(None, 10**hi, None)``."""
     best = passing(10.0**hi)
     if best is None:
         return None, 10.0**hi, None
-    for _ in range(bisections):
+    for _ in range(steps):
         mid = (lo + hi) / 2
         found = passing(10.0**mid)
         if found is None:

@@ -253,16 +253,11 @@ class LocalLiveTrainer(LiveTrainer):
     # --- decisions ---
 
     def _decide(self, index: int) -> Decision:
-        n_train = len(self._blocks) - 1
-        if n_train < self.min_train_blocks:
-            return Decision(index, False, f"collecting: {n_train} of {self.min_train_blocks} "
-                                          f"training blocks")
+        found = self._windows(index)
+        if isinstance(found, Decision):
+            return found
+        check, tune, windows = found
         t0 = time.perf_counter()
-        check, tune = self._blocks[-1].neq, self._blocks[-2].neq
-        windows = {"full": (self._sum, n_train)}
-        if self.short_window_blocks and n_train > self.short_window_blocks \
-                and self._short is not None:
-            windows["short"] = (self._short, self._short_blocks)
         try:
             if self._since_tuning >= self.retune_every or self._window not in windows \
                     or self._window not in self._settings:

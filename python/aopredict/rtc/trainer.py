@@ -503,19 +503,28 @@ class LiveTrainer:
                                     else self._normal(leaving.runs), -1.0)
             self._short_blocks = k
 
-    def _decide(self, index: int) -> Decision:
+    def _windows(self, index: int):
+        """``(check, tune, windows)``: the newest two blocks' normal equations and the training
+        windows ``{name: (sum, blocks)}`` (the short one once the full holds more blocks);
+        or a "collecting" Decision before :attr:`min_train_blocks` training blocks."""
         n_train = len(self._blocks) - 1
         if n_train < self.min_train_blocks:
             return Decision(index, False, f"collecting: {n_train} of {self.min_train_blocks} "
                                           f"training blocks")
-        t0 = time.perf_counter()
-        check, tune = self._blocks[-1].neq, self._blocks[-2].neq
-        windows = [("full", self._sum, n_train)]
+        windows = {"full": (self._sum, n_train)}
         if self.short_window_blocks and n_train > self.short_window_blocks \
                 and self._short is not None:
-            windows.append(("short", self._short, self._short_blocks))
+            windows["short"] = (self._short, self._short_blocks)
+        return self._blocks[-1].neq, self._blocks[-2].neq, windows
+
+    def _decide(self, index: int) -> Decision:
+        found = self._windows(index)
+        if isinstance(found, Decision):
+            return found
+        check, tune, windows = found
+        t0 = time.perf_counter()
         tuned, failure = [], None
-        for name, total, blocks in windows:  # a window that fails leaves the other
+        for name, (total, blocks) in windows.items():  # a window that fails leaves the other
             try:
                 tuned.append((self._tune(tune, total, name), total, blocks))
             except np.linalg.LinAlgError as exc:
