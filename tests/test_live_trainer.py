@@ -230,13 +230,16 @@ def test_candidate_not_better_than_the_optimal_filter_in_use_is_refused():
         assert not d.published and "not better than the filter in use" in d.reason
         assert d.residual_rms > d.current_rms
     assert trainer.current.matrix[0, 0] == a
-    # With the default margin (5% RMS), a candidate that loses to the filter in use by less
-    # replaces it, and one that loses by more does not.
-    margin = LiveTrainer(m, order, lag, rate_hz=RATE, current=Filter(optimal, order, lag))
+    # With a margin, a candidate that loses to the filter in use by less replaces it, and
+    # one that loses by more does not: at 0.4% here, both happen.
+    margin = LiveTrainer(m, order, lag, rate_hz=RATE, replace_margin=0.004,
+                         current=Filter(optimal, order, lag))
     judged = [d for d in feed(margin, w) if d.filter is not None]
     assert len(judged) == 4
     for d in judged:
-        assert d.published == (d.residual_rms <= 1.05 * d.current_rms), d.reason
+        assert d.published == (d.residual_rms <= 1.004 * d.current_rms), d.reason
+    assert any(d.published and d.residual_rms > d.current_rms for d in judged)
+    assert any(not d.published for d in judged)
 
     control = LiveTrainer(m, order, lag, rate_hz=RATE)
     assert any(d.published for d in feed(control, w))
@@ -755,12 +758,21 @@ def test_trainer_follows_the_generation_the_daemon_applies(monkeypatch):
     tr._follow_daemon(0, in_use, identity, t, counts, lines.append)  # reverted
     assert t.current is identity and in_use["generation"] == 0 and counts["reverts_seen"] == 1
     assert "judging against the integrator" in lines[0]
+    # A frame made before the publication and read late (a backlog) says nothing of it,
+    # however late it is read.
+    t.set_current(published)
+    in_use.update(filter=published, generation=7, since=now[0], seen=False)
+    now[0] += 10.0
+    tr._follow_daemon(0, in_use, identity, t, counts, lines.append, frame_s=in_use["since"] - 1)
+    assert t.current is published and counts["reverts_seen"] == 1
+    tr._follow_daemon(0, in_use, identity, t, counts, lines.append, frame_s=in_use["since"] + 3)
+    assert t.current is identity and counts["reverts_seen"] == 2
     # A published filter the daemon never applies (it refused it): after 2 s, the same.
     t.set_current(published)
     in_use.update(filter=published, generation=6, since=now[0], seen=False)
     now[0] += 2.5
     tr._follow_daemon(0, in_use, identity, t, counts, lines.append)
-    assert t.current is identity and counts["reverts_seen"] == 2
+    assert t.current is identity and counts["reverts_seen"] == 3
 
 
 def test_heartbeat_republishes_the_filter_in_use():

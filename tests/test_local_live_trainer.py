@@ -53,22 +53,26 @@ def test_running_sums_are_the_patch_normal_equations_of_the_window():
     training blocks' patch normal equations (each recomputed from its frames)."""
     w, xy = frozen_flow(9000, n_across=6)
     m, order, lag = w.shape[1], 3, 2.0
-    trainer = LocalLiveTrainer(m, order, lag, positions=xy, rate_hz=RATE, window_blocks=4,
-                               short_window_blocks=0, stability_delay_frames=0,
+    trainer = LocalLiveTrainer(m, order, lag, positions=xy, rate_hz=RATE, window_blocks=6,
+                               short_window_blocks=3, stability_delay_frames=0,
                                stability_gain=0)
+    w = np.concatenate([w, w[::-1]])  # 18 blocks: the short sum rebuilt from kept blocks
     feed(trainer, w[:4500])
     trainer.break_sequence()
-    feed(trainer, w[4500:9000])
+    feed(trainer, w[4500:])
     blocks = trainer.block_normal_equations()
-    assert len(blocks) == 5  # 4 training blocks and the newest
-    expected = None
-    for b in blocks[:-1]:
-        expected = trainer._add(expected, b)
-    assert trainer.training.n_rows == expected.n_rows
-    for got, want in zip(trainer.training.parts, expected.parts):
-        scale = np.abs(want.gram).max()
-        np.testing.assert_allclose(got.gram, want.gram, rtol=0, atol=1e-10 * scale)
-        np.testing.assert_allclose(got.cross, want.cross, rtol=0, atol=1e-10 * scale)
+    assert len(blocks) == 7  # 6 training blocks and the newest
+    for total, held in ((trainer.training, blocks[:-1]), (trainer._short, blocks[-4:-1])):
+        expected = None
+        for b in held:
+            expected = trainer._add(expected, b)
+        assert total.n_rows == expected.n_rows
+        for got, want in zip(total.parts, expected.parts):
+            scale = np.abs(want.gram).max()
+            np.testing.assert_allclose(got.gram, want.gram, rtol=0, atol=1e-10 * scale)
+            np.testing.assert_allclose(got.cross, want.cross, rtol=0, atol=1e-10 * scale)
+    # The short window's blocks keep their normal equations, older ones only their frames.
+    assert [b.neq is not None for b in trainer._blocks] == [False] * 2 + [True] * 5
 
 
 def test_refit_matches_the_offline_local_fit_on_the_same_rows():
@@ -181,12 +185,13 @@ def test_constructor_refusals():
 
 
 class FakeRing:
-    """A telemetry ring of `slots` frames written by a thread at `rate_hz` (meta: frame,
-    time, source, tag, aux, flags)."""
+    """A telemetry ring of `slots` frames that the test writes (meta: frame, time, source,
+    tag, aux, flags); `fail` makes read_range raise."""
 
     def __init__(self, n=4, slots=64):
         self.n, self.slots = n, slots
         self.frame_counter = 0
+        self.fail = False
         self._data = np.zeros((slots, n), np.float32)
         self._lock = threading.Lock()
 
@@ -197,6 +202,8 @@ class FakeRing:
                 self._data[self.frame_counter % self.slots] = self.frame_counter
 
     def read_range(self, first, last):
+        if self.fail:
+            raise OSError("segment gone")
         with self._lock:
             first = max(first, self.frame_counter - self.slots + 1)
             ids = np.arange(first, last + 1)
@@ -206,45 +213,79 @@ class FakeRing:
         return frames, meta
 
 
+def drained(drain, ring, total_frames, timeout_s=10.0):
+    """Wait until the drain has read every frame written; then everything it queued."""
+    deadline = time.monotonic() + timeout_s
+    while drain._cursor <= total_frames and time.monotonic() < deadline:
+        time.sleep(0.002)
+    return drain.take()
+
+
 def test_drain_keeps_reading_while_the_consumer_is_busy():
-    """The consumer takes nothing for longer than the ring lasts (a long solve): the drain
-    thread still gets every frame, in order, as one joined chunk."""
+    """The consumer takes nothing while 8 rings' worth of frames are written (a long solve):
+    the drain thread still gets every frame, in order, handed over as one joined chunk."""
     ring = FakeRing(slots=64)
     drain = _Drain(ring, 1, 0.001, max_frames=10_000)
     drain.start()
     try:
-        for _ in range(50):  # 500 frames, ~8 ring lengths, while nothing is taken
+        for _ in range(50):  # 500 frames, each batch read before the ring wraps
             ring.write(10)
-            time.sleep(0.004)
-        deadline = time.monotonic() + 5
-        items = []
-        while sum(len(i[0]) for i in items if not isinstance(i, int)) < 500 \
-                and time.monotonic() < deadline:
-            items += drain.take()
-            time.sleep(0.01)
+            deadline = time.monotonic() + 10
+            while drain._cursor <= ring.frame_counter and time.monotonic() < deadline:
+                time.sleep(0.001)
+        items = drained(drain, ring, 500)
     finally:
         drain.stop()
-    assert all(not isinstance(i, int) for i in items), items
-    frames = np.concatenate([f for f, _ in items])
-    np.testing.assert_array_equal(frames[:, 0], np.arange(1, 501))
+    assert len(items) == 1 and not isinstance(items[0], int), items
+    np.testing.assert_array_equal(items[0][0][:, 0], np.arange(1, 501))
+    np.testing.assert_array_equal(items[0][1][:, 0], np.arange(1, 501))
+
+
+def test_drain_counts_frames_overwritten_in_the_ring():
+    """The drain starts behind by more than the ring: the frames it can no longer read are
+    one lost count, before the frames that follow."""
+    ring = FakeRing(slots=64)
+    ring.write(200)
+    drain = _Drain(ring, 1, 0.001, max_frames=10_000)
+    drain.start()
+    try:
+        items = drained(drain, ring, 200)
+    finally:
+        drain.stop()
+    assert isinstance(items[0], int)
+    frames = items[1][0][:, 0]
+    assert items[0] + len(frames) == 200 and frames[0] == items[0] + 1
+    np.testing.assert_array_equal(frames, np.arange(items[0] + 1, 201))
 
 
 def test_drain_bounds_its_queue_and_counts_what_it_drops():
-    """Beyond max_frames, the oldest chunks are dropped and reported as lost frames, in
-    order, so that the trainer breaks its sequence there."""
+    """Beyond max_frames, the oldest frames are dropped (the oldest rows of a chunk too) and
+    reported as lost frames, in order, so that the trainer breaks its sequence there."""
     ring = FakeRing(slots=1000)
     drain = _Drain(ring, 1, 0.001, max_frames=100)
     drain.start()
     try:
         for _ in range(30):
             ring.write(10)
-            time.sleep(0.003)
-        time.sleep(0.05)
+            deadline = time.monotonic() + 10
+            while drain._cursor <= ring.frame_counter and time.monotonic() < deadline:
+                time.sleep(0.001)
+        ring.write(150)  # one chunk larger than the bound: its oldest 50 rows go
+        items = drained(drain, ring, 450)
     finally:
         drain.stop()
-    items = drain.take()
-    assert isinstance(items[0], int) and items[0] >= 200
+    assert isinstance(items[0], int) and items[0] == 350
     frames = np.concatenate([f for f, _ in items[1:]])
-    assert len(frames) <= 100
-    assert items[0] + len(frames) == 300
-    np.testing.assert_array_equal(frames[:, 0], np.arange(items[0] + 1, 301))
+    np.testing.assert_array_equal(frames[:, 0], np.arange(351, 451))
+
+
+def test_drain_hands_its_error_to_the_consumer():
+    ring = FakeRing()
+    ring.fail = True
+    drain = _Drain(ring, 1, 0.001, max_frames=100)
+    drain.start()
+    ring.write(5)
+    drain._thread.join(5)
+    with pytest.raises(RuntimeError, match="segment gone"):
+        drain.take()
+    drain.stop()

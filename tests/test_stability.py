@@ -247,15 +247,39 @@ def test_local_radius_matches_dense_and_exact(extra):
         assert rho == pytest.approx(companion_radius(loop_only, 2.0, d, g), abs=2e-3)
 
 
-def test_fast_growth_falls_back_to_every_step():
-    # A loop growing ~10^5 per frame overflows float32 between renormalisations every 8 steps:
-    # the estimate is redone step by step, and stays finite and right.
-    local, dense = _local_filter(m=10, order=2, scale=4000.0)
+def test_fast_growth_falls_back_to_every_step(monkeypatch):
+    # A loop growing ~2·10⁵ per frame overflows float32 within 8 steps (10⁴² > 3.4·10³⁸):
+    # the estimate is redone renormalising every
+    # step, once, and is then right.
+    from aopredict import stability
+
+    local, dense = _local_filter(m=10, order=2, scale=4e10)
     cases = [(2.5, 1.2)]
-    rho = closed_loop_radius(local, 2.0, cases)
-    assert np.isfinite(rho).all() and rho[0] > 10
-    assert rho[0] == pytest.approx(closed_loop_radius(dense, 2.0, cases, renormalise_every=1)[0],
+    calls = []
+    original = stability.closed_loop_radius
+
+    def counting(*args, **kwargs):
+        calls.append(kwargs.get("renormalise_every", stability.RENORMALISE_EVERY))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(stability, "closed_loop_radius", counting)
+    rho = stability.closed_loop_radius(local, 2.0, cases)
+    assert calls == [8, 1]  # the fallback happened
+    assert np.isfinite(rho).all() and rho[0] > 1e4
+    assert rho[0] == pytest.approx(original(dense, 2.0, cases, renormalise_every=1)[0],
                                    rel=1e-3)
+
+
+def test_coefficients_beyond_float32_are_unstable():
+    # A coefficient float32 cannot hold: the loop is reported divergent, local or dense.
+    local, dense = _local_filter(m=6, order=2)
+    big = dense.matrix.copy()
+    big[0, 0] = 1e39
+    import scipy.sparse
+
+    for filt in (ao.Filter(big, 2, 2.0), ao.Filter(scipy.sparse.csr_array(big), 2, 2.0)):
+        assert np.isinf(closed_loop_radius(filt, 2.0, error_cases(2.0))).all()
+        assert not check(filt, 2.0).stable
 
 
 def test_local_batch_product_refuses_bad_input():

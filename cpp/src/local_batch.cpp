@@ -12,7 +12,7 @@ LocalBatchProduct::LocalBatchProduct(const std::int64_t* indptr, const std::int6
   if (m_out < 1 || m_in < 1 || order < 1) throw std::invalid_argument("LocalBatchProduct: need m_out, m_in, order >= 1");
   if (indptr[0] != 0) throw std::invalid_argument("LocalBatchProduct: indptr must start at 0");
   const std::int64_t nnz = indptr[m_out];
-  if (nnz < 0 || nnz > (std::int64_t(1) << 31) / order)
+  if (nnz < 0 || nnz > ((std::int64_t(1) << 31) - 1) / order)
     throw std::invalid_argument("LocalBatchProduct: nnz * order must stay below 2^31");
   indptr_.resize(std::size_t(m_out) + 1);
   for (int k = 0; k <= m_out; ++k) {

@@ -122,6 +122,11 @@ def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None
     if not 1 <= renormalise_every <= steps // 4:
         raise ValueError(f"renormalise_every must be in [1, steps / 4], got {renormalise_every}")
     m, order = filt.m_out, filt.order
+    with np.errstate(over="ignore"):
+        as_float32 = np.asarray(filt.coefficients if filt.is_local else filt.matrix,
+                                dtype=np.float32)
+    if not np.isfinite(as_float32).all():
+        return np.full(len(cases), np.inf)  # coefficients beyond float32: not a stable loop
     loop = _Product(filt, projection)
     taps = _error_taps(pol_delay, cases).astype(np.float32)[:, 1:]  # c_1 … c_N
     n_real, n_u = taps.shape
@@ -142,33 +147,33 @@ def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None
     every = int(renormalise_every)
     half = steps // 2 // every * every  # a renormalisation step
     mark = log_norm
-    for step in range(steps):
-        pw, pu = (pw - 1) % order, (pu - 1) % n_u
-        past_u = u[pu + 1 : pu + 1 + n_u]  # u(t−1) … u(t−N)
-        np.sum(taps_t * past_u, axis=0, out=w[pw])
-        w[pw + order] = w[pw]
-        loop.apply(w[pw : pw + order], u[pu])
-        u[pu + n_u] = u[pu]
-        if (step + 1) % every and step + 1 != steps:
-            continue
-        # Both halves of each buffer are scaled: the state is their window.
-        norm = np.sqrt(np.einsum("kmb,kmb->b", w[pw : pw + order], w[pw : pw + order],
-                                 dtype=np.float64)
-                       + np.einsum("kmb,kmb->b", u[pu : pu + n_u], u[pu : pu + n_u],
-                                   dtype=np.float64))
-        if not np.isfinite(norm).all():  # grew past float32 in `every` steps: step by step
-            if every == 1:
-                return np.where(np.isfinite(norm), np.exp((log_norm - mark) / (steps - half)),
-                                np.inf)[:n_real]
-            return closed_loop_radius(filt, pol_delay, cases, projection=projection,
-                                      steps=steps, seed=seed, renormalise_every=1)
-        zero = norm == 0  # an error-free case: the state is gone, ρ = 0
-        scale = np.where(zero, 1.0, norm).astype(np.float32)
-        w /= scale
-        u /= scale
-        log_norm = log_norm + np.log(np.where(zero, 1e-300, norm))
-        if step + 1 == half:
-            mark = log_norm.copy()
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is detected below
+        for step in range(steps):
+            pw, pu = (pw - 1) % order, (pu - 1) % n_u
+            past_u = u[pu + 1 : pu + 1 + n_u]  # u(t−1) … u(t−N)
+            np.sum(taps_t * past_u, axis=0, out=w[pw])
+            w[pw + order] = w[pw]
+            loop.apply(w[pw : pw + order], u[pu])
+            u[pu + n_u] = u[pu]
+            if (step + 1) % every and step + 1 != steps:
+                continue
+            # Both halves of each buffer are scaled: the state is their window.
+            norm = np.sqrt(np.einsum("kmb,kmb->b", w[pw : pw + order], w[pw : pw + order],
+                                     dtype=np.float64)
+                           + np.einsum("kmb,kmb->b", u[pu : pu + n_u], u[pu : pu + n_u],
+                                       dtype=np.float64))
+            if not np.isfinite(norm).all():  # grew past float32 in `every` steps: step by step
+                if every == 1:  # beyond float32 in one step: divergent, and the estimate of the
+                    return np.full(n_real, np.inf)  # other cases is cut short: none is kept
+                return closed_loop_radius(filt, pol_delay, cases, projection=projection,
+                                          steps=steps, seed=seed, renormalise_every=1)
+            zero = norm == 0  # an error-free case: the state is gone, ρ = 0
+            scale = np.where(zero, 1.0, norm).astype(np.float32)
+            w /= scale
+            u /= scale
+            log_norm = log_norm + np.log(np.where(zero, 1e-300, norm))
+            if step + 1 == half:
+                mark = log_norm.copy()
     return np.exp((log_norm - mark) / (steps - half))[:n_real]
 
 

@@ -98,6 +98,7 @@ class _Watch:
         self.first_filter_ns: int | None = None
         # (time_ns, generation) of each new filter generation the daemon applied.
         self.generations: list[tuple[int, int]] = []
+        self._last_aux = 0  # the generation of the last telemetry frame read
         self._truth_next = self._tele_next = 1
         self.loop = loop
         self.last_status = dict.fromkeys(STATUS_FIELDS, 0.0)
@@ -114,9 +115,8 @@ class _Watch:
             self._tele_next = int(meta[-1, 0]) + 1
             if self.first_filter_ns is None and np.any(meta[:, 4] > 0):
                 self.first_filter_ns = int(meta[np.argmax(meta[:, 4] > 0), 1])
-            self.generations += new_generations(meta[:, 1], meta[:, 4],
-                                                self.generations[-1][1] if self.generations
-                                                else 0)
+            self.generations += new_generations(meta[:, 1], meta[:, 4], self._last_aux)
+            self._last_aux = int(meta[-1, 4])
         self.last_status = read_status(self.loop) or self.last_status
 
     def series(self) -> tuple[np.ndarray, np.ndarray]:

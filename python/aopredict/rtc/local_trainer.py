@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse
@@ -63,7 +63,6 @@ class LocalNormalEquations:
     parts: list
     n_rows: int
     runs: list | None = None
-    _rows: dict = field(default_factory=dict, repr=False)  # the runs' (D, P), built once
 
 
 @dataclass(frozen=True)
@@ -193,13 +192,11 @@ class LocalLiveTrainer(LiveTrainer):
                                  "a block's frames")
             matrix = filt.matrix
             power = 0.0
-            for i, run in enumerate(check.runs):
+            for run in check.runs:
                 start, stop = row_range(len(run), self.order, self.lag)
                 if stop <= start:
                     continue
-                if i not in check._rows:
-                    check._rows[i] = data_matrix(run, self.m, self.order, self.lag, start, stop)
-                d, p = check._rows[i]
+                d, p = data_matrix(run, self.m, self.order, self.lag, start, stop)
                 power += float(np.sum((np.asarray(matrix @ d.T).T - p) ** 2))
         return math.sqrt(max(power, 0.0) / n)
 

@@ -1286,9 +1286,12 @@ class _Drain:
                 old = self._queue.popleft()
                 if isinstance(old, int):
                     dropped += old
-                else:
-                    self._frames -= len(old[0])
-                    dropped += len(old[0])
+                    continue
+                cut = min(len(old[0]), self._frames - self._max_frames)  # its oldest rows
+                self._frames -= cut
+                dropped += cut
+                if cut < len(old[0]):
+                    self._queue.appendleft((old[0][cut:], old[1][cut:]))
             if dropped:
                 self._queue.appendleft(dropped)
 
