@@ -96,3 +96,80 @@ def test_refusals():
         identify_flow(w[:, :-1], xy)
     with pytest.raises(ValueError, match="finite"):
         shift_matrix(xy, [np.inf, 0.0])
+
+
+def test_tikhonov_toward_a_prior_matrix():
+    """Tikhonov toward a named prior F₀: the closed form (DᵀD + λw)⁻¹(DᵀP + λw F₀ᵀ), F₀ at
+    large λ, least squares at λ = 0; only the rows of the values predicted are used."""
+    from aopredict.gram import normal_equations, row_range
+    from aopredict.solve import tikhonov
+
+    rng = np.random.default_rng(0)
+    w = np.cumsum(rng.standard_normal((400, 5)), axis=0)
+    start, stop = row_range(400, 3, 1.0)
+    neq = normal_equations(w, 5, 3, 1.0, start, stop)
+    f0 = rng.standard_normal((5, 15))
+    lam = 0.3
+    weights = lam * neq.penalty()
+    expected = np.linalg.solve(neq.gram + np.diag(weights),
+                               neq.cross + weights[:, None] * f0.T).T
+    got = tikhonov(neq, lam, prior="flow", prior_matrices={"flow": f0})
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(tikhonov(neq, 1e9, prior="flow", prior_matrices={"flow": f0}),
+                               f0, atol=1e-6)
+    np.testing.assert_allclose(tikhonov(neq, 0.0, prior="flow", prior_matrices={"flow": f0}),
+                               tikhonov(neq, 0.0), atol=1e-9)
+    sub = neq.select_outputs([1, 3])
+    np.testing.assert_allclose(tikhonov(sub, lam, prior="flow", prior_matrices={"flow": f0}),
+                               expected[[1, 3]], rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="prior"):
+        tikhonov(neq, lam, prior="flow")
+    with pytest.raises(ValueError, match="expected"):
+        tikhonov(neq, lam, prior="flow", prior_matrices={"flow": f0[:, :10]})
+
+
+def test_frozen_flow_prior_wins_on_short_training():
+    """§7.2's hybrid: one frozen layer at 0.2 pitch per frame, 2% noise, 0.3 s of training.
+    Tikhonov toward the identified frozen-flow predictor (λ tuned held out) predicts fresh
+    data better than fit's automatic filter and than the integrator (measured: 94 against
+    127 and 154 nm at 0.2 s, 93 against 110 at 0.4 s)."""
+    import warnings
+
+    import aopredict as ao
+
+    pupil = Pupil(n_across=12)
+    layer = Layer(1.0, 0.2 * pupil.pitch_m * RATE, 0.7, 20.0)
+    w, xy, _ = layer_phase(4000, [layer], n_across=12, seed=3)
+    w = w + 0.02 * w.std() * np.random.default_rng(2).standard_normal(w.shape)
+    test = w[2000:]
+
+    def rms(filt):
+        return np.sqrt(np.mean((filt.predict(test)[5:-2] - test[7:]) ** 2))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hybrid = ao.fit(w[:300], order=6, lag=2.0, prior="frozen-flow", positions=xy)
+        auto = ao.fit(w[:300], order=6, lag=2.0)
+    assert hybrid.method == "tikhonov-frozen-flow"
+    integrator = Filter.identity(len(xy), 6, 2.0)
+    assert rms(hybrid) < 0.9 * rms(auto)
+    assert rms(hybrid) < 0.75 * rms(integrator)
+
+
+def test_frozen_flow_prior_refusals():
+    import aopredict as ao
+
+    xy = Pupil(n_across=8).grid_index[:, ::-1].astype(float)
+    w = np.random.default_rng(0).standard_normal((600, len(xy)))
+    with pytest.raises(ValueError, match="positions"):
+        ao.fit(w, order=3, lag=1.0, prior="frozen-flow")
+    with pytest.raises(ValueError, match="frozen-flow prior"):
+        ao.fit(w, order=3, lag=1.0, positions=xy)  # positions alone: which use?
+    with pytest.raises(ValueError, match="rank"):
+        ao.fit(w, order=3, lag=1.0, prior="frozen-flow", positions=xy, rank=4)
+    with pytest.raises(ValueError, match="Gram"):
+        ao.fit(w, order=3, lag=1.0, prior="frozen-flow", positions=xy, solver="svd")
+    with pytest.raises(ValueError, match="local filter"):
+        ao.fit(w, order=3, lag=1.0, prior="frozen-flow", positions=xy, neighbourhood=2.0)
+    with pytest.raises(ValueError, match="shape"):
+        ao.fit(w, order=3, lag=1.0, prior="frozen-flow", positions=xy[:-1])

@@ -180,7 +180,8 @@ class Filter:
     """
 
     #: The values of `method`.
-    METHODS = ("tikhonov", "tikhonov-integrator", "truncated-svd", "least-squares", "identity",
+    METHODS = ("tikhonov", "tikhonov-integrator", "tikhonov-frozen-flow", "truncated-svd",
+               "least-squares", "identity",
                "local")
 
     __slots__ = ("_matrix", "_order", "_lag", "_regularization", "_rank",

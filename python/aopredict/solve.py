@@ -14,7 +14,7 @@ PRIORS = ("zero", "integrator")
 
 
 def tikhonov(neq: NormalEquations, regularization: float, input_weight: float = 1.0,
-             prior: str = "zero") -> np.ndarray:
+             prior: str = "zero", prior_matrices=None) -> np.ndarray:
     """Filter matrix minimising ``‖P − D Fᵀ‖² + λ ‖(F − F₀) diag(w)^½‖²``, by Cholesky.
 
     That is ``Fᵀ = (DᵀD + λ·diag(w))⁻¹ (DᵀP + λ·diag(w) F₀ᵀ)``, with ``F₀ = 0`` for
@@ -23,18 +23,33 @@ def tikhonov(neq: NormalEquations, regularization: float, input_weight: float = 
     ``w``: other sensors are weighted by their own power times ``input_weight``). As λ grows
     the filter tends to ``F₀``: to predicting nothing, or to the integrator. With λ = 0 and
     a singular ``DᵀD`` this falls back to the minimum-norm (pseudo-inverse) solution.
+
+    ``prior_matrices`` names other priors: ``{name: F₀}``, each F₀ a full filter matrix
+    ``(m_out of the problem before any select_outputs, q)``, for example the frozen-flow
+    predictor of :mod:`aopredict.flow_model` (§7.2's hybrid of EOF and a physical model).
     """
-    return tikhonov_priors(neq, regularization, input_weight, (prior,))[prior]
+    return tikhonov_priors(neq, regularization, input_weight, (prior,),
+                           prior_matrices)[prior]
 
 
 def tikhonov_priors(neq: NormalEquations, regularization: float, input_weight: float = 1.0,
-                    priors=PRIORS) -> dict[str, np.ndarray]:
+                    priors=PRIORS, prior_matrices=None) -> dict[str, np.ndarray]:
     """:func:`tikhonov` for several priors from one Cholesky factorisation: the priors change
     only the right-hand side. Returns ``{prior: matrix}``."""
     priors = tuple(priors)
+    named = {} if prior_matrices is None else dict(prior_matrices)
     for prior in priors:
-        if prior not in PRIORS:
-            raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+        if prior not in PRIORS and prior not in named:
+            raise ValueError(f"prior must be one of {PRIORS + tuple(named)}, got {prior!r}")
+        if prior in named:
+            f0 = np.asarray(named[prior], dtype=np.float64)
+            if f0.ndim != 2 or f0.shape[1] != neq.gram.shape[0] \
+                    or f0.shape[0] <= int(np.max(neq.output_index)):
+                raise ValueError(f"prior {prior!r}: expected a matrix (m_out, "
+                                 f"{neq.gram.shape[0]}), got shape {f0.shape}")
+            if not np.isfinite(f0).all():
+                raise ValueError(f"prior {prior!r} holds NaN or Inf")
+            named[prior] = f0
     q, m = neq.gram.shape[0], neq.m_out
     a = neq.gram.copy()
     weights = regularization * neq.penalty(input_weight)
@@ -46,6 +61,8 @@ def tikhonov_priors(neq: NormalEquations, regularization: float, input_weight: f
         if prior == "integrator":
             k = neq.output_index  # F₀ᵀ[k(j), j] = 1: predicted value j from its input at delay 0
             block[k, np.arange(m)] += weights[k]
+        elif prior in named:  # the rows of F₀ of the values predicted here
+            block += weights[:, None] * named[prior][neq.output_index].T
     try:
         factor = scipy.linalg.cho_factor(a, overwrite_a=True, check_finite=False)
         sol = scipy.linalg.cho_solve(factor, rhs, check_finite=False)
@@ -98,14 +115,14 @@ def truncated_path(neq: NormalEquations, ranks, regularization: float = 0.0,
 
 
 def solve(neq: NormalEquations, regularization: float, rank: int | None,
-          input_weight: float = 1.0, prior: str = "zero") -> np.ndarray:
+          input_weight: float = 1.0, prior: str = "zero", prior_matrices=None) -> np.ndarray:
     """Filter matrix for one λ and rank: Cholesky when untruncated, eigen-decomposition else.
 
     With a rank, other sensors' columns are scaled by their penalty weight (:func:`truncated`)
     and the prior must be zero (truncation shrinks toward zero by construction).
     """
     if rank is None:
-        return tikhonov(neq, regularization, input_weight, prior)
+        return tikhonov(neq, regularization, input_weight, prior, prior_matrices)
     if prior != "zero":
         raise ValueError(f"a truncated SVD (rank) shrinks toward zero: prior must be 'zero', "
                          f"got {prior!r}")

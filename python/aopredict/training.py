@@ -38,6 +38,10 @@ RANK_GRID = 16
 RANK_WEIGHT_SEARCH_MAX_Q = 1500
 
 
+#: The prior toward the frozen-flow predictor identified from the telemetry (fit's ``prior``).
+FROZEN_FLOW = "frozen-flow"
+
+
 def fit(
     telemetry,
     *,
@@ -77,12 +81,17 @@ def fit(
         candidate that scores best and refits it on all the rows. The integrator (:meth:`Filter.identity`) is scored
         on the same rows: when no fitted filter beats it, ``fit`` returns the identity
         filter (``method="identity"``) with a ``UserWarning`` saying why.
-    prior : "auto", "zero" or "integrator"
+    prior : "auto", "zero", "integrator" or "frozen-flow"
         What the Tikhonov penalty pulls the filter toward (:func:`aopredict.solve.tikhonov`):
         zero (the paper's §2.4), or the integrator ``[I, 0, …, 0]``, so that with little or
-        noisy data the filter stays near the integrator instead of near "predict nothing".
-        ``"auto"``: both are tried with ``regularization="auto"``, zero with a given λ. A
-        rank needs ``"zero"`` (or ``"auto"``).
+        noisy data the filter stays near the integrator instead of near "predict nothing",
+        or (``"frozen-flow"``, with ``positions`` and no ``neighbourhood``) the frozen-flow
+        predictor identified on the training rows (:mod:`aopredict.flow_model`: the newest
+        frame shifted by the dominant layer's velocity times the lag; §7.2's hybrid of EOF
+        and a physical model; λ tuned as for the others with ``"auto"``). ``"auto"``: zero
+        and the integrator are tried with ``regularization="auto"`` (not the frozen flow:
+        on the paper's 7-layer profile it has not yet been shown to help, see
+        docs/paper.md), zero with a given λ. A rank needs ``"zero"`` (or ``"auto"``).
     rank : int, optional
         Keep only the ``rank`` largest singular values of D (truncated SVD, §2.3). Other
         sensors' columns are scaled by their penalty weight first (each in units of its own
@@ -103,7 +112,8 @@ def fit(
         filter does not beat it held out. Needs ``positions``; not with ``inputs``, ``rank``,
         ``blocks`` or ``solver="svd"``.
     positions : array_like (m_out, 2), optional
-        Element or actuator coordinates in pitch units, with ``neighbourhood``.
+        Element or actuator coordinates in pitch units, with ``neighbourhood`` (a local
+        filter) or, without it, for the frozen-flow prior (on a unit grid).
     client : distributed.Client, str or None
         With ``neighbourhood``: solve the patches on Dask (:mod:`aopredict.distributed_fit`):
         a client, a scheduler address, or ``"local"`` for a LocalCluster. None: in this
@@ -118,9 +128,14 @@ def fit(
     """
     order = _positive_int(order, "order")
     lag = _lag(lag)
-    if neighbourhood is not None or positions is not None:
+    if neighbourhood is not None:
         return _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks,
                           solver, progress, neighbourhood, positions, client)
+    if prior == FROZEN_FLOW and positions is None:
+        raise ValueError("prior 'frozen-flow' needs the elements' positions")
+    if positions is not None and prior != FROZEN_FLOW:
+        raise ValueError("positions without neighbourhood are for the frozen-flow prior: "
+                         "give neighbourhood for a local filter, or prior 'frozen-flow'")
     if client is not None:
         raise ValueError("client (Dask) trains local filters: give neighbourhood and positions")
     w, m_out = join_inputs(telemetry, inputs)
@@ -131,9 +146,15 @@ def fit(
         if rank > q:
             raise ValueError(f"rank must be at most order*m_in = {q}, got {rank}")
     auto, regularization = _tuning_settings(regularization, prior)
-    if rank is not None and prior == "integrator":
+    if rank is not None and prior in ("integrator", FROZEN_FLOW):
         raise ValueError("a truncated SVD (rank) shrinks toward zero: prior must be "
                          "'zero' or 'auto' with a rank")
+    if positions is not None:
+        from .neighbourhood import positions_array
+
+        positions = positions_array(positions, m_out)
+    if prior == FROZEN_FLOW and solver != "gram":
+        raise ValueError("the frozen-flow prior is solved on the Gram path: solver 'gram'")
     priors = ("zero",) if rank is not None or (prior == "auto" and not auto) else (
         PRIORS if prior == "auto" else (prior,))
     if solver not in ("gram", "svd"):
@@ -151,6 +172,10 @@ def fit(
         )
 
     problem = _Problem(w, m_out, order, lag, solver, rank)
+    if FROZEN_FLOW in priors:  # identified on the rows it is fit on (before the held-out)
+        last = holdout_split(start, stop) if auto else stop
+        problem.prior_matrices = {FROZEN_FLOW: _flow_prior(
+            w[: last + math.ceil(lag)], m_out, positions, order, lag)}
     bar = tqdm(desc="fit", unit="solve", disable=None if progress and auto else True, leave=False)
     problem.tick = bar.update
     input_weight, chosen = 1.0, priors[0]
@@ -198,6 +223,9 @@ def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, block
         if (value is not None) if default is None else (value != default):
             raise ValueError(f"a local filter (neighbourhood) does not take {name}")
     auto, regularization = _tuning_settings(regularization, prior)
+    if prior == FROZEN_FLOW:
+        raise ValueError("a local filter shrinks toward zero or the integrator, not the frozen "
+                         "flow (yet): prior 'auto', 'zero' or 'integrator'")
     w = _local_frames(telemetry)
     m_out = w.shape[1]
     if client is None and not isinstance(w, np.ndarray):
@@ -248,7 +276,21 @@ def _method_name(regularization: float, rank: int | None, prior: str) -> str:
         return "truncated-svd"
     if regularization == 0:
         return "least-squares"
-    return "tikhonov-integrator" if prior == "integrator" else "tikhonov"
+    return {"integrator": "tikhonov-integrator",
+            FROZEN_FLOW: "tikhonov-frozen-flow"}.get(prior, "tikhonov")
+
+
+def _flow_prior(w: np.ndarray, m_out: int, positions, order: int, lag: float) -> np.ndarray:
+    """The frozen-flow predictor identified on the telemetry of ``w`` (its first m_out
+    values), as a filter matrix over all of w's inputs (other sensors get 0)."""
+    from .flow_model import identify_flow, physical_filter
+
+    found = identify_flow(w[:, :m_out], positions)
+    model = physical_filter(positions, found.velocity, order, lag).matrix
+    m_in = w.shape[1]
+    matrix = np.zeros((m_out, order * m_in))
+    matrix[:, :m_out] = model[:, :m_out]
+    return matrix
 
 
 def _ratio(score: float, reference: float) -> str:
@@ -278,6 +320,7 @@ class _Problem:
         self.rank_search = False  # tune() also tries truncated SVDs (fit sets it)
         self.tick = lambda: None  # called once per solve of the search (a progress bar)
         self._neqs: dict[tuple[int, int], NormalEquations] = {}
+        self.prior_matrices: dict[str, np.ndarray] = {}  # named priors (the frozen flow)
 
     def normal_equations(self, start: int, stop: int) -> NormalEquations:
         """Normal equations of rows [start, stop), summed from two cached halves if possible."""
@@ -310,7 +353,7 @@ class _Problem:
             return _SvdFit(self.w, self.m_out, self.order, self.lag, start, stop,
                            input_weight).matrix(regularization, self.rank, prior)
         return solve(self.normal_equations(start, stop), regularization, self.rank, input_weight,
-                     prior)
+                     prior, self.prior_matrices)
 
     def tune(self, start, split, stop, n_blocks, priors=("zero",)):
         """For each prior, λ, then the weight of the other sensors' penalty (when there are
@@ -353,7 +396,8 @@ class _Problem:
                 if key not in scores:
                     self.tick()
                     if self.rank is None:
-                        sols = [tikhonov_priors(n, lam, input_weight, priors) for n in neqs]
+                        sols = [tikhonov_priors(n, lam, input_weight, priors,
+                                                self.prior_matrices) for n in neqs]
                         mats = {p: sum(wt * s[p] for wt, s in zip(weights, sols)) for p in priors}
                     else:
                         mats = {"zero": sum(wt * solve(n, lam, self.rank, input_weight)
@@ -493,8 +537,9 @@ def _tuning_settings(regularization, prior: str) -> tuple[bool, object]:
     auto = _is_auto(regularization)
     if not auto:
         regularization = _nonnegative(regularization, "regularization")
-    if prior != "auto" and prior not in PRIORS:
-        raise ValueError(f'prior must be "auto" or one of {PRIORS}, got {prior!r}')
+    if prior != "auto" and prior not in PRIORS + (FROZEN_FLOW,):
+        raise ValueError(f'prior must be "auto" or one of {PRIORS + (FROZEN_FLOW,)}, got '
+                         f'{prior!r}')
     return auto, regularization
 
 
