@@ -414,3 +414,17 @@ def test_fit_command_trains_a_local_filter_from_a_masked_cube(tmp_path, capsys):
     assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
                      "--scheduler", "local", "-o", str(tmp_path / "x.fits")]) == 2
     assert "--scheduler is for a local filter" in capsys.readouterr().err
+    # --positions without --neighbourhood: only for the frozen-flow prior, which needs them.
+    assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
+                     "--positions", str(tmp_path / "xy.npy"), "-o", str(tmp_path / "x.fits")]) == 2
+    assert "--prior frozen-flow" in capsys.readouterr().err
+    assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
+                     "--prior", "frozen-flow", "-o", str(tmp_path / "x.fits")]) == 2
+    assert "needs --positions" in capsys.readouterr().err
+    assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
+                     "--prior", "frozen-flow", "--positions", str(tmp_path / "xy.npy"),
+                     "-o", str(tmp_path / "ff.fits")]) == 0
+    flow = ao.Filter.load(tmp_path / "ff.fits")
+    direct_flow = ao.fit(w, order=3, lag=1.0, prior="frozen-flow", positions=xy)
+    assert flow.method == "tikhonov-frozen-flow"
+    np.testing.assert_allclose(flow.matrix, direct_flow.matrix, rtol=1e-6, atol=1e-9)

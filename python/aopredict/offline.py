@@ -60,15 +60,19 @@ def _fit_arguments(p: argparse.ArgumentParser, required: bool) -> None:
                    help="frames ahead to predict (fractional allowed)")
     p.add_argument("--regularization", default="auto",
                    help='"auto" (default) or Tikhonov lambda relative to mean diag(DtD)')
-    p.add_argument("--prior", default="auto", choices=("auto", "zero", "integrator"))
+    p.add_argument("--prior", default="auto", choices=("auto", "zero", "integrator",
+                                                       "frozen-flow"),
+                   help="what the Tikhonov penalty pulls toward; frozen-flow needs "
+                        "--positions (or --mask) without --neighbourhood")
     p.add_argument("--rank", type=int, default=None, help="truncated SVD rank")
     p.add_argument("--solver", default="gram", choices=("gram", "svd"))
     p.add_argument("--neighbourhood", type=float, default=None, metavar="R",
                    help="train a local filter (§5.2): each value from the values within R "
                         "pitches (2 is the documented default)")
     p.add_argument("--positions", default=None, metavar="FILE",
-                   help="with --neighbourhood: (m, 2) .npy or FITS array of (x, y) in pitch "
-                        "units, one per value; default with --mask: its valid pixels")
+                   help="with --neighbourhood or --prior frozen-flow: (m, 2) .npy or FITS "
+                        "array of (x, y) in pitch units, one per value; default with --mask: "
+                        "its valid pixels")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="with --neighbourhood: train on Dask, on the scheduler at ADDRESS "
                         "(tcp://host:port) or on a new LocalCluster ('local')")
@@ -138,18 +142,23 @@ def _regularization(value):
 
 
 def _positions(args, m: int):
-    """Positions for a local filter, or None without --neighbourhood."""
+    """Positions for a local filter or the frozen-flow prior, else None."""
+    flow = getattr(args, "prior", None) == "frozen-flow"
     if args.neighbourhood is None:
-        for flag in ("positions", "scheduler"):
-            if getattr(args, flag) is not None:
-                raise ValueError(f"--{flag} is for a local filter: give --neighbourhood R")
-        return None
+        if args.scheduler is not None:
+            raise ValueError("--scheduler is for a local filter: give --neighbourhood R")
+        if not flow:
+            if args.positions is not None:
+                raise ValueError("--positions is for a local filter (give --neighbourhood R) "
+                                 "or --prior frozen-flow")
+            return None
     if args.positions is not None:
         return telemetry_files.read_positions(args.positions, m)
     if args.mask is not None:
         return telemetry_files.mask_positions(telemetry_files.read_mask(args.mask))
-    raise ValueError("--neighbourhood needs --positions FILE (or --mask, whose valid pixels "
-                     "are the positions)")
+    raise ValueError(f"{'--neighbourhood' if args.neighbourhood is not None else '--prior frozen-flow'}"
+                     f" needs --positions FILE (or --mask, whose valid pixels are the "
+                     f"positions)")
 
 
 def _train(frames, inputs, args) -> Filter:
