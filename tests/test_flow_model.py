@@ -26,7 +26,7 @@ def velocity_of(layer, pupil):
 @pytest.mark.parametrize("speed_pitch, direction", [(0.3, 0.5), (0.05, 2.4), (0.011, -1.2)])
 def test_identifies_the_velocity_of_one_layer(speed_pitch, direction):
     """One frozen layer at 0.011–0.3 pitch per frame in three directions: the velocity is
-    recovered to 3% of the speed (the time lag adapts: about 1.5 pitches of travel)."""
+    recovered to 3% of the speed (the time lag adapts: 1 to 4 pitches of travel)."""
     pupil = Pupil(n_across=16)
     layer = Layer(1.0, speed_pitch * pupil.pitch_m * RATE, direction, 20.0)
     w, xy, _ = layer_phase(4000, [layer])
@@ -34,7 +34,32 @@ def test_identifies_the_velocity_of_one_layer(speed_pitch, direction):
     truth = velocity_of(layer, pupil)
     assert np.hypot(*(found.velocity - truth)) < 0.03 * np.hypot(*truth), (found, truth)
     assert found.peak > 0.8
-    assert 1.5 <= np.hypot(*truth) * found.lag_frames <= 4.0
+    assert 1.0 <= np.hypot(*truth) * found.lag_frames <= 4.0
+
+
+@pytest.mark.parametrize("n_across", [6, 8])
+def test_small_pupils_are_not_clipped(n_across):
+    """On 6 and 8 across the region the pupil overlaps itself by half is smaller than the
+    search: a peak at its edge is not taken (the shorter time lag is kept), so the speed is
+    not read low (it was 29% low)."""
+    pupil = Pupil(n_across=n_across)
+    layer = Layer(1.0, 0.35 * pupil.pitch_m * RATE, 0.0, 20.0)
+    w, xy, _ = layer_phase(4000, [layer], n_across=n_across)
+    found = identify_flow(w, xy)
+    truth = velocity_of(layer, pupil)
+    assert np.hypot(*(found.velocity - truth)) < 0.1 * np.hypot(*truth), (found, truth)
+
+
+def test_a_static_pattern_does_not_hold_the_estimate_at_zero():
+    """A static map (a non-common-path aberration) as strong as the moving layer: removed
+    with the temporal mean, the velocity is the layer's."""
+    pupil = Pupil(n_across=16)
+    layer = Layer(1.0, 0.2 * pupil.pitch_m * RATE, 0.5, 20.0)
+    w, xy, _ = layer_phase(4000, [layer])
+    static = np.random.default_rng(5).standard_normal(w.shape[1]) * np.std(np.diff(w, axis=1))
+    found = identify_flow(w + static, xy)
+    truth = velocity_of(layer, pupil)
+    assert np.hypot(*(found.velocity - truth)) < 0.05 * np.hypot(*truth), (found, truth)
 
 
 def test_dominant_layer_of_two():
@@ -81,6 +106,24 @@ def test_shift_matrix_is_exact_for_whole_pitches_and_renormalised_at_the_edge():
             assert s[k, j] == 1.0
     half = shift_matrix(xy, [0.5, 0.25])
     assert np.all(half >= 0) and np.allclose(half.sum(axis=1), 1.0)
+    # The exact bilinear weights of an interior element: w(x − 0.5, y − 0.25).
+    x, y = next(p for p in map(tuple, xy) if all(
+        q in where for q in ((p[0] - 1, p[1] - 1), (p[0], p[1] - 1), (p[0] - 1, p[1]))))
+    k = where[(x, y)]
+    expected = {(x - 1, y - 1): 0.5 * 0.25, (x, y - 1): 0.5 * 0.25, (x - 1, y): 0.5 * 0.75,
+                (x, y): 0.5 * 0.75}
+    for p, weight in expected.items():
+        assert half[k, where[p]] == pytest.approx(weight)
+    assert np.count_nonzero(half[k]) == 4
+    # At the edge, the weights inside the pupil renormalised: the leftmost element of the
+    # middle row reaches only itself and the one below.
+    row = xy[xy[:, 1] == 5.0]
+    edge = where[tuple(row[np.argmin(row[:, 0])])]
+    assert np.count_nonzero(half[edge]) == 2 and half[edge].sum() == pytest.approx(1.0)
+    # Any origin, half-integer centres included (a centred pupil): the same matrix.
+    np.testing.assert_allclose(shift_matrix(xy - 5.5, [0.5, 0.25]), half)
+    with pytest.raises(ValueError, match="grid"):
+        shift_matrix(xy * 1.5, [0.5, 0.0])
 
 
 def test_refusals():
@@ -124,12 +167,19 @@ def test_tikhonov_toward_a_prior_matrix():
                                expected[[1, 3]], rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="prior"):
         tikhonov(neq, lam, prior="flow")
+    with pytest.raises(ValueError, match="built in"):
+        tikhonov(neq, lam, prior="integrator", prior_matrices={"integrator": f0})
+    bad = f0.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        tikhonov(neq, lam, prior="flow", prior_matrices={"flow": bad})
     with pytest.raises(ValueError, match="expected"):
         tikhonov(neq, lam, prior="flow", prior_matrices={"flow": f0[:, :10]})
 
 
 def test_frozen_flow_prior_wins_on_short_training():
-    """§7.2's hybrid: one frozen layer at 0.2 pitch per frame, 2% noise, 0.3 s of training.
+    """§7.2's hybrid: one frozen layer at 0.2 pitch per frame, 2% noise, 0.3 s of training
+    (measured by hand at 0.2 and 0.4 s).
     Tikhonov toward the identified frozen-flow predictor (λ tuned held out) predicts fresh
     data better than fit's automatic filter and than the integrator (measured: 94 against
     127 and 154 nm at 0.2 s, 93 against 110 at 0.4 s)."""
@@ -154,6 +204,29 @@ def test_frozen_flow_prior_wins_on_short_training():
     integrator = Filter.identity(len(xy), 6, 2.0)
     assert rms(hybrid) < 0.9 * rms(auto)
     assert rms(hybrid) < 0.75 * rms(integrator)
+
+
+def test_frozen_flow_prior_is_identified_before_the_held_out_rows(monkeypatch):
+    """With regularization="auto" the flow is identified on the frames of the training rows
+    only (the held-out rows are not seen); with λ = 0 the prior does nothing and no flow is
+    identified."""
+    import aopredict as ao
+    from aopredict import flow_model
+    from aopredict.training import holdout_split, row_range
+
+    pupil = Pupil(n_across=10)
+    layer = Layer(1.0, 0.2 * pupil.pitch_m * RATE, 0.5, 20.0)
+    w, xy, _ = layer_phase(1000, [layer], n_across=10)
+    seen = []
+    original = flow_model.identify_flow
+    monkeypatch.setattr(flow_model, "identify_flow",
+                        lambda frames, positions, **kw: seen.append(len(frames))
+                        or original(frames, positions, **kw))
+    ao.fit(w, order=3, lag=2.0, prior="frozen-flow", positions=xy)
+    start, stop = row_range(len(w), 3, 2.0)
+    assert seen == [holdout_split(start, stop) + 2]
+    ao.fit(w, order=3, lag=2.0, prior="frozen-flow", positions=xy, regularization=0.0)
+    assert len(seen) == 1
 
 
 def test_frozen_flow_prior_refusals():

@@ -161,7 +161,8 @@ class Filter:
     method : str or None
         How training chose the filter, one of `METHODS`; None if unknown:
         ``"tikhonov"`` (penalty toward zero, §2.4), ``"tikhonov-integrator"``
-        (penalty toward the integrator ``[I, 0, …, 0]``), ``"truncated-svd"``
+        (penalty toward the integrator ``[I, 0, …, 0]``), ``"tikhonov-frozen-flow"``
+        (toward the frozen-flow predictor, :mod:`aopredict.flow_model`), ``"truncated-svd"``
         (a rank, §2.3), ``"least-squares"`` (λ = 0), ``"identity"`` (no
         trained filter beat the integrator on held-out data), ``"local"`` (a
         local filter whose λ and prior were chosen per patch of outputs,

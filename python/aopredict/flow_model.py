@@ -23,6 +23,8 @@ from .neighbourhood import positions_array
 
 #: Largest displacement searched, in pitches, at the chosen time lag.
 MAX_SHIFT = 4.0
+#: Shifts are searched where the pupil overlaps its shifted self by this fraction at least.
+MIN_OVERLAP = 0.25
 #: The time lag is doubled from 1 frame until the correlation peak moves at least this far
 #: (pitches), so that sub-pitch speeds are measured over enough frames.
 MIN_SHIFT = 1.5
@@ -114,12 +116,17 @@ def _peak(cross: np.ndarray, overlap: np.ndarray, min_overlap: float, max_shift:
     allowed = (np.hypot(yy, xx) <= max_shift) & (overlap >= min_overlap)
     corr = np.where(allowed, cross / np.maximum(overlap, 1.0), -np.inf)
     at = np.unravel_index(int(np.argmax(corr)), corr.shape)
+    iy, ix = at
+    # The peak is a peak only if its four neighbours may be searched: one at the edge of the
+    # allowed region (max_shift, or too little overlap on a small pupil) may be clipped there.
+    clipped = not all(allowed[(iy + a) % ny, (ix + b) % nx]
+                      for a, b in ((-1, 0), (1, 0), (0, -1), (0, 1)))
     centre = np.array([yy[at], xx[at]])
     offsets = np.arange(-1.0, 1.0 + 1e-9, 0.05)
     points = centre + np.array([(a, b) for a in offsets for b in offsets])
     values = _interpolate(cross, points) / np.maximum(_interpolate(overlap, points), 1.0)
     best = int(np.argmax(values))
-    return points[best], float(values[best])
+    return points[best], float(values[best]), clipped
 
 
 def identify_flow(frames, positions, *, max_shift: float = MAX_SHIFT,
@@ -133,8 +140,10 @@ def identify_flow(frames, positions, *, max_shift: float = MAX_SHIFT,
     positions : array (m, 2)
         Element (x, y) in pitch units, on a unit grid.
     max_shift, min_shift : float
-        Pitches: the peak is searched within ``max_shift``; the time lag τ doubles (1, 2, 4,
-        …) until the peak lies at least ``min_shift`` away, or would leave ``max_shift``.
+        Pitches: the peak is searched within ``max_shift`` (and where the pupil overlaps its
+        shifted self by :data:`MIN_OVERLAP` at least); the time lag τ doubles (1, 2, 4, …)
+        until the peak lies at least ``min_shift`` away, or would come within a pitch of the
+        search's edge (then the last τ is kept).
     max_frames : int
         At most this many frames are used (the most recent).
 
@@ -150,12 +159,20 @@ def identify_flow(frames, positions, *, max_shift: float = MAX_SHIFT,
     part that does not move, which pulls the peak toward zero shift (measured: speeds 13%
     low).
     """
-    w = np.asarray(frames, dtype=np.float64)
-    xy = positions_array(positions, w.shape[1] if w.ndim == 2 else -1)
-    if w.ndim != 2 or len(w) < 4 or not np.isfinite(w).all():
-        raise ValueError(f"frames must be a finite (T ≥ 4, {len(xy)}) array, got shape "
-                         f"{np.shape(frames)}")
-    w = w[-int(max_frames):]
+    if int(max_frames) != max_frames or max_frames < 4:
+        raise ValueError(f"max_frames must be an integer ≥ 4, got {max_frames!r}")
+    if not (np.isfinite(max_shift) and np.isfinite(min_shift) and 0 < min_shift < max_shift - 1):
+        raise ValueError(f"need 0 < min_shift < max_shift - 1, got {min_shift}, {max_shift}")
+    raw = np.asarray(frames)
+    if raw.ndim != 2 or len(raw) < 4:
+        raise ValueError(f"frames must be a (T ≥ 4, m) array, got shape {raw.shape}")
+    xy = positions_array(positions, raw.shape[1])
+    w = np.asarray(raw[-int(max_frames):], dtype=np.float64)
+    if not np.isfinite(w).all():
+        raise ValueError("frames hold NaN or Inf: they must be finite")
+    # What does not move (a static aberration, a calibration offset) correlates at zero shift
+    # for every τ and would hold the estimate at zero: the temporal mean is removed first.
+    w = w - w.mean(axis=0)
     cells, shape = _grid(xy)
     maps = np.zeros((len(w),) + shape)
     maps[:, cells[:, 0], cells[:, 1]] = w
@@ -171,44 +188,49 @@ def identify_flow(frames, positions, *, max_shift: float = MAX_SHIFT,
         pad = [(0, 0)] * 3
         pad[axis] = (0, 1)
         diffs.append((np.pad(d, pad), np.pad(both, pad[1:])))
-    min_overlap = 0.5 * sum(m.sum() for _, m in diffs)
+    min_overlap = MIN_OVERLAP * sum(m.sum() for _, m in diffs)
     spectra, size = _spectra(diffs, shape)
     found = None
     tau = 1
     while tau < len(w) // 2:
         cross, overlap, zero_lag = _correlation(spectra, size, tau)
-        shift, value = _peak(cross, overlap, min_overlap, max_shift)
-        if found is not None and np.hypot(*shift) > max_shift - 1:
-            break  # the peak leaves the search: keep the last τ
+        shift, value, clipped = _peak(cross, overlap, min_overlap, max_shift)
+        if clipped or np.hypot(*shift) > max_shift - 1:
+            break  # the peak leaves the search: keep the last τ (none at τ = 1: refused)
         found = (shift, value / zero_lag if zero_lag > 0 else 0.0, tau)
         if np.hypot(*shift) >= min_shift:
             break
         tau *= 2
     if found is None:
-        raise ValueError("too few frames to identify a flow")
+        raise ValueError("no flow identified: the correlation peak at one frame already "
+                         "leaves the search (faster than max_shift − 1 pitches per frame, or "
+                         "too few frames)")
     (dy, dx), peak, tau = found
     return FlowEstimate(np.array([dx, dy]) / tau, int(tau), float(peak))
 
 
 def shift_matrix(positions, displacement) -> np.ndarray:
-    """``S`` (m, m) with ``(S w)(x) = w(x − d)``, bilinear on the element grid.
+    """``S`` (m, m) with ``(S w)(x) = w(x − d)``, bilinear on the element grid (positions on
+    a unit grid, any origin).
 
-    Where ``x − d`` falls outside the pupil, the weights of the elements it does reach are
-    renormalised; where it reaches none, the element keeps its own value (the integrator)."""
+    Where ``x − d`` falls partly outside the pupil, the weights of the elements it does reach
+    are renormalised; where it reaches none, the element keeps its own value (the
+    integrator)."""
     xy = positions_array(positions, len(np.asarray(positions)))
     d = np.asarray(displacement, dtype=np.float64).reshape(2)
     if not np.isfinite(d).all():
         raise ValueError(f"displacement must be finite, got {displacement!r}")
-    where = {tuple(np.round(p, 6)): i for i, p in enumerate(xy)}
+    cells, _ = _grid(xy)  # (row, column) = (y, x) from the lowest corner
+    where = {(int(c), int(r)): i for i, (r, c) in enumerate(cells)}  # keyed (x, y)
     s = np.zeros((len(xy), len(xy)))
-    for k, p in enumerate(xy):
-        src = p - d
+    for k, (r, c) in enumerate(cells):
+        src = np.array([c, r], dtype=np.float64) - d
         x0, y0 = math.floor(src[0]), math.floor(src[1])
         fx, fy = src[0] - x0, src[1] - y0
         total = 0.0
         for ax, wx in ((x0, 1 - fx), (x0 + 1, fx)):
             for ay, wy in ((y0, 1 - fy), (y0 + 1, fy)):
-                j = where.get((round(ax, 6), round(ay, 6)))
+                j = where.get((ax, ay))
                 if j is not None and wx * wy > 0:
                     s[k, j] += wx * wy
                     total += wx * wy

@@ -38,13 +38,15 @@ def tikhonov_priors(neq: NormalEquations, regularization: float, input_weight: f
     only the right-hand side. Returns ``{prior: matrix}``."""
     priors = tuple(priors)
     named = {} if prior_matrices is None else dict(prior_matrices)
+    if any(name in PRIORS for name in named):
+        raise ValueError(f"a prior matrix may not be named {PRIORS}: those are built in")
     for prior in priors:
         if prior not in PRIORS and prior not in named:
             raise ValueError(f"prior must be one of {PRIORS + tuple(named)}, got {prior!r}")
         if prior in named:
             f0 = np.asarray(named[prior], dtype=np.float64)
             if f0.ndim != 2 or f0.shape[1] != neq.gram.shape[0] \
-                    or f0.shape[0] <= int(np.max(neq.output_index)):
+                    or f0.shape[0] <= int(np.max(neq.output_index, initial=-1)):
                 raise ValueError(f"prior {prior!r}: expected a matrix (m_out, "
                                  f"{neq.gram.shape[0]}), got shape {f0.shape}")
             if not np.isfinite(f0).all():

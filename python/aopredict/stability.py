@@ -294,13 +294,15 @@ def check(filt: Filter, pol_delay: float, delay_error_frames: float = DELAY_ERRO
 
 def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remembered=None,
                              lower_first: bool = True, decades: float = 8.0,
-                             bisections: int = 6, step_up: bool = False):
+                             bisections: int = 6, step_up: bool = False,
+                             lower_step: float = 0.5):
     """The least-regularised filter of one Tikhonov prior that passes a stability check.
 
     As λ grows the filter tends to its prior: toward zero, to no correction at all, an open
     and stable loop; toward the integrator, to the integrator, which passes :func:`check` by
     construction (it is the reference). So a large enough λ passes. ``remembered`` (the λ
-    that passed last time) is tried first, after a step of √10 below it if ``lower_first``
+    that passed last time) is tried first, after a step of ``lower_step`` decades (√10)
+    below it if ``lower_first``
     (and with ``step_up``, when it fails, √10 above it, then two bisection steps in between: a
     stable λ at the edge that drifts up costs three checks more instead of a bisection over
     decades); otherwise λ is
@@ -331,7 +333,8 @@ def least_regularised_stable(solve_at, log_lambda: float, is_stable, *, remember
         return (filt, result) if result.stable else None
 
     if remembered is not None:
-        for lam in ((remembered / np.sqrt(10.0), remembered) if lower_first else (remembered,)):
+        below = remembered * 10.0 ** -float(lower_step)
+        for lam in ((below, remembered) if lower_first else (remembered,)):
             found = passing(lam)
             if found is not None:
                 return found[0], lam, found[1]

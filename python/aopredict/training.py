@@ -153,12 +153,12 @@ def fit(
         from .neighbourhood import positions_array
 
         positions = positions_array(positions, m_out)
+    if solver not in ("gram", "svd"):
+        raise ValueError(f'solver must be "gram" or "svd", got {solver!r}')
     if prior == FROZEN_FLOW and solver != "gram":
         raise ValueError("the frozen-flow prior is solved on the Gram path: solver 'gram'")
     priors = ("zero",) if rank is not None or (prior == "auto" and not auto) else (
         PRIORS if prior == "auto" else (prior,))
-    if solver not in ("gram", "svd"):
-        raise ValueError(f'solver must be "gram" or "svd", got {solver!r}')
     n_blocks = 1 if blocks is None else _positive_int(blocks, "blocks")
 
     start, stop = row_range(n_frames, order, lag)
@@ -172,6 +172,8 @@ def fit(
         )
 
     problem = _Problem(w, m_out, order, lag, solver, rank)
+    if FROZEN_FLOW in priors and not auto and regularization == 0:
+        priors = ("zero",)  # no penalty: the prior does nothing (plain least squares)
     if FROZEN_FLOW in priors:  # identified on the rows it is fit on (before the held-out)
         last = holdout_split(start, stop) if auto else stop
         problem.prior_matrices = {FROZEN_FLOW: _flow_prior(

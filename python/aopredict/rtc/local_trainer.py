@@ -49,6 +49,11 @@ from .trainer import (STABILITY_BISECTIONS, STABILITY_LOWER_EVERY, Decision, Liv
 #: Decisions between two tunings of λ, prior and identity rows; the blocks in between refit
 #: at the remembered settings (one tuning costs about fifteen refits).
 RETUNE_EVERY = 10
+#: Every this many blocks the stabilised λ is first tried LOWER_STEP decades below the one
+#: remembered: the least stable λ drifts both ways with the window, and a filter at a λ that
+#: drifted up loses to the one in use (measured at 404 elements: 5–7% for 0.12 decade).
+LOWER_EVERY = 10
+LOWER_STEP = 0.125
 
 
 @dataclass
@@ -306,12 +311,13 @@ class LocalLiveTrainer(LiveTrainer):
         """As :meth:`LiveTrainer._stabilise`, over one common λ for all patches (identity
         outputs kept), from the median λ of the last tuning. When the remembered λ fails, a
         step of √10 up and two bisection steps in between come before a full search (the
-        least stable λ drifts with the window), and the λ found is remembered, per prior,
-        even when its filter is not published: the periodic search of the other prior starts
-        from its own last λ."""
+        least stable λ drifts with the window), every :data:`LOWER_EVERY` blocks a λ
+        :data:`LOWER_STEP` decades below it is tried first, and the λ found is remembered,
+        per prior, even when its filter is not published: the periodic search of the other
+        prior starts from its own last λ."""
         total = self._short if self._window == "short" else self._sum
         settings = self._settings[self._window]
-        lower_first = self.n_blocks - self._lowered >= STABILITY_LOWER_EVERY
+        lower_first = self.n_blocks - self._lowered >= LOWER_EVERY
         if lower_first:
             self._lowered = self.n_blocks
         start = math.log10(max(settings.median, 1e-12))
@@ -320,7 +326,7 @@ class LocalLiveTrainer(LiveTrainer):
             return least_regularised_stable(
                 lambda lam: self._refit(total, settings, lam, prior), start, self.stability,
                 remembered=remembered, bisections=STABILITY_BISECTIONS, lower_first=lower_first,
-                step_up=True)
+                step_up=True, lower_step=LOWER_STEP)
 
         def edge_of(prior):  # the last stable λ found for this prior, if any
             return self._edges.get(prior)
