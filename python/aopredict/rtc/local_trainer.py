@@ -49,10 +49,9 @@ from .trainer import (STABILITY_BISECTIONS, STABILITY_LOWER_EVERY, Decision, Liv
 #: Decisions between two tunings of λ, prior and identity rows; the blocks in between refit
 #: at the remembered settings (one tuning costs about fifteen refits).
 RETUNE_EVERY = 10
-#: Every this many blocks the stabilised λ is first tried LOWER_STEP decades below the one
-#: remembered: the least stable λ drifts both ways with the window, and a filter at a λ that
-#: drifted up loses to the one in use (measured at 404 elements: 5–7% for 0.12 decade).
-LOWER_EVERY = 10
+#: Every STABILITY_LOWER_EVERY blocks the stabilised λ is first tried this many decades below
+#: the one remembered: the least stable λ drifts both ways with the window, and a filter at a
+#: λ that drifted up loses to the one in use (measured at 404 elements: 5–7% for 0.12 decade).
 LOWER_STEP = 0.125
 
 
@@ -311,15 +310,17 @@ class LocalLiveTrainer(LiveTrainer):
         """As :meth:`LiveTrainer._stabilise`, over one common λ for all patches (identity
         outputs kept), from the median λ of the last tuning. When the remembered λ fails, a
         step of √10 up and two bisection steps in between come before a full search (the
-        least stable λ drifts with the window), every :data:`LOWER_EVERY` blocks a λ
-        :data:`LOWER_STEP` decades below it is tried first, and the λ found is remembered,
+        least stable λ drifts with the window), every ``STABILITY_LOWER_EVERY`` blocks a λ
+        :data:`LOWER_STEP` decades below it is tried first (with the search of the other
+        prior, in the same decision), and the λ found is remembered,
         per prior, even when its filter is not published: the periodic search of the other
         prior starts from its own last λ."""
         total = self._short if self._window == "short" else self._sum
         settings = self._settings[self._window]
-        lower_first = self.n_blocks - self._lowered >= LOWER_EVERY
-        if lower_first:
-            self._lowered = self.n_blocks
+        # The periodic extras (a λ below the remembered one, the other prior) in one decision:
+        # one slower decision every STABILITY_LOWER_EVERY blocks instead of two.
+        due = self.n_blocks - self._explored >= STABILITY_LOWER_EVERY
+        lower_first = due
         start = math.log10(max(settings.median, 1e-12))
 
         def search(prior, remembered):
@@ -339,9 +340,8 @@ class LocalLiveTrainer(LiveTrainer):
             found = {prior: search(prior, lam)}
             if found[prior][0] is not None:  # the next search starts here, published or not
                 self._stable = (prior, found[prior][1])
-            explore = self.n_blocks - self._explored >= STABILITY_LOWER_EVERY
             # The other prior is searched when due, or when this one failed.
-            if explore or found[prior][0] is None:
+            if due or found[prior][0] is None:
                 self._explored = self.n_blocks
                 found.update({other: search(other, edge_of(other)) for other in PRIORS
                               if other != prior})
