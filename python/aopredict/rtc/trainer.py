@@ -59,6 +59,7 @@ import argparse
 import collections
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, replace
 from typing import Callable
@@ -345,6 +346,11 @@ class LiveTrainer:
         """Normal equations of every complete row of ``runs``; None if there is none."""
         return _sum_runs(runs, self.m, self.order, self.lag)
 
+    def _block_neq(self, block: _Block):
+        """A held block's normal equations: kept, or summed again from its frames (the same
+        numbers as were added)."""
+        return block.neq if block.neq is not None else self._normal(block.runs)
+
     def _add(self, total, neq, sign: float = 1.0):
         """``total + sign·neq``, in place where ``total`` exists."""
         return _accumulate(total, neq, sign)
@@ -467,10 +473,7 @@ class LiveTrainer:
                 self._blocks[-self._kept_blocks].neq = None
         self._blocks.append(block)
         if len(self._blocks) > self.window_blocks + 1:
-            old = self._blocks.popleft()
-            if old.neq is None:  # recomputed from its frames: the same numbers as added
-                old.neq = self._normal(old.runs)
-            self._sum = self._add(self._sum, old.neq, -1.0)
+            self._sum = self._add(self._sum, self._block_neq(self._blocks.popleft()), -1.0)
         if self._fresh_blocks == len(self._blocks) - 1:  # covers the whole training window
             self._sum, self._fresh, self._fresh_blocks = self._fresh, None, 0
         if self.short_window_blocks and len(self._blocks) >= 2:
@@ -493,14 +496,10 @@ class LiveTrainer:
             self._short_blocks = min(k, len(training))
             self._short_added = 0
             return
-        newest = training[-1]
-        self._short = self._add(self._short, newest.neq if newest.neq is not None else
-                                self._normal(newest.runs))
+        self._short = self._add(self._short, self._block_neq(training[-1]))
         self._short_blocks += 1
         if self._short_blocks > k:
-            leaving = training[-k - 1]
-            self._short = self._add(self._short, leaving.neq if leaving.neq is not None
-                                    else self._normal(leaving.runs), -1.0)
+            self._short = self._add(self._short, self._block_neq(training[-k - 1]), -1.0)
             self._short_blocks = k
 
     def _windows(self, index: int):
@@ -1177,15 +1176,15 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
     pending: collections.deque = collections.deque()
     try:
         while not stopped() and (deadline is None or time.monotonic() < deadline):
+            if (heartbeat_s is not None and in_use["generation"] != 0
+                    and time.monotonic() - in_use["since"] > heartbeat_s):
+                report.republish()
             if not pending:  # everything queued, consecutive chunks as one: a trainer that
                 pending.extend(drain.take())  # is behind decides on the newest block only
-            item = pending.popleft() if pending else None
-            if item is None:
-                if (heartbeat_s is not None and in_use["generation"] != 0
-                        and time.monotonic() - in_use["since"] > heartbeat_s):
-                    report.republish()
+            if not pending:
                 time.sleep(poll_s)
                 continue
+            item = pending.popleft()
             if isinstance(item, int):  # frames lost: overwritten in the ring, or dropped
                 counts["lost_frames"] += item
                 splitter.frames_lost()
@@ -1208,9 +1207,6 @@ def run_live(loop: str, *, lag: float | None = None, interval_s: float = 1.0,
             counts["skipped_frames"] = splitter.skipped_frames
             _follow_daemon(int(meta[-1, META_AUX]), in_use, identity, trainer, counts, log,
                            float(meta[-1, META_TIME_NS]) * 1e-9)
-            if (heartbeat_s is not None and in_use["generation"] != 0
-                    and time.monotonic() - in_use["since"] > heartbeat_s):
-                report.republish()
     finally:
         drain.stop()
     counts["lost_frames"] += drain.pending_lost() + sum(i for i in pending if isinstance(i, int))
@@ -1232,8 +1228,6 @@ class _Drain:
     ``max_frames`` frames: beyond, the oldest chunks are dropped and counted lost."""
 
     def __init__(self, telemetry, cursor: int, poll_s: float, max_frames: int):
-        import threading
-
         self._telemetry, self._cursor, self._poll_s = telemetry, int(cursor), float(poll_s)
         self._max_frames = max(1, int(max_frames))
         self._queue: collections.deque = collections.deque()
