@@ -202,6 +202,11 @@ def patch_residual(system: PatchSystem, neq: NormalEquations, rows) -> float:
     return float(sum(_residual(*_local(neq, system, k), np.ravel(r)) for k, r in enumerate(rows)))
 
 
+def tikhonov_method(priors) -> str:
+    """Filter.method of a local filter whose patches shrink toward ``priors`` (a set)."""
+    return "tikhonov-integrator" if set(priors) == {"integrator"} else "tikhonov"
+
+
 def training_bounds(n_frames: int, order: int, lag: float, auto: bool) -> tuple[int, ...]:
     """Row bounds ``(start, split, stop)`` with a held-out part (as :func:`aopredict.fit`), or
     ``(start, stop)``."""
@@ -268,7 +273,7 @@ def fit_local(frames, m_out: int, *, order: int, lag: float, positions, radius,
     elif regularization == 0:
         method = "least-squares"
     else:
-        method = "tikhonov-integrator" if priors == {"integrator"} else "tikhonov"
+        method = tikhonov_method(priors)
     start, stop = bounds[0], bounds[-1]
     filt = Filter(local_form.to_sparse(hoods.indptr, hoods.indices, values, m_out), order, lag,
                   regularization=float(np.median(lams)), n_train=stop - start, method=method,

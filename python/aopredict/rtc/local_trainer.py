@@ -39,8 +39,9 @@ import scipy.sparse
 
 from .. import local_form, neighbourhood
 from ..filter import Filter, average as average_filters
-from ..gram import NormalEquations, data_matrix, normal_equations, row_range
-from ..local_fit import PatchSystem, patch_residual, patch_system, refit_patch, solve_patch
+from ..gram import data_matrix, normal_equations, row_range
+from ..local_fit import (PatchSystem, patch_residual, patch_system, refit_patch, solve_patch,
+                         tikhonov_method)
 from ..solve import PRIORS
 from ..stability import least_regularised_stable
 from .trainer import (STABILITY_BISECTIONS, STABILITY_LOWER_EVERY, Decision, LiveTrainer,
@@ -228,10 +229,8 @@ class LocalLiveTrainer(LiveTrainer):
                             settings.prior[i] if prior is None else prior, settings.identity[i])
                 for i, (s, part) in enumerate(zip(self.systems, total.parts))]
         regularization = settings.median if lam is None else float(lam)
-        priors = set(settings.prior) if prior is None else {prior}
         return self._local(rows, regularization=regularization, n_train=total.n_rows,
-                           method="tikhonov-integrator" if priors == {"integrator"}
-                           else "tikhonov")
+                           method=tikhonov_method(settings.prior if prior is None else {prior}))
 
     def _tune_window(self, tune: LocalNormalEquations, total: LocalNormalEquations):
         """Tune every patch on ``tune`` from fits on ``total`` minus ``tune``: the held-out
@@ -244,11 +243,9 @@ class LocalLiveTrainer(LiveTrainer):
                                  tuple(sol.prior for sol in solutions),
                                  tuple(sol.identity for sol in solutions))
         score = float(sum(sol.holdout_residual for sol in solutions))
-        priors = set(settings.prior)
         candidate = self._local([sol.rows for sol in solutions],
                                 regularization=settings.median, n_train=total.n_rows,
-                                method="tikhonov-integrator" if priors == {"integrator"}
-                                else "tikhonov")
+                                method=tikhonov_method(settings.prior))
         return score, settings, candidate
 
     # --- decisions ---
@@ -364,5 +361,4 @@ def _identity_rows(system: PatchSystem, k: int, order: int) -> np.ndarray:
     return rows
 
 
-__all__ = ["LocalLiveTrainer", "LocalNormalEquations", "LocalSettings", "RETUNE_EVERY",
-           "NormalEquations"]
+__all__ = ["LocalLiveTrainer", "LocalNormalEquations", "LocalSettings", "RETUNE_EVERY"]
