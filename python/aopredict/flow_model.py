@@ -67,33 +67,30 @@ def _grid(positions: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
 
 
 def _spectra(channels, shape):
-    """Per channel of (maps (T, ny, nx), mask): the maps' spectra on a grid twice the size
-    (no wrap-around), complex64, and the mask's overlap with itself at every shift."""
+    """For channels of (maps (T, ny, nx), mask): each one's map spectra on a grid twice the
+    size (no wrap-around), complex64; the masks' overlap with themselves at every shift,
+    summed; the mean power per element at zero shift; and the grid size."""
     size = tuple(2 * n for n in shape)
-    out = []
+    spectra, overlap = [], np.zeros(size)
+    power = count = 0.0
     for maps, mask in channels:
         fm = np.fft.rfft2(mask.astype(float), size)
-        out.append((np.fft.rfft2(maps, size).astype(np.complex64),
-                    np.fft.irfft2(fm * np.conj(fm), size), float(np.sum(maps**2)),
-                    float(mask.sum()) * len(maps)))
-    return out, size
+        overlap += np.fft.irfft2(fm * np.conj(fm), size)
+        spectra.append(np.fft.rfft2(maps, size).astype(np.complex64))
+        power += float(np.sum(maps**2))
+        count += float(mask.sum()) * len(maps)
+    return spectra, overlap, power / count if count else 0.0, size
 
 
-def _correlation(spectra, size, tau: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """Σ over channels and frames of ``a(x + s) b(x)``, a the maps at t + τ and b at t, per
-    frame pair, for every shift s (shift 0 at index 0); the summed mask overlap; and the mean
-    power at zero shift."""
+def _correlation(spectra, size, tau: int) -> np.ndarray:
+    """Σ over channels of ``a(x + s) b(x)`` per frame pair, a the maps at t + τ and b at t,
+    for every shift s (shift 0 at index 0)."""
     cross = np.zeros(size)
-    overlap = np.zeros(size)
-    power = count = 0.0
-    for spectrum, self_overlap, channel_power, channel_count in spectra:
+    for spectrum in spectra:
         pairs = np.einsum("tyx,tyx->yx", spectrum[tau:], np.conj(spectrum[:-tau]),
                           dtype=np.complex128)
         cross += np.fft.irfft2(pairs, size)
-        overlap += self_overlap
-        power += channel_power
-        count += channel_count
-    return cross / (len(spectra[0][0]) - tau), overlap, power / count if count else 0.0
+    return cross / (len(spectra[0]) - tau)
 
 
 def _interpolate(values: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -108,7 +105,8 @@ def _interpolate(values: np.ndarray, points: np.ndarray) -> np.ndarray:
 def _peak(cross: np.ndarray, overlap: np.ndarray, min_overlap: float, max_shift: float):
     """(dy, dx) of the largest normalised correlation ``cross / overlap`` (both unshifted:
     shift 0 at index 0) within max_shift and with enough overlap, to 1/20 pitch (DFT
-    interpolation around the best whole shift), and its value."""
+    interpolation around the best whole shift), its value, and whether the best whole shift
+    lies at the edge of the searched region (it may be clipped there)."""
     ny, nx = cross.shape
     dy = np.fft.fftfreq(ny) * ny
     dx = np.fft.fftfreq(nx) * nx
@@ -189,11 +187,11 @@ def identify_flow(frames, positions, *, max_shift: float = MAX_SHIFT,
         pad[axis] = (0, 1)
         diffs.append((np.pad(d, pad), np.pad(both, pad[1:])))
     min_overlap = MIN_OVERLAP * sum(m.sum() for _, m in diffs)
-    spectra, size = _spectra(diffs, shape)
+    spectra, overlap, zero_lag, size = _spectra(diffs, shape)
     found = None
     tau = 1
     while tau < len(w) // 2:
-        cross, overlap, zero_lag = _correlation(spectra, size, tau)
+        cross = _correlation(spectra, size, tau)
         shift, value, clipped = _peak(cross, overlap, min_overlap, max_shift)
         if clipped or np.hypot(*shift) > max_shift - 1:
             break  # the peak leaves the search: keep the last τ (none at τ = 1: refused)
