@@ -51,11 +51,18 @@ LocalFilterMatrix make_local(const IndexArray& indptr, const IndexArray& indices
 }
 
 // A core predictor (Predictor or LocalPredictor) plus a staging buffer for [frame; inputs].
+// A frame is m_telemetry values (m_out, or more for a filter of targets), then the
+// m_in - m_telemetry extra inputs.
 template <class Core>
 class PyPredictor {
  public:
   template <class Filter>
-  explicit PyPredictor(Filter f) : p_(std::move(f)), stage_(p_.m_in()) {}
+  explicit PyPredictor(Filter f, std::optional<int> m_telemetry = std::nullopt)
+      : p_(std::move(f)), stage_(p_.m_in()), tel_(m_telemetry.value_or(p_.m_out())) {
+    if (tel_ < p_.m_out() || tel_ > p_.m_in())
+      fail("m_telemetry must lie between m_out = " + std::to_string(p_.m_out()) + " and m_in = " +
+           std::to_string(p_.m_in()) + ", got " + std::to_string(tel_));
+  }
 
   py::array_t<float> predict(const Array& frame, const std::optional<Array>& inputs) {
     stage(frame, inputs);
@@ -71,8 +78,8 @@ class PyPredictor {
   }
 
   py::array_t<float> run(const Array& telemetry, const std::optional<Array>& inputs) {
-    const int mo = p_.m_out(), p = extra();
-    check_matrix(telemetry, -1, mo, "telemetry");
+    const int mo = p_.m_out(), p = extra(), n = tel_;
+    check_matrix(telemetry, -1, n, "telemetry");
     const auto T = telemetry.shape(0);
     check_inputs_given(inputs);
     if (inputs) check_matrix(*inputs, T, p, "inputs");
@@ -83,8 +90,8 @@ class PyPredictor {
     {
       py::gil_scoped_release nogil;
       for (py::ssize_t t = 0; t < T; ++t) {
-        std::copy_n(tel + t * mo, mo, stage_.data());
-        if (p) std::copy_n(in + t * p, p, stage_.data() + mo);
+        std::copy_n(tel + t * n, n, stage_.data());
+        if (p) std::copy_n(in + t * p, p, stage_.data() + n);
         p_.push(stage_.data(), stage_.size(), o + t * mo, std::size_t(mo));
       }
     }
@@ -114,6 +121,8 @@ class PyPredictor {
         .def("reset", [](PyPredictor& p) { p.core().reset(); }, "Clear the history and the counters.")
         .def_property_readonly("m_in", [](PyPredictor& p) { return p.core().m_in(); })
         .def_property_readonly("m_out", [](PyPredictor& p) { return p.core().m_out(); })
+        .def_property_readonly("m_telemetry", [](PyPredictor& p) { return p.tel_; },
+                               "Telemetry values per frame (m_out unless the filter predicts targets).")
         .def_property_readonly("order", [](PyPredictor& p) { return p.core().order(); })
         .def_property_readonly("frames", [](PyPredictor& p) { return p.core().frames(); }, "Frames pushed since reset.")
         .def_property_readonly("bad_frames", [](PyPredictor& p) { return p.core().bad_frames(); },
@@ -124,24 +133,25 @@ class PyPredictor {
   }
 
  private:
-  int extra() const { return p_.m_in() - p_.m_out(); }
+  int extra() const { return p_.m_in() - tel_; }
 
   void check_inputs_given(const std::optional<Array>& inputs) const {
     if (extra() > 0 && !inputs)
       fail("inputs: this filter takes " + std::to_string(extra()) + " extra inputs per frame, got None");
-    if (extra() == 0 && inputs) fail("inputs: this filter takes no extra inputs (m_in == m_out), got an array");
+    if (extra() == 0 && inputs) fail("inputs: this filter takes no extra inputs, got an array");
   }
 
   void stage(const Array& frame, const std::optional<Array>& inputs) {
-    check_vector(frame, p_.m_out(), "frame");
+    check_vector(frame, tel_, "frame");
     check_inputs_given(inputs);
     if (inputs) check_vector(*inputs, extra(), "inputs");
-    std::copy_n(frame.data(), p_.m_out(), stage_.data());
-    if (inputs) std::copy_n(inputs->data(), extra(), stage_.data() + p_.m_out());
+    std::copy_n(frame.data(), tel_, stage_.data());
+    if (inputs) std::copy_n(inputs->data(), extra(), stage_.data() + tel_);
   }
 
   Core p_;
   std::vector<float> stage_;
+  int tel_;
 };
 
 using DensePredictor = PyPredictor<Predictor>;
@@ -285,17 +295,21 @@ PYBIND11_MODULE(_core, mod) {
   py::class_<DensePredictor> dense(mod, "Predictor", R"(Linear auto-regressive predictor, float32, no allocation per frame.
 
 Prediction w_hat(t+lag) = F . h(t) with h(t) = [w(t); w(t-1); ...; w(t-order+1)]
-(newest first). A frame w(t) is the m_out predicted values followed by
-p = m_in - m_out extra inputs. Until `order` frames were pushed the output is
-the newest frame (integrator). A frame with NaN/Inf enters the history as the
+(newest first). A frame w(t) is m_telemetry telemetry values (the m_out predicted ones, unless
+the filter predicts other targets) followed by p = m_in - m_telemetry extra
+inputs. Until `order` frames were pushed the output is the newest frame's first
+m_out values (the integrator). A frame with NaN/Inf enters the history as the
 previous frame and the last prediction is returned.
 
 Parameters
 ----------
 matrix : array (m_out, order*m_in); column j*m_in + i is input i at delay j frames.
-order : int, number of frames in the history.)");
-  dense.def(py::init([](const Array& matrix, int order) { return DensePredictor(make_filter(matrix, order)); }),
-            py::arg("matrix"), py::arg("order"))
+order : int, number of frames in the history.
+m_telemetry : int, optional; telemetry values per frame, m_out <= m_telemetry <= m_in (default m_out).)");
+  dense.def(py::init([](const Array& matrix, int order, std::optional<int> m_telemetry) {
+              return DensePredictor(make_filter(matrix, order), m_telemetry);
+            }),
+            py::arg("matrix"), py::arg("order"), py::arg("m_telemetry") = py::none())
       .def("swap_filter", &dense_swap, py::arg("matrix"),
            "Replace the filter by one of the same shape; used from the next frame on.")
       .def_property_readonly("matrix", &dense_matrix, "Copy of the filter in use, (m_out, order*m_in).");

@@ -18,8 +18,8 @@ import scipy.signal
 
 from . import local_form
 from .filter import Filter
-from .gram import row_range, split_lag
-from .telemetry import join_inputs
+from .gram import row_range, target_rows
+from .telemetry import as_frames, join_inputs
 
 __all__ = ["Evaluation", "evaluate"]
 
@@ -127,32 +127,46 @@ class Evaluation:
         plt.close(fig)
 
 
-def evaluate(telemetry, filt: Filter, *, inputs=None, rate_hz: float | None = None) -> Evaluation:
+def evaluate(telemetry, filt: Filter, *, inputs=None, rate_hz: float | None = None,
+             targets=None) -> Evaluation:
     """Score ``filt`` and the integrator on a telemetry sequence it was not trained on.
 
     Parameters
     ----------
-    telemetry : array_like (T, m_out)
+    telemetry : array_like (T, m_telemetry)
         Pseudo-open-loop measurements, oldest first.
     filt : Filter
     inputs : array_like (T, m_extra), optional
         The filter's other sensors, when it has them.
     rate_hz : float, optional
         Frame rate, for the PSDs' frequency axis.
+    targets : array_like (T, m_out), optional
+        For a filter of targets (``filt.targets``, §2.5), required: what it predicts. The
+        integrator then predicts target j by the newest telemetry value j, and
+        ``psd_telemetry`` is the targets'.
 
     Raises
     ------
     ValueError
-        On a shape mismatch, NaN or Inf, or too few frames for one prediction.
+        On a shape mismatch, NaN or Inf, too few frames for one prediction, or targets
+        missing for a filter of targets (or given for one that has none).
     """
-    w, m_out = join_inputs(telemetry, inputs, m_out=filt.m_out, m_extra=filt.m_extra)
+    w, _ = join_inputs(telemetry, inputs, m_out=filt.m_telemetry, m_extra=filt.m_extra)
+    m_out = filt.m_out
+    if filt.targets != (targets is not None):
+        raise ValueError("a filter of targets is scored against its targets: give them"
+                         if filt.targets else
+                         "targets are for a filter of targets (fit(targets=...)); this one "
+                         "predicts its telemetry")
+    y = w if targets is None else as_frames(targets, "targets", width=m_out)
+    if len(y) != len(w):
+        raise ValueError(f"targets has {len(y)} frames, telemetry has {len(w)}")
     start, stop = row_range(len(w), filt.order, filt.lag)
     if stop - start < 2:
         raise ValueError(f"{len(w)} frames are too few to score a filter of order "
                          f"{filt.order} and lag {filt.lag}")
     if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz}")
-    i, f = split_lag(filt.lag)
     fs = 1.0 if rate_hz is None else float(rate_hz)
     nperseg = min(PSD_SEGMENT_FRAMES, stop - start)
     if filt.is_local:  # one sparse (m_out, m_in) block per delay
@@ -165,9 +179,7 @@ def evaluate(telemetry, filt: Filter, *, inputs=None, rate_hz: float | None = No
     # A few outputs at a time: memory of a few (T, MODES_PER_BLOCK) arrays, not of (T, m_out).
     for a in range(0, m_out, MODES_PER_BLOCK):
         b = min(m_out, a + MODES_PER_BLOCK)
-        future = (1.0 - f) * w[start + i:stop + i, a:b]
-        if f > 0:
-            future += f * w[start + i + 1:stop + i + 1, a:b]
+        future = target_rows(y[:, a:b], filt.lag, start, stop)
         predictive = future.copy()
         for j in range(filt.order):
             if filt.is_local:
@@ -177,7 +189,7 @@ def evaluate(telemetry, filt: Filter, *, inputs=None, rate_hz: float | None = No
         integrator = future - w[start:stop, a:b]
         sum_i[a:b] = np.sum(integrator ** 2, axis=0)
         sum_p[a:b] = np.sum(predictive ** 2, axis=0)
-        freq, p = scipy.signal.welch(w[start:stop, a:b], fs=fs, nperseg=nperseg, axis=0)
+        freq, p = scipy.signal.welch(y[start:stop, a:b], fs=fs, nperseg=nperseg, axis=0)
         psd_w = psd_w + p.sum(axis=1)
         psd_i = psd_i + scipy.signal.welch(integrator, fs=fs, nperseg=nperseg, axis=0)[1].sum(axis=1)
         psd_p = psd_p + scipy.signal.welch(predictive, fs=fs, nperseg=nperseg, axis=0)[1].sum(axis=1)

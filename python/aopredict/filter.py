@@ -6,9 +6,11 @@ A `Filter` predicts the wavefront measurement `lag` frames ahead from the last
     ŵ(t + lag) = F · h(t),   h(t) = [w(t); w(t-1); …; w(t-order+1)]
 
 F has shape ``(m_out, order*m_in)``; column ``j*m_in + i`` is input value i
-at delay j (newest first). The first m_out input values of a frame are the
-predicted telemetry, the remaining ``m_extra = m_in - m_out`` are extra
-sensors. Time is counted in frames.
+at delay j (newest first). The first ``m_telemetry`` input values of a frame
+are telemetry, the remaining ``m_extra = m_in - m_telemetry`` are extra
+sensors. The filter predicts the first m_out telemetry values (then
+``m_telemetry = m_out``), or with ``targets`` another quantity of m_out values
+recorded only during training (§2.5). Time is counted in frames.
 """
 
 import operator
@@ -47,6 +49,7 @@ _OPTIONAL_CARDS = [
     ("AOPLOOP", "loop", "loop the filter was trained for"),
     ("AOPMETH", "method", "how the filter was chosen (Filter.METHODS)"),
     ("AOPINW", "input_weight", "penalty weight of the extra sensors"),
+    ("AOPMTEL", "m_telemetry", "telemetry values per input frame"),
 ]
 #: A local filter file (local_form) carries this card; its value is the radius, or -1 if
 #: unknown.
@@ -162,7 +165,9 @@ class Filter:
         How training chose the filter, one of `METHODS`; None if unknown:
         ``"tikhonov"`` (penalty toward zero, §2.4), ``"tikhonov-integrator"``
         (penalty toward the integrator ``[I, 0, …, 0]``), ``"tikhonov-frozen-flow"``
-        (toward the frozen-flow predictor, :mod:`aopredict.flow_model`), ``"truncated-svd"``
+        (toward the frozen-flow predictor, :mod:`aopredict.flow_model`),
+        ``"tikhonov-telemetry"`` (a filter of targets toward the filter of its telemetry,
+        ``fit(targets=...)``), ``"truncated-svd"``
         (a rank, §2.3), ``"least-squares"`` (λ = 0), ``"identity"`` (no
         trained filter beat the integrator on held-out data), ``"local"`` (a
         local filter whose λ and prior were chosen per patch of outputs,
@@ -173,6 +178,14 @@ class Filter:
     radius : float or None
         A local filter's neighbourhood radius [pitches], ≥ 0; None if unknown
         (and for a dense filter).
+    m_telemetry : int or None
+        Telemetry values per input frame, ``m_out <= m_telemetry <= m_in``
+        (the rest are extra sensors); None: m_out. It differs from m_out only
+        with ``targets``.
+    targets : bool
+        True when the filter predicts a quantity other than its telemetry
+        (``fit(targets=...)``, §2.5): m_out values, value j paired with
+        telemetry value j by :meth:`identity`.
 
     Raises
     ------
@@ -181,17 +194,18 @@ class Filter:
     """
 
     #: The values of `method`.
-    METHODS = ("tikhonov", "tikhonov-integrator", "tikhonov-frozen-flow", "truncated-svd",
+    METHODS = ("tikhonov", "tikhonov-integrator", "tikhonov-frozen-flow", "tikhonov-telemetry",
+               "truncated-svd",
                "least-squares", "identity",
                "local")
 
     __slots__ = ("_matrix", "_order", "_lag", "_regularization", "_rank",
                  "_n_train", "_pol_delay", "_loop", "_method", "_input_weight",
-                 "_local", "_radius", "_shape")
+                 "_local", "_radius", "_shape", "_m_telemetry", "_targets")
 
     def __init__(self, matrix, order, lag, *, regularization=0.0, rank=None,
                  n_train=0, pol_delay=None, loop=None, method=None, input_weight=None,
-                 radius=None):
+                 radius=None, m_telemetry=None, targets=False):
         order = _integer(order, "order", 1)
         lag = _real(lag, "lag")
         regularization = _real(regularization, "regularization")
@@ -200,6 +214,13 @@ class Filter:
         loop = _loop_name(loop)
         method = _method(method)
         input_weight = _input_weight(input_weight)
+        if not isinstance(targets, (bool, np.bool_)):
+            raise FilterError(f"targets must be True or False, got {targets!r}")
+        self._targets = bool(targets)
+        self._m_telemetry = None if m_telemetry is None else _integer(
+            m_telemetry, "m_telemetry", 1)
+        if self._targets and self._m_telemetry is None:
+            raise FilterError("a filter of targets needs m_telemetry, its telemetry's width")
         self._local = None
         if scipy.sparse.issparse(matrix):
             if len(matrix.shape) != 2:
@@ -249,6 +270,16 @@ class Filter:
 
     def _finish(self, matrix, shape, order, lag, regularization, rank, n_train, pol_delay,
                 loop, method, input_weight):
+        m_in = shape[1] // order
+        if self._m_telemetry is None:
+            self._m_telemetry = shape[0]
+        if not shape[0] <= self._m_telemetry <= m_in:
+            raise FilterError(f"m_telemetry must lie between m_out = {shape[0]} and "
+                              f"m_in = {m_in}, got {self._m_telemetry}")
+        if not self._targets and self._m_telemetry != shape[0]:
+            raise FilterError(f"m_telemetry {self._m_telemetry} differs from m_out "
+                              f"{shape[0]}: only a filter of targets predicts fewer values "
+                              f"than its telemetry")
         if rank is not None:
             rank = _integer(rank, "rank", 1)
             if rank > shape[1]:
@@ -272,7 +303,8 @@ class Filter:
         attrs = dict(regularization=self._regularization, rank=self._rank,
                      n_train=self._n_train, pol_delay=self._pol_delay, loop=self._loop,
                      method=self._method, input_weight=self._input_weight,
-                     radius=self._radius)
+                     radius=self._radius, m_telemetry=self._m_telemetry,
+                     targets=self._targets)
         return _restore, (self.matrix, self._order, self._lag, attrs)
 
     # --- attributes (read-only: a Filter never changes once built) ---
@@ -314,7 +346,8 @@ class Filter:
         return Filter(self.matrix.toarray(), self._order, self._lag,
                       regularization=self._regularization, rank=self._rank,
                       n_train=self._n_train, pol_delay=self._pol_delay, loop=self._loop,
-                      method=self._method, input_weight=self._input_weight)
+                      method=self._method, input_weight=self._input_weight,
+                      m_telemetry=self._m_telemetry, targets=self._targets)
 
     @property
     def order(self):
@@ -337,9 +370,19 @@ class Filter:
         return self._shape[1] // self._order
 
     @property
+    def m_telemetry(self):
+        """Telemetry values per input frame (m_out unless `targets`)."""
+        return self._m_telemetry
+
+    @property
+    def targets(self):
+        """True when the filter predicts a quantity other than its telemetry (§2.5)."""
+        return self._targets
+
+    @property
     def m_extra(self):
-        """Extra sensor values per input frame, ``m_in - m_out``."""
-        return self.m_in - self.m_out
+        """Extra sensor values per input frame, ``m_in - m_telemetry``."""
+        return self.m_in - self._m_telemetry
 
     @property
     def regularization(self):
@@ -406,6 +449,7 @@ class Filter:
                 f"rank={self._rank!r}, n_train={self._n_train}, "
                 f"pol_delay={self._pol_delay!r}, loop={self._loop!r}, "
                 f"method={self._method!r}, input_weight={self._input_weight!r}"
+                + (f", targets: m_telemetry={self._m_telemetry}" if self._targets else "")
                 + ("" if self._local is None else
                    f", local: {len(self._local[1])} neighbours, radius={self._radius!r}")
                 + ")")
@@ -418,7 +462,7 @@ class Filter:
         Parameters
         ----------
         telemetry : array_like
-            Measurements, shape ``(T, m_out)``, oldest frame first.
+            Measurements, shape ``(T, m_telemetry)``, oldest frame first.
         inputs : array_like, optional
             Extra sensors, shape ``(T, m_extra)``; required when m_extra > 0.
 
@@ -426,7 +470,7 @@ class Filter:
         -------
         ndarray
             Shape ``(T, m_out)``. Row t is the prediction of
-            ``telemetry[t + lag]`` from frames up to t:
+            ``telemetry[t + lag]`` (with `targets`, of the targets) from frames up to t:
             ``Σ_j F_j · W[t-j]``. Rows ``t < order-1`` (incomplete history)
             are NaN.
 
@@ -435,9 +479,9 @@ class Filter:
         ValueError
             On a shape mismatch or NaN/Inf input.
         """
-        W, m_out = join_inputs(telemetry, inputs, m_out=self.m_out,
-                               m_extra=self.m_extra)
-        T, n, m_in = W.shape[0], self._order - 1, self.m_in
+        W, _ = join_inputs(telemetry, inputs, m_out=self._m_telemetry,
+                           m_extra=self.m_extra)
+        T, n, m_in, m_out = W.shape[0], self._order - 1, self.m_in, self.m_out
         out = np.full((T, m_out), np.nan)
         if T <= n:
             return out
@@ -458,10 +502,12 @@ class Filter:
         return out
 
     @classmethod
-    def identity(cls, m, order, lag, *, m_extra=0):
+    def identity(cls, m, order, lag, *, m_extra=0, m_telemetry=None):
         """The baseline filter ``[I, 0, …, 0]``: apply the last measurement.
 
-        This is the paper's open-loop integrator with unity gain.
+        This is the paper's open-loop integrator with unity gain. With
+        ``m_telemetry`` (> m), a filter of targets: target value j is the newest
+        telemetry value j (the integrator in target space).
 
         Parameters
         ----------
@@ -474,13 +520,18 @@ class Filter:
         m_extra : int
             Extra sensor inputs per frame, all with weight 0, so that the
             baseline has the same shape as a trained sensor-fusion filter.
+        m_telemetry : int, optional
+            Telemetry values per input frame, ≥ m (a filter of targets); None: m.
         """
         m = _integer(m, "m", 1)
-        m_in = m + _integer(m_extra, "m_extra", 0)
+        n_tel = m if m_telemetry is None else _integer(m_telemetry, "m_telemetry", m)
+        m_in = n_tel + _integer(m_extra, "m_extra", 0)
         order = _integer(order, "order", 1)
         matrix = np.zeros((m, order * m_in))
         matrix[:, :m] = np.eye(m)
-        return cls(matrix, order, lag, method="identity")
+        if m_telemetry is None:
+            return cls(matrix, order, lag, method="identity")
+        return cls(matrix, order, lag, method="identity", m_telemetry=n_tel, targets=True)
 
     # --- files ---
 
@@ -504,7 +555,8 @@ class Filter:
                   "rank": -1 if self._rank is None else self._rank,
                   "n_train": self._n_train}
         values.update(pol_delay=self._pol_delay, loop=self._loop, method=self._method,
-                      input_weight=self._input_weight)
+                      input_weight=self._input_weight,
+                      m_telemetry=self._m_telemetry if self._targets else None)
         cards = _CARDS + [c for c in _OPTIONAL_CARDS if values[c[1]] is not None]
         if self._local is not None:
             values["local"] = -1.0 if self._radius is None else self._radius
@@ -552,7 +604,7 @@ class Filter:
             If the file is not a valid filter file: not FITS, truncated, a
             missing or failed checksum, a missing card, an unknown format
             version, dimensions that disagree with the data, or NaN/Inf, or
-            an optional card (AOPPOLD, AOPLOOP, AOPMETH, AOPINW) of the wrong
+            an optional card (AOPPOLD, AOPLOOP, AOPMETH, AOPINW, AOPMTEL) of the wrong
             type or value.
         """
         path = os.fspath(path)
@@ -596,9 +648,9 @@ class Filter:
             cards[key] = value
         for key, attr, _ in _OPTIONAL_CARDS:
             value = header.get(key)
-            want = float if attr in ("pol_delay", "input_weight") else str
-            if value is not None and (isinstance(value, bool) or not isinstance(
-                    value, (int, float) if want is float else str)):
+            want = {"pol_delay": float, "input_weight": float, "m_telemetry": int}.get(attr, str)
+            kinds = {float: (int, float), int: int, str: str}[want]
+            if value is not None and (isinstance(value, bool) or not isinstance(value, kinds)):
                 raise FilterError(f"expected {key} to be {want.__name__}, "
                                   f"found {value!r}")
             cards[key] = value
@@ -622,7 +674,8 @@ class Filter:
         attrs = dict(regularization=cards["AOPREG"], rank=None if rank == -1 else rank,
                      n_train=cards["AOPNTRN"], pol_delay=cards["AOPPOLD"],
                      loop=cards["AOPLOOP"], method=cards["AOPMETH"],
-                     input_weight=cards["AOPINW"])
+                     input_weight=cards["AOPINW"], m_telemetry=cards["AOPMTEL"],
+                     targets=cards["AOPMTEL"] is not None)
         if _LOCAL_CARD in header:
             radius = header[_LOCAL_CARD]
             if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not (
@@ -677,7 +730,7 @@ def _check_compatible(filters):
             raise TypeError(f"filter {k} is a {type(f).__name__}, not a Filter")
     first = filters[0]
     for k, f in enumerate(filters[1:], start=1):
-        for attr in ("order", "lag", "m_in", "m_out"):
+        for attr in ("order", "lag", "m_in", "m_out", "m_telemetry", "targets"):
             if getattr(f, attr) != getattr(first, attr):
                 raise ValueError(f"filter {k} has {attr} {getattr(f, attr)}, "
                                  f"filter 0 has {attr} {getattr(first, attr)}")
@@ -748,7 +801,8 @@ def average(filters, weights=None):
                   regularization=sum(w * f.regularization for w, f in used),
                   rank=common("rank"), n_train=sum(f.n_train for _, f in used),
                   pol_delay=common("pol_delay"), loop=common("loop"),
-                  method=common("method"), input_weight=common("input_weight"))
+                  method=common("method"), input_weight=common("input_weight"),
+                  m_telemetry=filters[0].m_telemetry, targets=filters[0].targets)
 
 
 def blend(current, new, gain):

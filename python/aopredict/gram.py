@@ -168,30 +168,64 @@ def lagged_products(frames, d_max: int, c0: int, c1: int) -> np.ndarray:
 
 
 def normal_equations(
-    frames: np.ndarray, m_out: int, order: int, lag: float, start: int, stop: int
+    frames: np.ndarray, m_out: int, order: int, lag: float, start: int, stop: int,
+    targets: np.ndarray | None = None,
 ) -> NormalEquations:
     """Normal equations for training rows ``start <= t < stop``.
 
     Parameters
     ----------
     frames : ndarray (T, m_in), float64
-        History inputs, time first: the ``m_out`` predicted values, then any extra sensors.
+        History inputs, time first: the telemetry, then any extra sensors.
     m_out : int
-        Number of predicted values (the first ``m_out`` columns of ``frames``).
+        Without ``targets``: the number of predicted values, the first ``m_out`` columns of
+        ``frames`` (which are then all the telemetry). With ``targets``: the number of
+        telemetry columns of ``frames`` (the rest are other sensors).
     order : int
         Frames in the history.
     lag : float
         Frames between the newest history frame and the target.
     start, stop : int
         Row range; it must lie inside :func:`row_range`.
+    targets : ndarray (T, k), float64, optional
+        A quantity outside the history to predict instead (§2.5): row t's target is
+        ``targets`` ``lag`` frames after t (:func:`target_rows`).
     """
     n_frames = frames.shape[0]
     lo_ok, hi_ok = row_range(n_frames, order, lag)
     if not (lo_ok <= start < stop <= hi_ok):
         raise ValueError(f"training rows [{start}, {stop}) outside the valid [{lo_ok}, {hi_ok})")
+    if targets is not None:
+        return _target_equations(frames, m_out, order, lag, start, stop, targets)
     c0, c1 = core_range(order, lag, start, stop)
     core = lagged_products(frames, max_delay(order, lag), c0, c1)
     return assemble(core, frames, m_out, order, lag, start, stop)
+
+
+def target_rows(values: np.ndarray, lag: float, start: int, stop: int) -> np.ndarray:
+    """``P(t) = (1-f) x(t+i) + f x(t+i+1)`` for rows ``start <= t < stop`` (float64)."""
+    i, f = split_lag(lag)
+    p = (1.0 - f) * np.asarray(values[start + i : stop + i], np.float64)
+    if f > 0:
+        p = p + f * np.asarray(values[start + i + 1 : stop + i + 1], np.float64)
+    return p
+
+
+def _target_equations(frames, n_telemetry, order, lag, start, stop, targets):
+    """Normal equations whose targets are another quantity: ``DᵀD`` from the frames' lagged
+    products (as without targets), ``DᵀP`` one product per delay with the interpolated
+    targets (held as rows: the size of the targets themselves)."""
+    m_in = frames.shape[1]
+    c0, c1 = core_range(order, lag, start, stop)
+    lagged = _lagged(lagged_products(frames, order - 1, c0, c1), frames, c0, c1)
+    gram = _gram(lagged, order, m_in, start, stop)
+    p = target_rows(targets, lag, start, stop)
+    cross = np.empty((order * m_in, p.shape[1]))
+    for j in range(order):
+        cross[j * m_in : (j + 1) * m_in] = np.asarray(frames[start - j : stop - j],
+                                                      np.float64).T @ p
+    return NormalEquations(gram, cross, np.einsum("tk,tk->k", p, p), stop - start, order,
+                           float(lag), n_telemetry)
 
 
 def edge_windows(order: int, lag: float, start: int, stop: int) -> list[tuple[int, int]]:
@@ -211,28 +245,9 @@ def assemble(core: np.ndarray, frames, m_out: int, order: int, lag: float, start
     i, f = split_lag(lag)
     m_in = core.shape[1]
     c0, c1 = core_range(order, lag, start, stop)
-    w = frames
-
-    def span(d: int, a: int, b: int) -> np.ndarray:
-        """Signed ``Σ_{s in [a, b)} w(s) w(s-d)ᵀ`` (negative when ``b < a``)."""
-        if a < b:
-            return np.asarray(w[a:b], np.float64).T @ np.asarray(w[a - d : b - d], np.float64)
-        if b < a:
-            return -(np.asarray(w[b:a], np.float64).T @ np.asarray(w[b - d : a - d], np.float64))
-        return 0.0
-
-    def lagged(d: int, a: int, b: int) -> np.ndarray:
-        """``Σ_{s in [a, b)} w(s) w(s-d)ᵀ`` through the core product."""
-        return core[d] + span(d, a, c0) + span(d, c1, b)
-
+    lagged = _lagged(core, frames, c0, c1)
     q = order * m_in
-    gram = np.empty((q, q))
-    for j in range(order):
-        for k in range(j, order):
-            blk = lagged(k - j, start - j, stop - j)
-            gram[j * m_in : (j + 1) * m_in, k * m_in : (k + 1) * m_in] = blk
-            if k != j:
-                gram[k * m_in : (k + 1) * m_in, j * m_in : (j + 1) * m_in] = blk.T
+    gram = _gram(lagged, order, m_in, start, stop)
 
     # DᵀP: block j is Σ_t w(t-j) x(t+e)ᵀ = (Σ_s x(s) w(s-e-j)ᵀ)ᵀ with s = t + e.
     cross = np.zeros((q, m_out))
@@ -250,6 +265,37 @@ def assemble(core: np.ndarray, frames, m_out: int, order: int, lag: float, start
         power += 2.0 * f * (1.0 - f) * diag_out(1, start + i + 1, stop + i + 1)
         power += f**2 * diag_out(0, start + i + 1, stop + i + 1)
     return NormalEquations(gram, cross, power, stop - start, order, float(lag), m_out)
+
+
+def _lagged(core, w, c0: int, c1: int):
+    """``lagged(d, a, b) = Σ_{s in [a, b)} w(s) w(s-d)ᵀ`` through the core products over
+    ``[c0, c1)`` and exact end corrections."""
+
+    def span(d: int, a: int, b: int) -> np.ndarray:
+        """Signed ``Σ_{s in [a, b)} w(s) w(s-d)ᵀ`` (negative when ``b < a``)."""
+        if a < b:
+            return np.asarray(w[a:b], np.float64).T @ np.asarray(w[a - d : b - d], np.float64)
+        if b < a:
+            return -(np.asarray(w[b:a], np.float64).T @ np.asarray(w[b - d : a - d], np.float64))
+        return 0.0
+
+    def lagged(d: int, a: int, b: int) -> np.ndarray:
+        return core[d] + span(d, a, c0) + span(d, c1, b)
+
+    return lagged
+
+
+def _gram(lagged, order: int, m_in: int, start: int, stop: int) -> np.ndarray:
+    """``DᵀD`` of rows ``[start, stop)``: block (j, k) is ``Σ_t w(t-j) w(t-k)ᵀ``."""
+    q = order * m_in
+    gram = np.empty((q, q))
+    for j in range(order):
+        for k in range(j, order):
+            blk = lagged(k - j, start - j, stop - j)
+            gram[j * m_in : (j + 1) * m_in, k * m_in : (k + 1) * m_in] = blk
+            if k != j:
+                gram[k * m_in : (k + 1) * m_in, j * m_in : (j + 1) * m_in] = blk.T
+    return gram
 
 
 class EdgeFrames:
@@ -273,9 +319,11 @@ class EdgeFrames:
 
 
 def data_matrix(
-    frames: np.ndarray, m_out: int, order: int, lag: float, start: int, stop: int
+    frames: np.ndarray, m_out: int, order: int, lag: float, start: int, stop: int,
+    targets: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Explicit ``D`` (rows h(t)) and targets ``P`` for rows ``start <= t < stop``.
+    """Explicit ``D`` (rows h(t)) and targets ``P`` for rows ``start <= t < stop``: the first
+    ``m_out`` columns of ``frames``, or ``targets`` when given (:func:`normal_equations`).
 
     This is the paper's data matrix (transposed: one row per frame). It is large; the
     ``"svd"`` reference solver and the tests use it, :func:`normal_equations` does not.
@@ -285,8 +333,5 @@ def data_matrix(
     d = np.empty((n, order * m_in))
     for j in range(order):
         d[:, j * m_in : (j + 1) * m_in] = frames[start - j : stop - j]
-    i, f = split_lag(lag)
-    p = (1.0 - f) * frames[start + i : stop + i, :m_out]
-    if f > 0:
-        p = p + f * frames[start + i + 1 : stop + i + 1, :m_out]
-    return d, p
+    values = frames[:, :m_out] if targets is None else targets
+    return d, target_rows(values, lag, start, stop)

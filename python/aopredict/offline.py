@@ -36,6 +36,10 @@ def _files_arguments(p: argparse.ArgumentParser) -> None:
                         "sequence (POL for cubes; AOT: rebuilt from measurements and commands)")
     p.add_argument("--inputs", nargs="+", metavar="FILE",
                    help="other sensors' cubes, one per telemetry file (sensor fusion, §3.5)")
+    p.add_argument("--targets", nargs="+", metavar="FILE",
+                   help="what to predict instead of the telemetry, one cube per telemetry "
+                        "file: a quantity recorded only for training, such as a truth sensor "
+                        "in a science direction (§2.5, §7.1)")
     p.add_argument("--time-axis", type=int, default=0,
                    help="numpy axis of time in cubes (default 0: the last FITS axis)")
     p.add_argument("--hdu", default=None,
@@ -61,9 +65,10 @@ def _fit_arguments(p: argparse.ArgumentParser, required: bool) -> None:
     p.add_argument("--regularization", default="auto",
                    help='"auto" (default) or Tikhonov lambda relative to mean diag(DtD)')
     p.add_argument("--prior", default="auto", choices=("auto", "zero", "integrator",
-                                                       "frozen-flow"),
+                                                       "frozen-flow", "telemetry"),
                    help="what the Tikhonov penalty pulls toward; frozen-flow needs "
-                        "--positions (or --mask) without --neighbourhood")
+                        "--positions (or --mask) without --neighbourhood; telemetry (the "
+                        "telemetry's own filter) needs --targets")
     p.add_argument("--rank", type=int, default=None, help="truncated SVD rank")
     p.add_argument("--solver", default="gram", choices=("gram", "svd"))
     p.add_argument("--neighbourhood", type=float, default=None, metavar="R",
@@ -99,7 +104,7 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _read(args):
-    """(frames, inputs or None, Telemetry) from the command line's files."""
+    """(frames, inputs or None, targets or None, Telemetry) from the command line's files."""
     hdu = args.hdu
     if hdu is not None and hdu.lstrip("-").isdigit():
         hdu = int(hdu)
@@ -112,24 +117,30 @@ def _read(args):
         raise TelemetryFileError(
             f"{args.telemetry[0]}: {len(tel.frames)} frames of {tel.frames.shape[1]} values: "
             f"fewer frames than values per frame; is time the first axis? (--time-axis)")
-    inputs = None
-    if args.inputs:
-        if len(args.inputs) != len(args.telemetry):
-            raise TelemetryFileError(f"--inputs: {len(args.inputs)} files for "
-                                     f"{len(args.telemetry)} telemetry files")
-        if telemetry_files.is_aot(args.telemetry[0]):
-            raise TelemetryFileError("--inputs: the frames an AOT file keeps after its delay "
-                                     "cannot be matched to an input cube")
-        pieces = [telemetry_files.load(p, time_axis=args.time_axis).frames for p in args.inputs]
-        for path, tpath, piece, n_tel in zip(args.inputs, args.telemetry, pieces,
-                                             tel.frames_per_file):
-            if len(piece) != n_tel:
-                raise TelemetryFileError(f"{path}: {len(piece)} frames, its telemetry file "
-                                         f"{tpath} has {n_tel}")
-        inputs = np.concatenate(pieces) if len(pieces) > 1 else pieces[0]
+    inputs = _frame_files(args.inputs, "--inputs", args, tel)
+    targets = _frame_files(getattr(args, "targets", None), "--targets", args, tel)
     if args.rate_hz is not None:
         tel.rate_hz = args.rate_hz
-    return tel.frames, inputs, tel
+    return tel.frames, inputs, targets, tel
+
+
+def _frame_files(paths, option: str, args, tel):
+    """Cubes given with ``option``, one per telemetry file and frame for frame with it,
+    joined; None without any."""
+    if not paths:
+        return None
+    if len(paths) != len(args.telemetry):
+        raise TelemetryFileError(f"{option}: {len(paths)} files for "
+                                 f"{len(args.telemetry)} telemetry files")
+    if telemetry_files.is_aot(args.telemetry[0]):
+        raise TelemetryFileError(f"{option}: the frames an AOT file keeps after its delay "
+                                 "cannot be matched to a cube")
+    pieces = [telemetry_files.load(p, time_axis=args.time_axis).frames for p in paths]
+    for path, tpath, piece, n_tel in zip(paths, args.telemetry, pieces, tel.frames_per_file):
+        if len(piece) != n_tel:
+            raise TelemetryFileError(f"{path}: {len(piece)} frames, its telemetry file "
+                                     f"{tpath} has {n_tel}")
+    return np.concatenate(pieces) if len(pieces) > 1 else pieces[0]
 
 
 def _regularization(value):
@@ -161,11 +172,12 @@ def _positions(args, m: int):
                      f"positions)")
 
 
-def _train(frames, inputs, args) -> Filter:
+def _train(frames, inputs, args, targets=None) -> Filter:
     t0 = time.perf_counter()
     positions = _positions(args, frames.shape[1])
     print(f"fitting order {args.order}, lag {args.lag:g} on {len(frames)} frames of "
-          f"{frames.shape[1]} values{'' if inputs is None else f' + {inputs.shape[1]} inputs'}",
+          f"{frames.shape[1]} values{'' if inputs is None else f' + {inputs.shape[1]} inputs'}"
+          f"{'' if targets is None else f', predicting {targets.shape[1]} target values'}",
           file=sys.stderr, flush=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
@@ -173,7 +185,7 @@ def _train(frames, inputs, args) -> Filter:
                    regularization=_regularization(args.regularization), prior=args.prior,
                    rank=args.rank, solver=args.solver, progress=True,
                    neighbourhood=args.neighbourhood, positions=positions,
-                   client=args.scheduler)
+                   client=args.scheduler, targets=targets)
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
     print(f"fit took {time.perf_counter() - t0:.1f} s", file=sys.stderr)
@@ -188,6 +200,9 @@ def _describe(filt: Filter) -> str:
         parts.append(f"rank {filt.rank}")
     if filt.input_weight is not None:
         parts.append(f"input weight {filt.input_weight:.3g}")
+    if filt.targets:
+        parts.append(f"predicts {filt.m_out} target values from {filt.m_telemetry} telemetry "
+                     f"values")
     if filt.is_local:
         parts.append(f"local, R {filt.radius:g}, {filt.neighbours[1].size / filt.m_out:.1f} "
                      f"inputs per output")
@@ -203,17 +218,18 @@ def _with_delay(filt: Filter, delay) -> Filter:
         return filt
     return Filter(filt.matrix, filt.order, filt.lag, regularization=filt.regularization,
                   rank=filt.rank, n_train=filt.n_train, method=filt.method,
-                  input_weight=filt.input_weight, pol_delay=delay, radius=filt.radius)
+                  input_weight=filt.input_weight, pol_delay=delay, radius=filt.radius,
+                  loop=filt.loop, m_telemetry=filt.m_telemetry, targets=filt.targets)
 
 
 def fit_main(args) -> int:
     try:
         if os.path.exists(args.output) and not args.overwrite:
             raise ValueError(f"{args.output} exists: give --overwrite to replace it")
-        frames, inputs, tel = _read(args)
+        frames, inputs, targets, tel = _read(args)
         print(f"telemetry: {len(frames)} frames of {frames.shape[1]} values ({tel.source})",
               file=sys.stderr)
-        filt = _with_delay(_train(frames, inputs, args), tel.pol_delay)
+        filt = _with_delay(_train(frames, inputs, args, targets), tel.pol_delay)
         filt.save(args.output, overwrite=args.overwrite)
     except (TelemetryFileError, FilterError, ValueError, OSError) as exc:
         print(f"aopredict fit: {exc}", file=sys.stderr)
@@ -228,7 +244,7 @@ def evaluate_main(args) -> int:
             raise ValueError("give either --filter FILE or both --order and --lag")
         if args.filter is not None:
             filt = Filter.load(args.filter)  # before the files: a bad filter costs no read
-        frames, inputs, tel = _read(args)
+        frames, inputs, targets, tel = _read(args)
         print(f"telemetry: {len(frames)} frames of {frames.shape[1]} values ({tel.source})",
               file=sys.stderr)
         if args.filter is not None:
@@ -240,7 +256,11 @@ def evaluate_main(args) -> int:
                 print(f"warning: {args.filter} was trained for a POL delay of "
                       f"{filt.pol_delay:g} frames, the telemetry was rebuilt with "
                       f"{tel.pol_delay:g}", file=sys.stderr)
-            test, test_inputs, how = frames, inputs, f"filter {args.filter}, every frame"
+            if filt.targets and targets is None:
+                raise ValueError(f"{args.filter} predicts {filt.m_out} target values: give "
+                                 f"them with --targets")
+            test, test_inputs, test_targets = frames, inputs, targets
+            how = f"filter {args.filter}, every frame"
         else:
             if not 0 < args.holdout < 1:
                 raise ValueError(f"--holdout must be in (0, 1), got {args.holdout}")
@@ -250,11 +270,14 @@ def evaluate_main(args) -> int:
                 raise ValueError(f"--holdout {args.holdout} keeps {len(frames) - split} frames to "
                                  f"score; order {args.order} and lag {args.lag:g} need at least "
                                  f"{need}")
-            filt = _train(frames[:split], None if inputs is None else inputs[:split], args)
+            filt = _train(frames[:split], None if inputs is None else inputs[:split], args,
+                          None if targets is None else targets[:split])
             test = frames[split:]
             test_inputs = None if inputs is None else inputs[split:]
+            test_targets = None if targets is None else targets[split:]
             how = f"trained on frames [0, {split}), scored on [{split}, {len(frames)})"
-        result = evaluate(test, filt, inputs=test_inputs, rate_hz=tel.rate_hz)
+        result = evaluate(test, filt, inputs=test_inputs, rate_hz=tel.rate_hz,
+                          targets=test_targets)
         paths = result.save(args.out, extra={"source": tel.source, "pol_delay": tel.pol_delay,
                                              "files": tel.paths})
     except (TelemetryFileError, FilterError, ValueError, OSError) as exc:

@@ -15,9 +15,9 @@ __all__ = ["Predictor", "LocalPredictor", "PolReconstructor"]
 class Predictor(_core.Predictor):
     """Apply a trained filter frame by frame in C++ (float32, no allocation per frame).
 
-    ``push(frame, inputs=None)`` enters the POL frame w(t) (``m_out`` values, plus
-    ``m_in - m_out`` extra inputs when the filter has them) and returns the prediction of
-    w(t + lag), ``lag`` frames ahead. ``predict`` + ``prepare`` split that call for the
+    ``push(frame, inputs=None)`` enters the POL frame w(t) (``m_telemetry`` values, plus
+    ``m_in - m_telemetry`` extra inputs when the filter has them) and returns the prediction of
+    w(t + lag), ``lag`` frames ahead (of the targets, for a filter of targets: §2.5). ``predict`` + ``prepare`` split that call for the
     lowest latency; ``run`` pushes a whole (T, m_out) sequence. Until ``order`` frames were
     pushed (``ready`` is False) the output is the newest frame, the integrator baseline.
     A frame holding NaN or Inf is counted in ``bad_frames``, enters the history as the
@@ -39,7 +39,9 @@ class Predictor(_core.Predictor):
         return super().__new__(cls)
 
     def __init__(self, filter):
-        super().__init__(np.ascontiguousarray(filter.matrix, dtype=np.float32), int(filter.order))
+        m_telemetry = getattr(filter, "m_telemetry", None)
+        super().__init__(np.ascontiguousarray(filter.matrix, dtype=np.float32), int(filter.order),
+                         None if m_telemetry is None else int(m_telemetry))
         self.filter = filter
         self.lag = getattr(filter, "lag", None)
 

@@ -40,6 +40,8 @@ RANK_WEIGHT_SEARCH_MAX_Q = 1500
 
 #: The prior toward the frozen-flow predictor identified from the telemetry (fit's ``prior``).
 FROZEN_FLOW = "frozen-flow"
+#: With ``targets``: the prior toward the filter that predicts the telemetry itself.
+TELEMETRY = "telemetry"
 
 
 def fit(
@@ -57,6 +59,7 @@ def fit(
     neighbourhood: float | None = None,
     positions=None,
     client=None,
+    targets=None,
 ) -> Filter:
     """Train a predictive filter on telemetry.
 
@@ -92,6 +95,11 @@ def fit(
         and the integrator are tried with ``regularization="auto"`` (not the frozen flow:
         on the paper's 7-layer profile it has not yet been shown to help, see
         docs/paper.md), zero with a given λ. A rank needs ``"zero"`` (or ``"auto"``).
+        With ``targets`` there is also ``"telemetry"``: toward the filter that predicts the
+        telemetry itself (fit with ``"auto"`` on all the training rows, target value j from
+        that filter's row j), the filter one would run without the targets. It has seen the
+        held-out rows' telemetry, so their score favours it: a bias toward that baseline.
+        ``"auto"`` tries it too (Gram solver).
     rank : int, optional
         Keep only the ``rank`` largest singular values of D (truncated SVD, §2.3). Other
         sensors' columns are scaled by their penalty weight first (each in units of its own
@@ -119,6 +127,16 @@ def fit(
         a client, a scheduler address, or ``"local"`` for a LocalCluster. None: in this
         process, unless ``telemetry`` is a dask array or an
         :class:`~aopredict.distributed_fit.NpyFrames` file, which get a LocalCluster.
+    targets : array (T, k), optional
+        Predict this instead of the telemetry (§2.5, §7.1): a quantity recorded only during
+        training, frame for frame with ``telemetry``, for example a truth sensor in a science
+        direction without a WFS. The filter maps the history of the telemetry (and
+        ``inputs``) to ``targets`` ``lag`` frames ahead, and has ``m_out = k`` and
+        ``targets=True``. ``k`` is at most the telemetry's width, and target value j is
+        paired with telemetry value j: that is the integrator in target space
+        (:meth:`Filter.identity`), which ``"auto"`` scores, shrinks toward and falls back to,
+        as for the telemetry itself (for example the same modes or actuators in another
+        direction). Not with ``neighbourhood`` or ``prior="frozen-flow"``.
 
     Returns
     -------
@@ -129,6 +147,9 @@ def fit(
     order = _positive_int(order, "order")
     lag = _lag(lag)
     if neighbourhood is not None:
+        if targets is not None:
+            raise ValueError("targets are predicted by dense filters: a local filter predicts "
+                             "each output from its neighbours in the telemetry itself")
         return _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks,
                           solver, progress, neighbourhood, positions, client)
     if prior == FROZEN_FLOW and positions is None:
@@ -140,13 +161,19 @@ def fit(
         raise ValueError("client (Dask) trains local filters: give neighbourhood and positions")
     w, m_out = join_inputs(telemetry, inputs)
     n_frames, m_in = w.shape
+    n_telemetry = m_out
+    if targets is not None:
+        targets = _targets(targets, n_frames, n_telemetry, prior)
+        m_out = targets.shape[1]
+    elif prior == TELEMETRY:
+        raise ValueError("prior 'telemetry' is for targets: toward the telemetry's own filter")
     q = order * m_in
     if rank is not None:
         rank = _positive_int(rank, "rank")
         if rank > q:
             raise ValueError(f"rank must be at most order*m_in = {q}, got {rank}")
     auto, regularization = _tuning_settings(regularization, prior)
-    if rank is not None and prior in ("integrator", FROZEN_FLOW):
+    if rank is not None and prior in ("integrator", FROZEN_FLOW, TELEMETRY):
         raise ValueError("a truncated SVD (rank) shrinks toward zero: prior must be "
                          "'zero' or 'auto' with a rank")
     if positions is not None:
@@ -157,8 +184,11 @@ def fit(
         raise ValueError(f'solver must be "gram" or "svd", got {solver!r}')
     if prior == FROZEN_FLOW and solver != "gram":
         raise ValueError("the frozen-flow prior is solved on the Gram path: solver 'gram'")
+    if prior == TELEMETRY and solver != "gram":
+        raise ValueError("the telemetry prior is solved on the Gram path: solver 'gram'")
+    every = PRIORS + ((TELEMETRY,) if targets is not None and solver == "gram" else ())
     priors = ("zero",) if rank is not None or (prior == "auto" and not auto) else (
-        PRIORS if prior == "auto" else (prior,))
+        every if prior == "auto" else (prior,))
     n_blocks = 1 if blocks is None else _positive_int(blocks, "blocks")
 
     start, stop = row_range(n_frames, order, lag)
@@ -171,9 +201,12 @@ def fit(
             f"{f' with blocks={n_blocks}' if n_blocks > 1 else ''}, got {n_frames}"
         )
 
-    problem = _Problem(w, m_out, order, lag, solver, rank)
-    if FROZEN_FLOW in priors and not auto and regularization == 0:
+    problem = _Problem(w, m_out, order, lag, solver, rank, n_telemetry, targets)
+    if (FROZEN_FLOW in priors or TELEMETRY in priors) and not auto and regularization == 0:
         priors = ("zero",)  # no penalty: the prior does nothing (plain least squares)
+    if TELEMETRY in priors:  # the filter one would run without the targets: all the rows
+        problem.prior_matrices = {TELEMETRY: _telemetry_prior(w, n_telemetry, m_out, order,
+                                                              lag)}
     if FROZEN_FLOW in priors:  # identified on the rows it is fit on (before the held-out)
         last = holdout_split(start, stop) if auto else stop
         problem.prior_matrices = {FROZEN_FLOW: _flow_prior(
@@ -181,7 +214,8 @@ def fit(
     bar = tqdm(desc="fit", unit="solve", disable=None if progress and auto else True, leave=False)
     problem.tick = bar.update
     input_weight, chosen = 1.0, priors[0]
-    fusion = m_in > m_out
+    fusion = m_in > n_telemetry
+    kind = dict(m_telemetry=n_telemetry, targets=targets is not None)
     if auto:
         split = holdout_split(start, stop)
         problem.rank_search = rank is None and prior == "auto" and q <= RANK_SEARCH_MAX_Q
@@ -203,13 +237,30 @@ def fit(
                 f"{regularization:.3g}, residual {_ratio(score, integrator)} of the "
                 f"integrator's); returning the identity filter", UserWarning, stacklevel=2)
             identity = Filter.identity(m_out, order, lag, m_extra=m_in - m_out)
-            return Filter(identity.matrix, order, lag, n_train=stop - start, method="identity")
+            return Filter(identity.matrix, order, lag, n_train=stop - start, method="identity",
+                          **kind)
     matrix = problem.fit_blocks(start, stop, n_blocks, regularization, input_weight, chosen)
     return Filter(
         matrix, order, lag, regularization=regularization, rank=rank, n_train=stop - start,
         method=_method_name(regularization, rank, chosen),
-        input_weight=input_weight if fusion else None,
+        input_weight=input_weight if fusion else None, **kind,
     )
+
+
+def _targets(targets, n_frames: int, n_telemetry: int, prior: str) -> np.ndarray:
+    """``targets`` checked against the telemetry (fit's ``targets``)."""
+    if prior == FROZEN_FLOW:
+        raise ValueError("the frozen-flow prior shifts the telemetry itself: it does not "
+                         "predict other targets")
+    y = np.ascontiguousarray(as_frames(targets, "targets"))
+    if y.shape[0] != n_frames:
+        raise ValueError(f"targets has {y.shape[0]} frames, telemetry has {n_frames}")
+    if y.shape[1] > n_telemetry:
+        raise ValueError(
+            f"targets has {y.shape[1]} values per frame, more than the telemetry's "
+            f"{n_telemetry}: target value j is paired with telemetry value j (the integrator "
+            f"in target space, which fit scores and the real-time path starts with)")
+    return y
 
 
 def _fit_local(telemetry, order, lag, inputs, regularization, prior, rank, blocks, solver,
@@ -278,8 +329,19 @@ def _method_name(regularization: float, rank: int | None, prior: str) -> str:
         return "truncated-svd"
     if regularization == 0:
         return "least-squares"
-    return {"integrator": "tikhonov-integrator",
-            FROZEN_FLOW: "tikhonov-frozen-flow"}.get(prior, "tikhonov")
+    return {"integrator": "tikhonov-integrator", FROZEN_FLOW: "tikhonov-frozen-flow",
+            TELEMETRY: "tikhonov-telemetry"}.get(prior, "tikhonov")
+
+
+def _telemetry_prior(w: np.ndarray, n_telemetry: int, m_out: int, order: int,
+                     lag: float) -> np.ndarray:
+    """The first m_out rows of the filter that predicts the telemetry of ``w`` (its first
+    n_telemetry columns; the rest are other sensors), fit with ``"auto"``."""
+    inputs = w[:, n_telemetry:] if w.shape[1] > n_telemetry else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the identity is a prior like any
+        own = fit(w[:, :n_telemetry], order=order, lag=lag, inputs=inputs)
+    return np.asarray(own.matrix)[:m_out]
 
 
 def _flow_prior(w: np.ndarray, m_out: int, positions, order: int, lag: float) -> np.ndarray:
@@ -316,8 +378,10 @@ def fit_normal_equations(
 class _Problem:
     """One training set, solved by the Gram or SVD path over row ranges."""
 
-    def __init__(self, w, m_out, order, lag, solver, rank):
+    def __init__(self, w, m_out, order, lag, solver, rank, n_telemetry=None, targets=None):
         self.w, self.m_out, self.order, self.lag = w, m_out, order, lag
+        self.n_telemetry = m_out if n_telemetry is None else n_telemetry
+        self.targets = targets  # (T, m_out) to predict instead of w's first m_out columns
         self.solver, self.rank = solver, rank
         self.rank_search = False  # tune() also tries truncated SVDs (fit sets it)
         self.tick = lambda: None  # called once per solve of the search (a progress bar)
@@ -333,7 +397,8 @@ class _Problem:
                 self._neqs[key] = self._neqs[halves[0]] + self._neqs[(halves[0][1], stop)]
             else:
                 self._neqs[key] = normal_equations(
-                    self.w, self.m_out, self.order, self.lag, start, stop)
+                    self.w, self.n_telemetry if self.targets is not None else self.m_out,
+                    self.order, self.lag, start, stop, self.targets)
         return self._neqs[key]
 
     def bounds(self, start: int, stop: int, n_blocks: int) -> list[tuple[int, int]]:
@@ -352,8 +417,7 @@ class _Problem:
 
     def fit_rows(self, start, stop, regularization, input_weight=1.0, prior="zero") -> np.ndarray:
         if self.solver == "svd":
-            return _SvdFit(self.w, self.m_out, self.order, self.lag, start, stop,
-                           input_weight).matrix(regularization, self.rank, prior)
+            return self._svd(start, stop, input_weight).matrix(regularization, self.rank, prior)
         return solve(self.normal_equations(start, stop), regularization, self.rank, input_weight,
                      prior, self.prior_matrices)
 
@@ -370,14 +434,13 @@ class _Problem:
         m_in = self.w.shape[1]
 
         if self.solver == "svd":
-            d_val, p_val = data_matrix(self.w, self.m_out, self.order, self.lag, split, stop)
+            d_val, p_val = self._data_matrix(split, stop)
             fits = {}
 
             def residual(lam, input_weight=1.0, prior="zero"):
                 self.tick()
                 if input_weight not in fits:
-                    fits[input_weight] = [_SvdFit(self.w, self.m_out, self.order, self.lag, a, b,
-                                                  input_weight) for a, b in parts]
+                    fits[input_weight] = [self._svd(a, b, input_weight) for a, b in parts]
                 f = sum(wt * ft.matrix(lam, self.rank, prior)
                         for wt, ft in zip(weights, fits[input_weight]))
                 return float(np.sum((d_val @ f.T - p_val)[:, outputs] ** 2))
@@ -416,9 +479,10 @@ class _Problem:
                 return float(np.sum(val.residual_power(f)))
         candidates = []
         for prior in priors:
-            lam, seen = search_lambda(lambda x: residual(x, 1.0, prior))
+            lam, seen = search_lambda(lambda x: residual(x, 1.0, prior),
+                                      from_top=prior != "zero")
             weight, score = 1.0, min(seen.values())  # the residual at the λ returned
-            if m_in > self.m_out:
+            if m_in > self.n_telemetry:
                 # Other sensors: how strongly to regularise them relative to the telemetry.
                 weight, seen = search_lambda(lambda wt: residual(lam, wt, prior), start=0.0,
                                              domain=INPUT_WEIGHT_RANGE)
@@ -447,7 +511,7 @@ class _Problem:
             best[weight] = (scores[rank], rank)
             return scores[rank]
 
-        if self.w.shape[1] > self.m_out and q <= RANK_WEIGHT_SEARCH_MAX_Q:
+        if self.w.shape[1] > self.n_telemetry and q <= RANK_WEIGHT_SEARCH_MAX_Q:
             search_lambda(residual, start=float(np.log10(input_weight)),
                           domain=INPUT_WEIGHT_RANGE)
         else:
@@ -466,11 +530,18 @@ class _Problem:
         identity = Filter.identity(self.m_out, self.order, self.lag,
                                    m_extra=self.w.shape[1] - self.m_out).matrix
         if self.solver == "svd":
-            d_val, p_val = data_matrix(self.w, self.m_out, self.order, self.lag, split, stop)
+            d_val, p_val = self._data_matrix(split, stop)
             return (float(np.sum((d_val @ f.T - p_val) ** 2)),
                     float(np.sum((d_val @ identity.T - p_val) ** 2)))
         val = self.normal_equations(split, stop)
         return float(np.sum(val.residual_power(f))), float(np.sum(val.residual_power(identity)))
+
+    def _data_matrix(self, start, stop):
+        return data_matrix(self.w, self.m_out, self.order, self.lag, start, stop, self.targets)
+
+    def _svd(self, start, stop, input_weight):
+        return _SvdFit(*self._data_matrix(start, stop), self.order, self.n_telemetry,
+                       input_weight)
 
 
 class _SvdFit:
@@ -481,10 +552,9 @@ class _SvdFit:
     problem as the Gram path's weighted one.
     """
 
-    def __init__(self, w, m_out, order, lag, start, stop, input_weight=1.0):
-        d, p = data_matrix(w, m_out, order, lag, start, stop)
+    def __init__(self, d, p, order, n_telemetry, input_weight=1.0):
         diagonal = np.sum(d**2, axis=0)  # diag(DᵀD)
-        weights = penalty_weights(diagonal, order, m_out, input_weight)
+        weights = penalty_weights(diagonal, order, n_telemetry, input_weight)
         self.telemetry_power = float(weights[0])
         # As solve.truncated: a sensor without power (all zeros) is not scaled.
         self.scale = np.sqrt(np.where(weights > 0, weights, self.telemetry_power)
@@ -539,9 +609,9 @@ def _tuning_settings(regularization, prior: str) -> tuple[bool, object]:
     auto = _is_auto(regularization)
     if not auto:
         regularization = _nonnegative(regularization, "regularization")
-    if prior != "auto" and prior not in PRIORS + (FROZEN_FLOW,):
-        raise ValueError(f'prior must be "auto" or one of {PRIORS + (FROZEN_FLOW,)}, got '
-                         f'{prior!r}')
+    if prior != "auto" and prior not in PRIORS + (FROZEN_FLOW, TELEMETRY):
+        raise ValueError(f'prior must be "auto" or one of {PRIORS + (FROZEN_FLOW, TELEMETRY)}, '
+                         f'got {prior!r}')
     return auto, regularization
 
 

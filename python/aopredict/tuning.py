@@ -26,13 +26,18 @@ FLAT = 0.005
 
 def search_lambda(
     residual: Callable[[float], float], start: float = LOG_LAMBDA_START,
-    domain: tuple[float, float] = LOG_LAMBDA_RANGE,
+    domain: tuple[float, float] = LOG_LAMBDA_RANGE, from_top: bool = False,
 ) -> tuple[float, dict[float, float]]:
     """λ minimising ``residual(λ)``; returns it and every evaluated ``{log10 λ: residual}``.
 
     ``start`` is log10 of the first λ tried, ``domain`` the log10 range searched (the same
     walk serves any positive scale parameter). ``residual`` may raise
     ``numpy.linalg.LinAlgError`` (a failed factorisation); such a λ counts as infinitely bad.
+
+    ``from_top``: then also walk down from the top of the domain while the residual falls
+    (two or more evaluations), and refine around the better of the two walks. Toward a prior that is itself a filter (the integrator, the
+    telemetry's own filter), the curve can have two minima: least squares at small λ, and
+    near the prior at large λ, with worse filters between them.
     """
     lo, hi = domain
     seen: dict[float, float] = {}
@@ -56,6 +61,10 @@ def search_lambda(
     x = best()
     while lo < x < hi and at(x + step) < at(x):
         x = best()
+    if from_top:
+        x = round(float(hi), 6)
+        while x > lo and at(x - STEP) < at(x):
+            x = round(max(x - STEP, lo), 6)
     # Parabolic steps in log λ, each confined to half the previous spacing around the best.
     reach = STEP / 2
     for _ in range(REFINEMENTS):

@@ -140,3 +140,26 @@ def local_radius(curves: dict, dense: dict, integrator_nm: float, full_s: float,
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def offaxis_residual(wfe_nm: dict, rate_hz: float, offset_arcsec: float, path: Path) -> None:
+    """WFE against time in the science direction for the three controllers (§2.5, §7.1), and
+    the on-axis predictor's own on-axis residual."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    labels = {"integrator": ("on-axis integrator", "C0", "-"),
+              "onaxis_predictive": ("on-axis EOF predictor", "C1", "-"),
+              "offaxis_predictive": ("off-axis predictor (truth sensor in training)", "C2", "-"),
+              "onaxis": ("on-axis predictor, on axis", "0.5", ":")}
+    for key, (label, colour, style) in labels.items():
+        w = wfe_nm[key]
+        t = np.arange(len(w)) / rate_hz
+        ax.semilogy(t, w, lw=0.6, color=colour, ls=style,
+                    label=f"{label}: {np.sqrt(np.mean(w**2)):.2f} nm RMS")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("wavefront error [nm RMS]")
+    ax.set_title(f'Science direction {offset_arcsec:g}" off axis, WFS on axis (§2.5, §7.1)')
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -147,16 +147,18 @@ class FrozenFlowLayer:
             amp *= _sinc(p * (fa2 * s + fc2 * c))
         return amp
 
-    def expected_variance_rad2(self, remove_piston: bool = False) -> float:
+    def expected_variance_rad2(self, remove_piston: bool = False, elements=slice(None)) -> float:
         """Ensemble variance (rad²) of the element values, averaged over elements (exact for
-        this quadrature); with ``remove_piston``, of the values minus their pupil mean."""
+        this quadrature); with ``remove_piston``, of the values minus their mean over
+        ``elements`` (an index of the centres: the pupil's in one direction)."""
         fa, wa, fc, wc, _ = self.frequency_grid(1)
         a2 = self._amplitudes(fa, wa, fc, wc) ** 2
         if not remove_piston:
             return float(np.sum(a2))
         # Pupil mean of each plane wave: (1/n) Σ_e exp(2πi (fa a_e + fc b_e)).
-        across = np.exp(2j * np.pi * self.across_m[None, :] * fc[:, None])
-        mean = across @ _phase_table(self.along_m, fa[1], len(fa)) / len(self.centres_m)
+        along, across_m = self.along_m[elements], self.across_m[elements]
+        across = np.exp(2j * np.pi * across_m[None, :] * fc[:, None])
+        mean = across @ _phase_table(along, fa[1], len(fa)) / len(along)
         return float(np.sum(a2 * (1.0 - np.abs(mean) ** 2)))
 
     def sequence_rad(self, n_frames: int, rng: np.random.Generator) -> np.ndarray:

@@ -12,7 +12,7 @@ __all__ = ["paper_phase_nm"]
 
 def paper_phase_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
                    r0_m: float = 0.2, seed: int = 1, input_rms_nm: float | None = 2000.0,
-                   wind_change=None, boiling=None, onsets=()) -> np.ndarray:
+                   wind_change=None, boiling=None, onsets=(), directions_rad=None) -> np.ndarray:
     """The paper's §5 open-loop phase on ``pupil`` (Guyon & Males 2017, §5.1, table 1).
 
     Parameters
@@ -32,10 +32,16 @@ def paper_phase_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
         :class:`~aopredict.sim.evolving.WindChange`, :class:`~aopredict.sim.evolving.Boiling`
         and :class:`~aopredict.sim.evolving.LayerOnset` s: the profile changes during the run
         (:class:`~aopredict.sim.evolving.EvolvingAtmosphere`).
+    directions_rad : array_like (n_directions, 2), optional
+        Sky directions (θx, θy) in rad: the same atmosphere seen in each, with the layers at
+        the altitudes of :data:`~aopredict.sim.atmosphere.PAPER_PROFILE` (anisoplanatism;
+        frozen flow only). All are scaled by the factor that brings the first to
+        ``input_rms_nm``.
 
     Returns
     -------
-    ndarray (round(duration_s · rate_hz), n_elements) float32, nm.
+    ndarray (round(duration_s · rate_hz), n_elements) float32, nm; with ``directions_rad``,
+    (n_directions, round(duration_s · rate_hz), n_elements).
 
     Notes
     -----
@@ -45,6 +51,16 @@ def paper_phase_nm(pupil: Pupil, duration_s: float, rate_hz: float = 1000.0,
     n_frames = int(round(duration_s * rate_hz))
     if n_frames < 1:
         raise ValueError(f"duration_s · rate_hz must be ≥ 1 frame, got {duration_s}, {rate_hz}")
+    if directions_rad is not None:
+        if wind_change is not None or boiling is not None or onsets:
+            raise ValueError("directions_rad is for frozen flow: not with wind_change, "
+                             "boiling or onsets")
+        phases = FrozenFlowAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
+                                      seed=seed, directions_rad=directions_rad
+                                      ).direction_phases_nm(n_frames)
+        if input_rms_nm is not None:
+            phases *= input_rms_nm / rms_nm(phases[0], remove_piston=True)
+        return phases.astype(np.float32)
     if wind_change is None and boiling is None and not onsets:
         atmosphere = FrozenFlowAtmosphere(pupil, PAPER_PROFILE, r0_m=r0_m, rate_hz=rate_hz,
                                           seed=seed)
