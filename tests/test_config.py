@@ -242,3 +242,35 @@ def test_filter_file_of_another_pol_delay_or_loop_is_refused(tmp_path):
         else:
             with pytest.raises(ValueError, match=error):
                 daemon_command(config)
+
+
+def test_a_filter_of_targets_sets_the_daemons_target_space(tmp_path):
+    """§7.1: an off-axis filter (targets = the same elements in another direction) runs like
+    any other; one of fewer targets sets --n-target and needs a CM file (n_act, k)."""
+    from astropy.io import fits
+
+    from aopredict.filter import Filter
+    from aopredict.rtc.config import LoopConfig, daemon_command
+
+    base = dict(name="tg", n_wfs=4, order=2, command_clip=1.0, lag=2.0)
+    same = np.zeros((4, 8))
+    same[:, :4] = 0.9 * np.eye(4)
+    Filter(same, 2, 2.0, m_telemetry=4, targets=True).save(tmp_path / "same.fits")
+    argv = daemon_command(LoopConfig(filter=tmp_path / "same.fits", **base))
+    assert argv[argv.index("--n-target") + 1] == "4"
+    Filter(same[:3], 2, 2.0, m_telemetry=4, targets=True).save(tmp_path / "small.fits")
+    with pytest.raises(ValueError, match="give the control matrix"):
+        daemon_command(LoopConfig(filter=tmp_path / "small.fits", **base))
+    fits.writeto(tmp_path / "cm43.fits", np.ones((4, 3), np.float32))
+    fits.writeto(tmp_path / "cm44.fits", np.ones((4, 4), np.float32))
+    argv = daemon_command(LoopConfig(filter=tmp_path / "small.fits", control=tmp_path / "cm43.fits",
+                                     **base), workdir=tmp_path / "w")
+    assert argv[argv.index("--n-target") + 1] == "3"
+    assert np.load(argv[argv.index("--filter") + 1]).shape == (3, 8)
+    with pytest.raises(ValueError, match=r"shape \(4, 4\), expected \(4, 3\)"):
+        daemon_command(LoopConfig(filter=tmp_path / "small.fits", control=tmp_path / "cm44.fits",
+                                  **base), workdir=tmp_path / "w")
+    fusion = np.zeros((4, 10))
+    Filter(fusion, 2, 2.0).save(tmp_path / "fusion.fits")  # m_in 5: one other sensor
+    with pytest.raises(ValueError, match="other sensors"):
+        daemon_command(LoopConfig(filter=tmp_path / "fusion.fits", **base))

@@ -275,6 +275,30 @@ def test_daemon_starts_on_a_filter_file(loop, tmp_path):
                                   filter=other), tmp_path)
 
 
+def test_daemon_applies_a_filter_of_fewer_targets_through_its_cm(loop, tmp_path):
+    """fit(targets=...) with 3 target values from the 8 WFS values: the daemon predicts 3
+    values (--n-target) and the CM (8, 3) maps them to commands."""
+    path = tmp_path / "targets.fits"
+    c = float(_coefficient(7))
+    Filter(np.full((3, ORDER * N), c), ORDER, 2.0, m_telemetry=N, targets=True).save(path)
+    cm = tmp_path / "cm.fits"
+    fits.writeto(cm, np.full((N, 3), 0.5, np.float32))
+    plant = Plant(loop)
+    plant.start()
+    daemon = start_daemon(loop, tmp_path, filter=path, control=cm)
+    try:
+        open_when_ready(loop, "status")
+        wait_for(lambda: status(loop)["frames"] > ORDER + 20)
+        tel = _core.ShmReader(loop, "telemetry")
+        frames, _ = tel.read_range(1, tel.frame_counter)
+        # POL = ones: each target c · order · N, each command 0.5 · 3 of them.
+        np.testing.assert_allclose(frames[ORDER + 1:, N:], 1.5 * c * ORDER * N, rtol=1e-5)
+    finally:
+        plant.stop.set()
+        plant.join()
+        stop_daemon(daemon)
+
+
 def test_config_file_round_trip_and_refusals(tmp_path):
     good = tmp_path / "loop.toml"
     good.write_text('[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 5.0\norder = 3\n'

@@ -31,7 +31,7 @@ std::atomic<bool> g_stop{false};
 void on_signal(int) { g_stop.store(true, std::memory_order_release); }
 
 const char* kUsage =
-    "usage: aopredict-rtc --loop NAME --n-wfs N --clip C [--n-act A] [--order K] [--lag L]\n"
+    "usage: aopredict-rtc --loop NAME --n-wfs N --clip C [--n-act A] [--n-target K] [--order K] [--lag L]\n"
     "                     [--pol-delay D] [--wait futex|spin] [--cpu N] [--priority P]\n"
     "                     [--filter F.npy] [--im IM.npy | --im-scale X] [--cm CM.npy | --cm-scale X]\n"
     "                     [--wfs-stream NAME]\n"
@@ -45,8 +45,9 @@ const char* kUsage =
     "                     [--wfs-isio NAME] [--dm-isio NAME]\n"
     "                     [--wfs-index IDX.npy --wfs-frame-size N --wfs-shape D0,D1,...]\n"
     "                     [--isio-owners UID,...] [--isio-groups GID,...] [--isio-world-writable 0|1]\n"
-    "  Matrices are float32 .npy in C order: filter (n_wfs, order*n_wfs),\n"
-    "  im (n_wfs, n_act), cm (n_act, n_wfs); without them X times the identity\n"
+    "  Matrices are float32 .npy in C order: filter (n_target, order*n_wfs),\n"
+    "  im (n_wfs, n_act), cm (n_act, n_target); without them X times the identity\n"
+    "  (n_target defaults to n_wfs; fewer for a filter of targets, docs/rtc.md)\n"
     "  (default 1; -1 and -1 for cacao's modal loop). Without --filter: the identity\n"
     "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
 
@@ -165,7 +166,7 @@ int main(int argc, char** argv) {
     if (k.rfind("--", 0) != 0 || i + 1 >= argc) usage_error("bad argument '" + k + "'");
     a[k.substr(2)] = argv[++i];
   }
-  static const char* known[] = {"loop", "n-wfs", "n-act", "order", "lag", "pol-delay", "clip", "wait", "cpu",
+  static const char* known[] = {"loop", "n-wfs", "n-act", "n-target", "order", "lag", "pol-delay", "clip", "wait", "cpu",
                                 "priority", "filter", "im", "cm", "wfs-stream", "telemetry-slots",
                                 "filter-poll-us", "duration-s", "group", "frame-clock", "stall-timeout-ms",
                                 "stall-action", "trainer-max-age-s", "noise-gain-max", "dc-gain-max",
@@ -185,6 +186,7 @@ int main(int argc, char** argv) {
   const long max_n = long(aopredict::kShmMaxN);
   cfg.n_wfs = int(integer(a, "n-wfs", 0, 1, max_n));
   cfg.n_act = int(integer(a, "n-act", 0, 0, max_n));
+  cfg.n_target = int(integer(a, "n-target", 0, 0, cfg.n_wfs));
   cfg.order = int(integer(a, "order", 12, 1, 1 << 20));
   cfg.lag = number(a, "lag", 2.0);
   cfg.pol_delay = number(a, "pol-delay", cfg.lag);
@@ -227,12 +229,13 @@ int main(int argc, char** argv) {
     (k[0] == 'i' ? cfg.im_scale : cfg.cm_scale) = float(x);
   }
   const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
+  const int n_target = cfg.n_target ? cfg.n_target : cfg.n_wfs;
   try {
     if (double(cfg.n_wfs) * cfg.n_wfs * cfg.order > double(aopredict::kFilterMaxElems))
       usage_error("n_wfs * n_wfs * order exceeds the filter limit of " + std::to_string(aopredict::kFilterMaxElems));
-    cfg.filter = matrix(a, "filter", cfg.n_wfs, long(cfg.order) * cfg.n_wfs);
+    cfg.filter = matrix(a, "filter", n_target, long(cfg.order) * cfg.n_wfs);
     cfg.im = matrix(a, "im", cfg.n_wfs, n_act);
-    cfg.cm = matrix(a, "cm", n_act, cfg.n_wfs);
+    cfg.cm = matrix(a, "cm", n_act, n_target);
   } catch (const aopredict::NpyError& e) {
     usage_error(e.what());
   }
@@ -291,9 +294,9 @@ int main(int argc, char** argv) {
   if (!rtc) return 0;
 
   std::fprintf(stderr,
-               "aopredict-rtc[%s]: running (pid %d): n_wfs=%d n_act=%d order=%d lag=%g pol_delay=%g clip=%g "
+               "aopredict-rtc[%s]: running (pid %d): n_wfs=%d n_act=%d n_target=%d order=%d lag=%g pol_delay=%g clip=%g "
                "wait=%s filter=%s\n",
-               cfg.loop.c_str(), int(getpid()), cfg.n_wfs, n_act, cfg.order, cfg.lag, cfg.pol_delay, double(cfg.clip),
+               cfg.loop.c_str(), int(getpid()), cfg.n_wfs, n_act, n_target, cfg.order, cfg.lag, cfg.pol_delay, double(cfg.clip),
                wait.c_str(), a.count("filter") ? a["filter"].c_str() : "identity");
   // Threads started before realtime_setup keep normal scheduling on any CPU: a
   // timer pinned beside a spinning SCHED_FIFO loop would never run.

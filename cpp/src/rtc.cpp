@@ -34,10 +34,11 @@ void require(bool ok, const std::string& what) {
 
 bool finite_all(const std::vector<float>& v) { return all_finite(v.data(), v.size()); }
 
-// The identity filter [I, 0, ..., 0] (n, order*n) row-major: the unity-gain integrator on POL.
-std::vector<float> identity_filter(std::size_t n, std::size_t order) {
-  std::vector<float> f(n * n * order, 0.f);
-  for (std::size_t i = 0; i < n; ++i) f[i * n * order + i] = 1.f;
+// The identity filter [I, 0, ..., 0] (k, order*n) row-major: the unity-gain integrator on
+// POL, predicted value i from POL value i (k <= n: the integrator in target space).
+std::vector<float> identity_filter(std::size_t k, std::size_t n, std::size_t order) {
+  std::vector<float> f(k * n * order, 0.f);
+  for (std::size_t i = 0; i < k; ++i) f[i * n * order + i] = 1.f;
   return f;
 }
 
@@ -50,6 +51,8 @@ int ack_depth(double pol_delay) { return 64 + 2 * (int(std::floor(pol_delay)) + 
 RtcConfig checked(RtcConfig c) {
   require(c.n_wfs >= 1 && std::uint32_t(c.n_wfs) <= kShmMaxN, "n_wfs must be 1.." + std::to_string(kShmMaxN));
   if (c.n_act == 0) c.n_act = c.n_wfs;
+  if (c.n_target == 0) c.n_target = c.n_wfs;
+  require(c.n_target >= 1 && c.n_target <= c.n_wfs, "n_target must be 1..n_wfs");
   require(c.n_act >= 1 && std::uint32_t(c.n_act) <= kShmMaxN, "n_act must be 1.." + std::to_string(kShmMaxN));
   require(std::isfinite(c.probe_rms) && c.probe_rms >= 0, "probe_rms must be finite and >= 0 (0: off)");
   require(std::uint64_t(c.n_wfs) + std::uint64_t(c.n_act) * (c.probe_rms > 0 ? 2 : 1) <= kShmMaxN,
@@ -66,13 +69,13 @@ RtcConfig checked(RtcConfig c) {
   require(std::isfinite(c.dm_stroke) && c.dm_stroke >= 0, "dm_stroke must be finite and >= 0 (0: none)");
   require(c.probe_rms < std::min(c.clip, c.dm_stroke > 0 ? c.dm_stroke : c.clip),
           "probe_rms must be below the command clip and the DM stroke");
-  const auto n = std::size_t(c.n_wfs), a = std::size_t(c.n_act);
+  const auto n = std::size_t(c.n_wfs), a = std::size_t(c.n_act), k = std::size_t(c.n_target);
   require(c.im.empty() || c.im.size() == n * a, "interaction matrix must be (n_wfs, n_act)");
-  require(c.cm.empty() || c.cm.size() == a * n, "control matrix must be (n_act, n_wfs)");
+  require(c.cm.empty() || c.cm.size() == a * k, "control matrix must be (n_act, n_target)");
   require(!c.im.empty() || a == n, "without an interaction matrix n_act must equal n_wfs");
-  require(!c.cm.empty() || a == n, "without a control matrix n_act must equal n_wfs");
-  require(c.filter.empty() || c.filter.size() == n * n * std::size_t(c.order),
-          "filter must be (n_wfs, order*n_wfs)");
+  require(!c.cm.empty() || a == k, "without a control matrix n_act must equal n_target");
+  require(c.filter.empty() || c.filter.size() == k * n * std::size_t(c.order),
+          "filter must be (n_target, order*n_wfs)");
   require(finite_all(c.im) && finite_all(c.cm) && finite_all(c.filter), "matrices must be finite");
   require(std::isfinite(c.im_scale) && c.im_scale != 0 && (c.im.empty() || c.im_scale == 1),
           "im_scale must be finite, non-zero, and 1 with an interaction matrix");
@@ -95,22 +98,22 @@ RtcConfig checked(RtcConfig c) {
   require(std::isfinite(c.watchdog_factor) && (c.watchdog_factor == 0 || c.watchdog_factor > 1),
           "watchdog_factor must be 0 (off) or > 1");
   require(c.watchdog_frames >= 2 && c.watchdog_frames <= 100000, "watchdog_frames must be 2..100000");
-  if (c.filter.empty()) c.filter = identity_filter(n, std::size_t(c.order));
+  if (c.filter.empty()) c.filter = identity_filter(k, n, std::size_t(c.order));
   return c;
 }
 
 // The loop's filter channel, created empty if missing (the trainer re-attaches
 // to it). Throws ShmError if it exists and is unusable.
-std::unique_ptr<FilterConsumer> open_filter_channel(const std::string& loop, int m, int order,
+std::unique_ptr<FilterConsumer> open_filter_channel(const std::string& loop, int k, int m, int order,
                                                     const FilterChecks& checks, bool adopt) {
   for (int attempt = 0;; ++attempt) {
     try {
-      return std::make_unique<FilterConsumer>(FilterConsumer::open(loop, m, m, order, checks, adopt));
+      return std::make_unique<FilterConsumer>(FilterConsumer::open(loop, k, m, order, checks, adopt));
     } catch (const ShmError&) {
       if (access(("/dev/shm/" + shm_name(loop, "filter")).c_str(), F_OK) == 0 || attempt > 0) throw;
     }
     try {
-      FilterPublisher::create(loop, m, m, order);  // released at once: the trainer re-attaches to it
+      FilterPublisher::create(loop, k, m, order);  // released at once: the trainer re-attaches to it
     } catch (const ShmError&) {
       // created concurrently by a trainer: open it on the next attempt
     }
@@ -187,20 +190,20 @@ Rtc::Rtc(Streams st)
       telemetry_(std::move(st.telemetry)),
       status_(ShmWriter::attach(cfg_.loop, "status", kStatusFields, kStatusSlots, ElemType::float64)),
       pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act, cfg_.im_scale),
-      predictor_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
+      predictor_(cfg_.filter.data(), cfg_.n_target, cfg_.n_wfs, cfg_.order),
       s_(std::size_t(cfg_.n_wfs), 0.f),
       record_(std::size_t(telemetry_n(cfg_)), 0.f),
       probe_(Eigen::VectorXf::Zero(cfg_.probe_rms > 0 ? cfg_.n_act : 0)),
       w_last_(std::size_t(cfg_.n_wfs), 0.f),
       w_fill_(std::size_t(cfg_.n_wfs), 0.f),
-      prediction_(Eigen::VectorXf::Zero(cfg_.n_wfs)),
+      prediction_(Eigen::VectorXf::Zero(cfg_.n_target)),
       command_(Eigen::VectorXf::Zero(cfg_.n_act)),
       previous_(Eigen::VectorXf::Zero(cfg_.n_act)),
       sent_(cfg_.n_act, ack_depth(cfg_.pol_delay)),
       catch_up_limit_(std::min(cfg_.catch_up_frames, int(std::floor(cfg_.pol_delay)) - 1)),
       acked_(Eigen::VectorXf::Zero(cfg_.n_act)),
       zero_(Eigen::VectorXf::Zero(cfg_.n_act)),
-      staging_(cfg_.filter.data(), cfg_.n_wfs, cfg_.n_wfs, cfg_.order),
+      staging_(cfg_.filter.data(), cfg_.n_target, cfg_.n_wfs, cfg_.order),
       sample_t_(kSamples),
       sample_ns_(kSamples),
       helper_state_(std::make_unique<HelperState>()) {
@@ -208,14 +211,15 @@ Rtc::Rtc(Streams st)
   require(dm_ && dm_->n() == std::uint32_t(cfg_.n_act), "the DM sink must take n_act values per frame");
   require(telemetry_ && telemetry_->n() == telemetry_n(cfg_),
           "the telemetry sink must take n_wfs + n_act values per frame (+ n_act with the probe)");
-  if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_wfs);
+  if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_target);
   if (cfg_.trainer_max_age_s > 0 || cfg_.watchdog_factor > 0)
-    identity_ = identity_filter(std::size_t(cfg_.n_wfs), std::size_t(cfg_.order));
+    identity_ = identity_filter(std::size_t(cfg_.n_target), std::size_t(cfg_.n_wfs), std::size_t(cfg_.order));
   // A channel that exists but is unusable (not ours, another shape or loop)
   // is refused, logged and re-checked every second; the loop runs without it.
   const std::string channel = shm_name(cfg_.loop, "filter");
   try {
-    consumer_ = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), cfg_.adopt_filter);
+    consumer_ = open_filter_channel(cfg_.loop, cfg_.n_target, cfg_.n_wfs, cfg_.order, filter_checks(),
+                                    cfg_.adopt_filter);
     helper_state_->channel_id = {consumer_->mapping().dev(), consumer_->mapping().ino()};
   } catch (const ShmError& e) {
     helper_state_->channel_id = shm_segment_id(channel);
@@ -421,7 +425,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   }
   std::memcpy(w_last_.data(), w, n * sizeof(float));
   // 4. Prediction: F_0 . w(t) plus the prepared partial sum.
-  predictor_.predict(w, n, prediction_.data(), n);
+  predictor_.predict(w, n, prediction_.data(), std::size_t(cfg_.n_target));
   // 5. Command, clipped; a non-finite value holds the previous command.
   if (cm_.size() != 0) command_.noalias() = cm_ * prediction_;
   else if (cfg_.cm_scale == 1.0f) command_ = prediction_;
@@ -564,7 +568,7 @@ void Rtc::check_channel(HelperState& h) {
   if (consumer_ && !consumer_->intact() && h.channel_error.empty()) bump(channel_errors_);
   const std::string name = shm_name(cfg_.loop, "filter");
   try {
-    auto c = open_filter_channel(cfg_.loop, cfg_.n_wfs, cfg_.order, filter_checks(), true);
+    auto c = open_filter_channel(cfg_.loop, cfg_.n_target, cfg_.n_wfs, cfg_.order, filter_checks(), true);
     const std::pair<dev_t, ino_t> id{c->mapping().dev(), c->mapping().ino()};
     const bool adopt = id != h.channel_id;  // decided on the segment opened, not on its name
     if (!adopt) c->skip_published();

@@ -131,8 +131,12 @@ TEST(Rtc, IntegratorPolRecoversTheOpenLoopPhase) {
 
 // n_act != n_wfs, random IM, CM and filter: POL still recovers phi and the
 // command is CM . (F . h(t)), h(t) the POL history (the integrator before order frames).
-TEST(Rtc, PredictorAndControlMatrixMatchANaiveReference) {
-  Loop loop("ref");
+namespace {
+
+// The daemon against a naive reference: POL through a random IM, a random filter
+// predicting k values (k < n: a filter of targets), a random CM (a, k).
+void reference_loop(const char* name, int k) {
+  Loop loop(name);
   constexpr int n = 5, a = 4, order = 3, kFrames = 40;
   std::mt19937 rng(7);
   std::normal_distribution<float> nd(0.f, 1.f);
@@ -144,11 +148,12 @@ TEST(Rtc, PredictorAndControlMatrixMatchANaiveReference) {
   auto wfs = ShmWriter::create(loop.name, "wfs", n, 64);
   RtcConfig cfg = base_config(loop.name, n, order);
   cfg.n_act = a;
+  cfg.n_target = k;
   cfg.pol_delay = 2.0;
   cfg.clip = 1e6f;
   cfg.im = rnd(n * a, 1.f);
-  cfg.cm = rnd(a * n, 0.5f);
-  cfg.filter = rnd(std::size_t(n) * n * order, 0.3f);
+  cfg.cm = rnd(std::size_t(a) * k, 0.5f);
+  cfg.filter = rnd(std::size_t(k) * n * order, 0.3f);
   const RtcConfig keep = cfg;
   Rtc rtc(cfg);
   auto dm = ShmReader::open(loop.name, "dm", a);
@@ -172,8 +177,8 @@ TEST(Rtc, PredictorAndControlMatrixMatchANaiveReference) {
     w[t].assign(rec.begin(), rec.begin() + n);
     for (int i = 0; i < n; ++i) EXPECT_NEAR(rec[i], phi[i], 1e-4f * (std::fabs(phi[i]) + 1.f)) << "POL t=" << t;
 
-    std::vector<double> pred(n, 0.0);
-    for (int i = 0; i < n; ++i) {
+    std::vector<double> pred(k, 0.0);
+    for (int i = 0; i < k; ++i) {
       if (t < order) {
         pred[i] = w[t][i];
       } else {
@@ -184,11 +189,36 @@ TEST(Rtc, PredictorAndControlMatrixMatchANaiveReference) {
     }
     for (int i = 0; i < a; ++i) {
       double e = 0;
-      for (int j = 0; j < n; ++j) e += double(keep.cm[i * n + j]) * pred[j];
+      for (int j = 0; j < k; ++j) e += double(keep.cm[i * k + j]) * pred[j];
       EXPECT_NEAR(cmd[i], e, 1e-4 * (std::fabs(e) + 1.0)) << "command t=" << t << " i=" << i;
       EXPECT_EQ(rec[n + i], cmd[i]);
     }
   }
+}
+
+}  // namespace
+
+TEST(Rtc, PredictorAndControlMatrixMatchANaiveReference) { reference_loop("ref", 5); }
+
+// A filter of targets (fit's targets, docs/rtc.md): 3 predicted values from 5 POL values,
+// the CM (a, 3); before the history is full, POL values 0..2 (the integrator in target space).
+TEST(Rtc, FilterOfFewerTargetsMatchesTheReference) { reference_loop("reftg", 3); }
+
+TEST(Rtc, TargetSpaceShapesAreChecked) {
+  Loop loop("tgbad");
+  auto wfs = ShmWriter::create(loop.name, "wfs", 5, 64);
+  RtcConfig cfg = base_config(loop.name, 5, 2);
+  cfg.n_target = 6;
+  EXPECT_NE(error_of([&] { Rtc r(cfg); }).find("n_target must be 1..n_wfs"), std::string::npos);
+  cfg.n_target = 3;  // without a CM the DM must have n_target actuators
+  EXPECT_NE(error_of([&] { Rtc r(cfg); }).find("n_act must equal n_target"), std::string::npos);
+  cfg.n_act = 3;
+  cfg.im.assign(5 * 3, 0.f);
+  cfg.filter.assign(5 * 5 * 2, 0.f);  // (n_wfs, ...): not (n_target, ...)
+  EXPECT_NE(error_of([&] { Rtc r(cfg); }).find("filter must be (n_target, order*n_wfs)"), std::string::npos);
+  cfg.filter.clear();
+  cfg.cm.assign(3 * 5, 0.f);
+  EXPECT_NE(error_of([&] { Rtc r(cfg); }).find("control matrix must be (n_act, n_target)"), std::string::npos);
 }
 
 // A filter with huge gains: every command is within the clip, some reach it.

@@ -397,6 +397,49 @@ TEST(RtcFilterChannel, SilentTrainerRevertsToIdentity) {
   EXPECT_EQ(rtc->reverts(), 1u);
 }
 
+// A filter of targets (n_target < n_wfs) from the channel is applied, and a silent trainer
+// returns the loop to [I_k, 0]: the integrator in target space.
+TEST(RtcFilterChannel, FilterOfTargetsAppliedAndRevertedToItsIntegrator) {
+  Loop loop("tgchan");
+  constexpr int n = 3, k = 2, order = 2;
+  RtcConfig cfg = base_config(loop.name, n, order);
+  cfg.n_target = cfg.n_act = k;
+  cfg.im = {1.f, 0.f, 0.f, 1.f, 0.f, 0.f};  // (3, 2)
+  cfg.trainer_max_age_s = 0.05;
+  auto src = std::make_unique<MemorySource>(std::uint32_t(n));
+  auto dm = std::make_unique<MemorySink>(std::uint32_t(k));
+  MemorySource* in = src.get();
+  MemorySink* out = dm.get();
+  Rtc rtc(cfg, std::move(src), std::move(dm), std::make_unique<MemorySink>(std::uint32_t(n + k)));
+  EXPECT_NE(testutil::error_of([&] { FilterPublisher::open(loop.name, n, n, order); }), "");  // not (n, n)
+  auto pub = FilterPublisher::open(loop.name, k, n, order);
+  std::vector<float> f(std::size_t(k) * n * order, 0.f);
+  f[0] = 0.5f;                  // target 0 from POL value 0
+  f[std::size_t(n) * order + 2] = 0.25f;  // target 1 from POL value 2
+  pub.publish(f.data(), f.size(), 2.0, 2.0);
+  std::uint64_t frame = 0;
+  const auto step = [&] {
+    ++frame;
+    in->deliver({4.f, 8.f, 12.f}, frame, frame);
+    return rtc.step(0ns);
+  };
+  ASSERT_TRUE(tick_until(rtc, [&] { return step() && rtc.generation() == 1; }));
+  for (int i = 0; i < 3; ++i) ASSERT_TRUE(step());
+  ASSERT_GE(out->written.size(), 4u);
+  // POL = s + IM u: with s constant the commands grow; check the filter's map on POL.
+  const auto& u = out->written.back().values;
+  const auto& u_prev = out->written[out->written.size() - 3].values;  // pol_delay 2
+  EXPECT_NEAR(u[0], 0.5f * (4.f + u_prev[0]), 1e-3f * (1.f + std::fabs(u[0])));
+  EXPECT_NEAR(u[1], 0.25f * 12.f, 1e-5f);
+  ASSERT_TRUE(tick_until(rtc, [&] { return step() && rtc.generation() == 0; }));
+  EXPECT_EQ(rtc.reverts(), 1u);
+  ASSERT_TRUE(step());
+  const auto& v = out->written.back().values;
+  const auto& v_prev = out->written[out->written.size() - 3].values;
+  EXPECT_NEAR(v[0], 4.f + v_prev[0], 1e-3f * (1.f + std::fabs(v[0])));  // [I_k, 0] on POL
+  EXPECT_NEAR(v[1], 8.f + v_prev[1], 1e-3f * (1.f + std::fabs(v[1])));
+}
+
 namespace {
 struct MxcsrSource final : FrameSource {
   std::atomic<unsigned> mxcsr{0};

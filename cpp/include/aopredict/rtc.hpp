@@ -8,7 +8,7 @@
 //   advances with what the DM held; the POL history is filled by linear
 //   interpolation for gaps of up to `order` frames, reset beyond) -> POL
 //   reconstruction (u_applied from the DM's acknowledgement when dm_ack is
-//   on) -> predict (F_0 . w(t) plus the prepared partial sum) ->
+//   on) -> predict (F_0 . w(t) plus the prepared partial sum: n_target values) ->
 //   command = CM . prediction, clipped -> DM stream (and the command history
 //   a DM acknowledgement is read against) -> telemetry [POL,
 //   command] with the frame's validity flags -> swap in a verified filter, if
@@ -44,6 +44,10 @@ struct RtcConfig {
   std::string loop;
   int n_wfs = 0;           // WFS values per frame (m)
   int n_act = 0;           // DM actuators; 0: n_wfs (zonal, CM = identity)
+  // Values the filter predicts (0: n_wfs). Fewer for a filter of targets (fit's targets,
+  // docs/rtc.md): predicted value i pairs with POL value i, the identity is [I_k, 0] and
+  // the CM is (n_act, n_target).
+  int n_target = 0;
   int order = 12;          // frames of history in the filter
   double lag = 2.0;        // prediction lag of the filters, frames (recorded in status)
   double pol_delay = 2.0;  // frames between a command and its effect on the WFS (>= 1)
@@ -60,9 +64,9 @@ struct RtcConfig {
   int watchdog_frames = 50;
   WaitMode wait = WaitMode::futex;
   std::vector<float> im;      // (n_wfs, n_act) row-major; empty: im_scale * identity
-  std::vector<float> cm;      // (n_act, n_wfs) row-major; empty: cm_scale * identity
+  std::vector<float> cm;      // (n_act, n_target) row-major; empty: cm_scale * identity
   float im_scale = 1, cm_scale = 1;  // -1, -1 for cacao's modal loop (docs/rtc.md)
-  std::vector<float> filter;  // (n_wfs, order*n_wfs) row-major; empty: identity (unity-gain integrator)
+  std::vector<float> filter;  // (n_target, order*n_wfs) row-major; empty: identity (unity-gain integrator)
   std::string wfs_stream = "wfs";
   // ImageStreamIO streams instead of aopredict's own (docs/design.md,
   // "ImageStreamIO streams"): the WFS read from, and the DM written to,

@@ -45,7 +45,8 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
 
     [matrices]
     interaction = "im.fits"  # (n_wfs, n_act), or a number x: x times the identity (default 1)
-    control = "cm.fits"      # (n_act, n_wfs), or a number x: x times the identity (default 1)
+    control = "cm.fits"      # (n_act, n_wfs), or a number x: x times the identity (default 1);
+                             # (n_act, k) for a filter of k < n_wfs targets (docs/rtc.md)
     filter = "filter.fits"   # aopredict Filter file; default identity (integrator)
 
 The daemon reads neither TOML nor FITS: :func:`daemon_command` checks the
@@ -411,11 +412,19 @@ def _fits_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
 
 
 def _filter_matrix(config: LoopConfig) -> np.ndarray:
+    """The filter file's matrix for the daemon, float32 (n_target, order·n_wfs): n_target is
+    n_wfs, or a filter of targets' m_out (at most n_wfs)."""
     filt = Filter.load(config.filter)
-    if (filt.m_out, filt.m_in, filt.order) != (config.n_wfs, config.n_wfs, config.order):
+    if filt.m_extra:
+        raise ValueError(f"filter {config.filter} takes {filt.m_extra} other sensors' values per "
+                         f"frame: the daemon reads the WFS alone")
+    if filt.targets and (filt.m_in, filt.order) == (config.n_wfs, config.order):
+        pass  # m_out ≤ m_in: the daemon's n_target, the CM (n_act, m_out)
+    elif (filt.m_out, filt.m_in, filt.order) != (config.n_wfs, config.n_wfs, config.order):
         raise ValueError(
             f"filter {config.filter}: m_out={filt.m_out}, m_in={filt.m_in}, order={filt.order}; the loop "
-            f"needs m_out = m_in = n_wfs = {config.n_wfs} and order = {config.order}")
+            f"needs m_out = m_in = n_wfs = {config.n_wfs} (m_out ≤ n_wfs for a filter of targets) "
+            f"and order = {config.order}")
     if abs(filt.lag - config.lag) > 1e-9:
         raise ValueError(f"filter {config.filter}: lag {filt.lag} differs from loop.lag {config.lag}")
     # A filter file records what it was trained for when it knows (older files do not).
@@ -523,10 +532,16 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
             argv += [f"--{flag}", repr(float(value))]
     file = {key: value if isinstance(value, (str, Path)) else None
             for key, value in (("im", config.interaction), ("cm", config.control))}
+    filter_matrix = config.filter and _filter_matrix(config)
+    k = n if filter_matrix is None else filter_matrix.shape[0]  # fewer: a filter of targets
+    if k != n and file["cm"] is None:
+        raise ValueError(f"filter {config.filter} predicts {k} target values: give the control "
+                         f"matrix (n_act, {k}) as a file, matrices.control")
+    argv += ["--n-target", str(k)]
     matrices = {
         "im": file["im"] and _fits_matrix(file["im"], (n, a), "interaction matrix"),
-        "cm": file["cm"] and _fits_matrix(file["cm"], (a, n), "control matrix"),
-        "filter": config.filter and _filter_matrix(config),
+        "cm": file["cm"] and _fits_matrix(file["cm"], (a, k), "control matrix"),
+        "filter": filter_matrix,
     }
     if config.wfs_isio is not None:
         argv += ["--wfs-isio", config.wfs_isio]
