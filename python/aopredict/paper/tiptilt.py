@@ -3,7 +3,8 @@
 Twenty line vibrations seen by a noisy tip-tilt sensor with a 3-frame lag at 1 kHz: a filter
 trained on 60 s is applied to the next 60 s by the C++ :class:`~aopredict.Predictor`, at low
 (m_H = 9.05, 0.16 mas) and high (m_H = 14.05, 1.6 mas) noise (§4.1–4.3), with an
-accelerometer as extra input (§4.4), and on recurring transient patterns (§4.5).
+accelerometer as extra input (§4.4), also read at 4× the WFS rate, and on recurring transient
+patterns (§4.5).
 See docs/paper.md (§4) for the choices.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ from tqdm import tqdm
 from ..realtime import Predictor
 from ..sim.tiptilt import (Accelerometer, LineVibrations, TipTiltSensor, Transients,
                            magnitude_noise_mas)
+from ..multirate import on_wfs_clock
 from ..training import fit
 from .report import Result
 
@@ -79,7 +81,8 @@ def predict_sequence(telemetry: np.ndarray, n_train: int, order: int,
 
 def vibration_case(noise_mas: float, *, quick: bool = False,
                    accelerometer: bool | Accelerometer = False,
-                   seed: int = VIBRATION_SEED, **override) -> dict:
+                   seed: int = VIBRATION_SEED, accelerometer_ratio: int = 1,
+                   join_rule: str = "mean", **override) -> dict:
     """One §4 vibration run: simulate, train, predict; residuals of the four scenarios.
 
     Parameters
@@ -91,6 +94,11 @@ def vibration_case(noise_mas: float, *, quick: bool = False,
     accelerometer : bool or Accelerometer
         Add an accelerometer as filter input: ``True`` for the §4.4 one
         (:class:`~aopredict.sim.Accelerometer` defaults, noise seed ``seed + 2``).
+    accelerometer_ratio : int
+        Accelerometer readings per WFS frame (§4.4 at its own rate): the ``True`` one is then
+        read at ``accelerometer_ratio`` kHz, with the same noise per reading, and joins the
+        WFS clock by ``join_rule`` (:func:`aopredict.multirate.on_wfs_clock`).
+    join_rule : {"mean", "samples"}
     seed : int
         Vibration seed; the sensor noises use ``seed + 1`` and ``seed + 2``.
     **override
@@ -113,9 +121,15 @@ def vibration_case(noise_mas: float, *, quick: bool = False,
     w = TipTiltSensor(noise_mas, LAG_FRAMES, seed=seed + 1).measure(truth)[_PAD:]
     acc = None
     if accelerometer is not False:
+        r = int(accelerometer_ratio)
+        if r != accelerometer_ratio or r < 1 or (r > 1 and accelerometer is not True):
+            raise ValueError("accelerometer_ratio is a whole number ≥ 1 of readings per frame, "
+                             "for accelerometer=True")
         sensor = (accelerometer if isinstance(accelerometer, Accelerometer)
-                  else Accelerometer(rate_hz=RATE_HZ, seed=seed + 2))
-        acc = sensor.measure(vib.accelerations(n + _PAD, RATE_HZ, start_frame=-_PAD))[_PAD:]
+                  else Accelerometer(rate_hz=RATE_HZ * r, seed=seed + 2))
+        readings = sensor.measure(vib.accelerations((n + _PAD) * r, RATE_HZ * r,
+                                                    start_frame=-_PAD * r))[_PAD * r:]
+        acc = readings if r == 1 else on_wfs_clock(readings, r, join_rule)
     truth = truth[_PAD:]
 
     pred, filt, timing = predict_sequence(w[: n - LAG_FRAMES], n_train, s["order"],
@@ -233,6 +247,37 @@ def sensor_fusion(out_dir=None, quick: bool = False,
     return results, {"fusion": case, "baseline": baseline}
 
 
+#: Accelerometer readings per WFS frame in the multirate case (§4.4 at 4 kHz).
+MULTIRATE_RATIO = 4
+
+
+def multirate_fusion(out_dir=None, quick: bool = False,
+                     same_rate: dict | None = None) -> tuple[list[Result], dict]:
+    """§4.4 with the accelerometer at 4× the WFS rate, its readings binned onto the WFS clock
+    (:func:`aopredict.multirate.on_wfs_clock`, rule ``"mean"``), against the same
+    accelerometer read at the WFS rate (``same_rate``, from :func:`sensor_fusion`; computed
+    when not given). The noise per reading is the same at both rates."""
+    noise = magnitude_noise_mas(HIGH_NOISE_MAGNITUDE)
+    if same_rate is None:
+        same_rate = vibration_case(noise, quick=quick, accelerometer=True)
+    case = vibration_case(noise, quick=quick, accelerometer=True,
+                          accelerometer_ratio=MULTIRATE_RATIO, join_rule="mean")
+    if out_dir is not None:
+        from .tiptilt_plots import plot_vibrations
+        plot_vibrations(case, Path(out_dir) / "tiptilt_multirate.png",
+                        f"m_H = {HIGH_NOISE_MAGNITUDE}, accelerometer at "
+                        f"{MULTIRATE_RATIO}× the WFS rate (binned)")
+    return [
+        Result("tiptilt_multirate_residual_mas", f"high-noise predictive residual with the "
+               f"accelerometer at {MULTIRATE_RATIO} kHz, binned, 2D RMS",
+               case["rms2d_predictive_mas"], "—", "mas", "§4.4"),
+        Result("multirate_fusion_gain", f"residual with the accelerometer at 1 kHz / at "
+               f"{MULTIRATE_RATIO} kHz (same noise per reading)",
+               same_rate["rms2d_predictive_mas"] / case["rms2d_predictive_mas"],
+               "— (§4.4: rates need not match)", "×", "§4.4"),
+    ], {"multirate": case}
+
+
 def pattern_windows(onsets_s: np.ndarray, kinds: np.ndarray, first_frame: int, n_frames: int,
                     after_s: float = IDENTIFIED_AFTER_S) -> np.ndarray:
     """Boolean mask over ``n_frames`` frames from ``first_frame``: True from ``after_s``
@@ -303,13 +348,13 @@ def transients(out_dir=None, quick: bool = False, seed: int = 3,
 def run(out_dir=None, quick: bool = False, progress: bool = True) -> tuple[list[Result], dict]:
     """Every §4 case: figures 1–4 into ``out_dir`` (if given), results and arrays.
 
-    Returns the results and ``{"low", "high", "fusion", "transients"}`` case dicts with
+    Returns the results and ``{"low", "high", "fusion", "multirate", "transients"}`` case dicts with
     ``timing_s`` (wall time of each case in s).
     """
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
     results, data, timing = [], {}, {}
-    steps = tqdm(total=3, desc="§4 tip-tilt", disable=not progress)
+    steps = tqdm(total=4, desc="§4 tip-tilt", disable=not progress)
     t0 = time.perf_counter()
     r, d = lag_and_noise(out_dir, quick)
     results += r
@@ -321,6 +366,12 @@ def run(out_dir=None, quick: bool = False, progress: bool = True) -> tuple[list[
     results += r
     data["fusion"] = d["fusion"]
     timing["sensor_fusion"] = time.perf_counter() - t0
+    steps.update()
+    t0 = time.perf_counter()
+    r, d = multirate_fusion(out_dir, quick, same_rate=data["fusion"])
+    results += r
+    data.update(d)
+    timing["multirate_fusion"] = time.perf_counter() - t0
     steps.update()
     t0 = time.perf_counter()
     r, data["transients"] = transients(out_dir, quick)
