@@ -69,6 +69,9 @@ def test_file_and_pickle_keep_the_target_space(tmp_path):
     np.testing.assert_array_equal(g.matrix, f.matrix)
     h = pickle.loads(pickle.dumps(f))
     assert (h.targets, h.m_telemetry) == (True, 6)
+    from astropy.io import fits
+
+    assert fits.getheader(tmp_path / "f.fits")["AOPFMT"] == 2  # an older reader refuses it
     # A filter of the telemetry writes no AOPMTEL card and loads as one.
     plain = Filter.identity(4, 3, 2.0)
     plain.save(tmp_path / "p.fits")
@@ -86,6 +89,11 @@ def test_a_corrupt_target_card_is_refused(tmp_path):
             hdul.writeto(tmp_path / "bad.fits", overwrite=True, checksum=True)
         with pytest.raises(FilterError):
             Filter.load(tmp_path / "bad.fits")
+    with fits.open(tmp_path / "f.fits") as hdul:  # version 1 with AOPMTEL: refused
+        hdul[0].header["AOPFMT"] = 1
+        hdul.writeto(tmp_path / "v1.fits", overwrite=True, checksum=True)
+    with pytest.raises(FilterError, match="AOPFMT = 2"):
+        Filter.load(tmp_path / "v1.fits")
 
 
 def test_filter_refuses_an_inconsistent_target_space():
@@ -100,6 +108,22 @@ def test_filter_refuses_an_inconsistent_target_space():
         Filter(m, 2, 2.0, m_telemetry=5)
     with pytest.raises(FilterError, match="True or False"):
         Filter(m, 2, 2.0, m_telemetry=5, targets="yes")
+    import scipy.sparse
+
+    with pytest.raises(FilterError, match="a filter of targets is dense"):
+        Filter(scipy.sparse.csr_array(np.eye(2, 8)), 2, 2.0, m_telemetry=4, targets=True)
+
+
+def test_the_stability_check_refuses_fewer_targets_than_telemetry():
+    from aopredict import stability
+
+    fewer = Filter(np.hstack([np.eye(2, 4), np.zeros((2, 4))]), 2, 2.0, m_telemetry=4,
+                   targets=True)
+    with pytest.raises(ValueError, match="2 target values from 4 telemetry values"):
+        stability.check(fewer, pol_delay=2.0)
+    same = Filter(np.hstack([0.5 * np.eye(4), np.zeros((4, 4))]), 2, 2.0, m_telemetry=4,
+                  targets=True)
+    assert stability.check(same, pol_delay=2.0).stable
 
 
 def test_fit_refuses_bad_targets():
@@ -151,6 +175,9 @@ def test_evaluate_scores_a_filter_of_targets_against_them():
     assert ev.integrator_rms == pytest.approx(np.sqrt(np.mean((future - newest) ** 2)))
     with pytest.raises(ValueError, match="give them"):
         evaluate(w[2000:], f)
+    w, s, y, *_ = known_process(p=2)  # with other sensors too
+    g = fit(w[:2000], order=2, lag=2, inputs=s[:2000], targets=y[:2000], regularization=1e-8)
+    assert evaluate(w[2000:], g, inputs=s[2000:], targets=y[2000:]).predictive_rms < 1e-6
     with pytest.raises(ValueError, match="targets are for a filter of targets"):
         evaluate(w, Filter.identity(6, 3, 2.0), targets=y)
 
@@ -222,6 +249,7 @@ def test_offaxis_figure_and_keys(tmp_path, monkeypatch):
     assert {"offaxis_gain", "offaxis_integrator_nm", "offaxis_onaxis_predictive_nm",
             "offaxis_predictive_nm", "offaxis_gain_over_integrator"} <= set(results)
     assert results["offaxis_gain_over_integrator"] > 1
+    assert results["offaxis_gain"] > 1
 
 
 def test_cli_fits_and_evaluates_targets(tmp_path, capsys):

@@ -47,8 +47,8 @@ const char* kUsage =
     "                     [--isio-owners UID,...] [--isio-groups GID,...] [--isio-world-writable 0|1]\n"
     "  Matrices are float32 .npy in C order: filter (n_target, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_target); without them X times the identity\n"
-    "  (n_target defaults to n_wfs; fewer for a filter of targets, docs/rtc.md)\n"
-    "  (default 1; -1 and -1 for cacao's modal loop). Without --filter: the identity\n"
+    "  (default 1; -1 and -1 for cacao's modal loop). n_target defaults to n_wfs\n"
+    "  (fewer for a filter of targets, docs/rtc.md). Without --filter: the identity\n"
     "  (unity-gain integrator). SIGTERM/SIGINT stop it cleanly.\n";
 
 [[noreturn]] void usage_error(const std::string& why) {

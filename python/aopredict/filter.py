@@ -28,8 +28,10 @@ from .telemetry import join_inputs
 
 __all__ = ["Filter", "average", "blend", "FORMAT_VERSION"]
 
-#: Version of the FITS filter file layout written by `Filter.save`.
+#: Version of the FITS filter file layout written by `Filter.save`: 1, or 2 for a filter of
+#: targets (its AOPMTEL card changes what the columns mean: an older reader refuses it).
 FORMAT_VERSION = 1
+TARGETS_FORMAT_VERSION = 2
 
 # Header cards of a filter file: keyword, attribute, comment.
 _CARDS = [
@@ -230,6 +232,9 @@ class Filter:
             if m_out < 1 or n_cols < 1:
                 raise FilterError(f"filter matrix must be 2-D and non-empty, "
                                   f"got shape {matrix.shape}")
+            if self._targets:
+                raise FilterError("a filter of targets is dense: a local filter predicts each "
+                                  "output from its neighbours in the telemetry itself")
             indptr, indices, values, m_in = local_form.from_sparse(matrix, order)
             if m_in < m_out:
                 raise FilterError(f"filter matrix shape {matrix.shape} with order "
@@ -540,7 +545,8 @@ class Filter:
 
         The primary HDU holds the matrix (float64) and one header card per
         attribute (``pol_delay``, ``loop``, ``method`` and ``input_weight``
-        only when known), and carries
+        only when known, ``m_telemetry`` only for a filter of targets, whose
+        file is format version 2), and carries
         CHECKSUM and DATASUM cards.
 
         Parameters
@@ -562,8 +568,9 @@ class Filter:
             values["local"] = -1.0 if self._radius is None else self._radius
             cards = cards + [(_LOCAL_CARD, "local", "local filter: radius [pitches], -1 unknown")]
         header = fits.Header()
+        version = TARGETS_FORMAT_VERSION if self._targets else FORMAT_VERSION
         for key, attr, comment in cards:
-            value = FORMAT_VERSION if attr is None else values[attr]
+            value = version if attr is None else values[attr]
             if isinstance(value, float):
                 # repr is the shortest exact form; astropy's default rounds
                 # to ~15 digits. A longer real is valid free-format FITS.
@@ -654,9 +661,12 @@ class Filter:
                 raise FilterError(f"expected {key} to be {want.__name__}, "
                                   f"found {value!r}")
             cards[key] = value
-        if cards["AOPFMT"] != FORMAT_VERSION:
-            raise FilterError(f"expected format version AOPFMT = "
-                              f"{FORMAT_VERSION}, found {cards['AOPFMT']}")
+        expected_version = (TARGETS_FORMAT_VERSION if cards["AOPMTEL"] is not None
+                            else FORMAT_VERSION)
+        if cards["AOPFMT"] != expected_version:
+            raise FilterError(f"expected format version AOPFMT = {expected_version}"
+                              f"{' (a filter of targets, AOPMTEL)' if expected_version == 2 else ''}"
+                              f", found {cards['AOPFMT']}")
         if header.get("BITPIX") != -64:
             raise FilterError(f"expected BITPIX = -64 (float64 data), "
                               f"found {header.get('BITPIX')}")

@@ -18,7 +18,7 @@ class Predictor(_core.Predictor):
     ``push(frame, inputs=None)`` enters the POL frame w(t) (``m_telemetry`` values, plus
     ``m_in - m_telemetry`` extra inputs when the filter has them) and returns the prediction of
     w(t + lag), ``lag`` frames ahead (of the targets, for a filter of targets: §2.5). ``predict`` + ``prepare`` split that call for the
-    lowest latency; ``run`` pushes a whole (T, m_out) sequence. Until ``order`` frames were
+    lowest latency; ``run`` pushes a whole (T, m_telemetry) sequence. Until ``order`` frames were
     pushed (``ready`` is False) the output is the newest frame, the integrator baseline.
     A frame holding NaN or Inf is counted in ``bad_frames``, enters the history as the
     previous frame, and the last prediction is returned.

@@ -117,6 +117,10 @@ def closed_loop_radius(filt: Filter, pol_delay: float, cases, *, projection=None
         ``pol_delay``, gain 1) gives 0: the loop is open.
     """
     pol_delay, cases = _validate_cases(pol_delay, cases)
+    if filt.m_out != filt.m_telemetry:
+        raise ValueError(f"this filter predicts {filt.m_out} target values from "
+                         f"{filt.m_telemetry} telemetry values: the loop it closes is not the "
+                         f"telemetry's own, which this check models")
     if steps < 100:
         raise ValueError(f"steps must be ≥ 100, got {steps}")
     if not 1 <= renormalise_every <= steps // 4:

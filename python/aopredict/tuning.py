@@ -3,8 +3,11 @@
 The held-out residual against λ is smooth and, in practice, has one minimum between "fits the
 noise" (small λ) and "predicts nothing" (large λ). We walk it downhill two decades at a time
 from the middle of the search domain, then take up to two parabolic steps in log λ around the
-best point, stopping early where the curve is flat: four to six evaluations in all. The walk
-is data-driven: no prior on the noise level.
+best point, stopping early where the curve is flat: four to six evaluations in all. Toward a
+prior that is itself a filter, ``fit`` also walks down from the top of the domain
+(``from_top``), where a second minimum can lie: two to four evaluations more (measured on
+76 elements: 5 → 7 or 8, the same λ chosen). The walk is data-driven: no prior on the noise
+level.
 """
 from __future__ import annotations
 
