@@ -1,5 +1,6 @@
 """§5 in small: a 20 s full-wavefront run (100 elements) gives a predictive gain ≥ 4."""
 import numpy as np
+import pytest
 
 from aopredict.paper.wavefront import WavefrontCase, simulate, wfe_nm
 from aopredict.sim.pupil import Pupil
@@ -42,3 +43,23 @@ def test_small_case_local_filters_figure_and_keys(tmp_path, monkeypatch):
                             "local_fit_s"}
     assert results["local_to_dense_15s"] < 1.0  # 5 s of training: local beats dense
     assert results["local_to_dense_60s"] < 1.1
+
+
+def test_small_case_hybrid_figure_and_keys(tmp_path, monkeypatch):
+    """§7.2 in small: EOF, the hybrid toward the frozen flow and the integrator against
+    training length (76 elements, 2 and 4 s): the figure, the keys, and a hybrid no worse
+    than the integrator."""
+    from aopredict.paper import hybrid
+
+    monkeypatch.setattr(hybrid, "QUICK_TRAIN_S", (2.0, 4.0))
+    monkeypatch.setattr(hybrid, "EVAL_S", 2.0)
+    results = {r.key: r.value for r in hybrid.run(WavefrontCase(), tmp_path, quick=True,
+                                                   pupil=Pupil(n_across=10))}
+    assert (tmp_path / "hybrid_training_length.png").stat().st_size > 10_000
+    assert {"hybrid_short_training_gain", "hybrid_2s_nm", "hybrid_4s_nm", "hybrid_eof_2s_nm",
+            "hybrid_integrator_nm"} <= set(results)
+    for s in ("2s", "4s"):
+        assert results[f"hybrid_{s}_nm"] <= 1.02 * results["hybrid_integrator_nm"]
+    expected = min(min(results[f"hybrid_eof_{s}_nm"], results["hybrid_integrator_nm"])
+                   / results[f"hybrid_{s}_nm"] for s in ("2s", "4s"))
+    assert results["hybrid_short_training_gain"] == pytest.approx(expected)

@@ -1,5 +1,5 @@
-"""Reproduction of every example and figure of Guyon & Males (2017), §4–§6, and the
-off-axis prediction of §2.5 and §7.1.
+"""Reproduction of every example and figure of Guyon & Males (2017), §4–§6, the
+off-axis prediction of §2.5 and §7.1, and §7.2's hybrid of EOF and a frozen-flow model.
 
 ``aopredict paper --out DIR [--quick]`` runs :func:`run`: PNG figures, ``results.json`` and
 ``results.md`` (each measured figure beside the paper's). See docs/paper.md.
@@ -16,13 +16,13 @@ from . import report
 
 def run(out_dir, quick: bool = False) -> dict:
     """Run every case; return ``results.json``'s content."""
-    from . import hci, offaxis, tiptilt, wavefront
+    from . import hci, hybrid, offaxis, tiptilt, wavefront
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results: list[report.Result] = []
-    steps = tqdm(total=4, desc="paper", unit="case")
+    steps = tqdm(total=5, desc="paper", unit="case")
     steps.set_postfix_str("§4 tip-tilt")
     results += tiptilt.run(out, quick=quick)[0]
     steps.update()
@@ -36,8 +36,11 @@ def run(out_dir, quick: bool = False) -> dict:
                        quick=quick)[0]
     steps.update()
     steps.set_postfix_str("§2.5/§7.1 off-axis direction")
-    results += offaxis.run(wavefront.WavefrontCase.quick() if quick else wavefront.WavefrontCase(),
-                           out, quick=quick)
+    case = wavefront.WavefrontCase.quick() if quick else wavefront.WavefrontCase()
+    results += offaxis.run(case, out, quick=quick)
+    steps.update()
+    steps.set_postfix_str("§7.2 hybrid EOF")
+    results += hybrid.run(case, out, quick=quick)
     steps.update()
     steps.close()
     runtime = time.perf_counter() - t0

@@ -163,3 +163,22 @@ def offaxis_residual(wfe_nm: dict, rate_hz: float, offset_arcsec: float, path: P
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def hybrid_training_length(sim: dict, path: Path) -> None:
+    """Residual against training length: EOF, hybrid (toward the frozen flow) and integrator
+    (§7.2)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    t = sim["train_s"]
+    ax.loglog(t, sim["eof"], "o-", label="EOF (auto)")
+    ax.loglog(t, sim["hybrid"], "s-", label="hybrid: EOF toward the frozen flow")
+    ax.axhline(sim["integrator"], color="k", ls=":", lw=1,
+               label=f"integrator: {sim['integrator']:.1f} nm")
+    ax.set_xlabel("training length [s]")
+    ax.set_ylabel("residual WFE [nm RMS]")
+    ax.set_title("EOF with a physical model (§7.2), against training length", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
