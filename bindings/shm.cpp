@@ -361,6 +361,7 @@ A header changed after open makes reads raise RuntimeError (see `intact`).)")
   flags["stale"] = std::uint64_t(aopredict::frame_stale);
   flags["unacked"] = std::uint64_t(aopredict::frame_unacked);
   flags["saturated"] = std::uint64_t(aopredict::frame_saturated);
+  flags["fallback"] = std::uint64_t(aopredict::frame_fallback);
   mod.attr("FRAME_FLAGS") = flags;  // the validity word's bits (docs/rtc.md)
   mod.attr("FRAME_INVALID") = std::uint64_t(aopredict::kFrameInvalid);
   mod.def("ack_word", &aopredict::ack_word, py::arg("newer_tag"), py::arg("older_tag"),

@@ -274,3 +274,42 @@ def test_a_filter_of_targets_sets_the_daemons_target_space(tmp_path):
     Filter(fusion, 2, 2.0).save(tmp_path / "fusion.fits")  # m_in 5: one other sensor
     with pytest.raises(ValueError, match="other sensors"):
         daemon_command(LoopConfig(filter=tmp_path / "fusion.fits", **base))
+
+
+def test_another_sensor_is_configured_and_checked(tmp_path):
+    """streams.extra, loop.n_extra / extra_ratio / extra_stale_frames and
+    matrices.fallback_filter (docs/rtc.md, "Other sensors")."""
+    from aopredict.filter import Filter
+    from aopredict.rtc.config import LoopConfig, daemon_command, load_config
+
+    fused = np.zeros((4, 2 * 6))
+    fused[:, :4] = np.eye(4)
+    Filter(fused, 2, 2.0).save(tmp_path / "fused.fits")  # m_in 6: 2 other values
+    Filter.identity(4, 2, 2.0).save(tmp_path / "plain.fits")
+    (tmp_path / "loop.toml").write_text(
+        '[loop]\nname = "ex"\nn_wfs = 4\norder = 2\ncommand_clip = 1.0\nn_extra = 2\n'
+        'extra_ratio = 4\nextra_stale_frames = 7\n[streams]\nextra = "acc"\n'
+        '[matrices]\nfilter = "fused.fits"\nfallback_filter = "plain.fits"\n')
+    config = load_config(tmp_path / "loop.toml")
+    argv = daemon_command(config, workdir=tmp_path / "w")
+    for flag, value in (("--extra-stream", "acc"), ("--n-extra", "2"), ("--extra-ratio", "4"),
+                        ("--extra-stale-frames", "7")):
+        assert argv[argv.index(flag) + 1] == value
+    assert np.load(argv[argv.index("--filter") + 1]).shape == (4, 12)
+    assert np.load(argv[argv.index("--fallback-filter") + 1]).shape == (4, 8)
+    base = dict(name="ex", n_wfs=4, order=2, command_clip=1.0)
+    for bad, match in (
+            (dict(n_extra=2), "go together"), (dict(extra_stream="acc"), "go together"),
+            (dict(n_extra=2, extra_stream="wfs"), "a stream of the loop's own"),
+            (dict(n_extra=2, extra_stream="a/b"), "a stream of the loop's own"),
+            (dict(n_extra=2, extra_stream="acc", extra_ratio=0), "extra_ratio"),
+            (dict(n_extra=2, extra_stream="acc", extra_stale_frames=0), "extra_stale_frames"),
+            (dict(fallback_filter=tmp_path / "plain.fits"), "for a loop with streams.extra")):
+        with pytest.raises(ValueError, match=match):
+            LoopConfig(**base, **bad)
+    extra = dict(n_extra=2, extra_stream="acc")
+    with pytest.raises(ValueError, match="takes 0 other sensors' values per frame; the loop gives it 2"):
+        daemon_command(LoopConfig(**base, **extra, filter=tmp_path / "plain.fits"), tmp_path / "w")
+    with pytest.raises(ValueError, match="takes 2 other sensors' values per frame; the loop gives it 0"):
+        daemon_command(LoopConfig(**base, **extra, filter=tmp_path / "fused.fits",
+                                  fallback_filter=tmp_path / "fused.fits"), tmp_path / "w")

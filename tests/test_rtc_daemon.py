@@ -299,6 +299,58 @@ def test_daemon_applies_a_filter_of_fewer_targets_through_its_cm(loop, tmp_path)
         stop_daemon(daemon)
 
 
+def test_daemon_reads_another_sensor_and_falls_back_when_it_goes_stale(loop, tmp_path):
+    """streams.extra (docs/rtc.md, "Other sensors"): the sensor's readings join the POL in
+    the filter's input frame; silent for extra_stale_frames frames, the loop runs the
+    fallback filter (the identity) and flags the frames."""
+    p = 2
+    acc = _core.ShmWriter(loop, "acc", p, 64)
+    matrix = np.zeros((N, ORDER * (N + p)))
+    matrix[:, N] = 0.5  # every output: 0.5 × the first extra value, newest frame
+    path = tmp_path / "fused.fits"
+    Filter(matrix, ORDER, 2.0).save(path)
+    plant = Plant(loop)
+    plant.start()
+    daemon = start_daemon(loop, tmp_path, filter=path, extra_stream="acc", n_extra=p,
+                          extra_ratio=2, extra_stale_frames=5)
+    fallback_bit = dict(_core.FRAME_FLAGS)["fallback"]
+    try:
+        open_when_ready(loop, "status")
+        tel = open_when_ready(loop, "telemetry")
+        assert tel.n == N + N + p + 1
+        writing = threading.Event()
+        writing.set()
+
+        def sensor():
+            while not plant.stop.is_set():
+                if writing.is_set():
+                    acc.write(np.array([8.0, -1.0], np.float32))
+                time.sleep(0.0002)
+        thread = threading.Thread(target=sensor, daemon=True)
+        thread.start()
+        wait_for(lambda: status(loop)["frames"] > 200)
+        frames, meta = tel.read_range(tel.frame_counter - 50, tel.frame_counter)
+        fresh = (meta[:, 5].astype(np.int64) & fallback_bit) == 0
+        assert fresh.mean() > 0.9
+        np.testing.assert_allclose(frames[fresh, N:2 * N], 4.0, rtol=1e-6)  # 0.5 × 8
+        assert np.all(frames[fresh, 2 * N:2 * N + p] == [8.0, -1.0])  # the extra values used
+        writing.clear()
+        start = status(loop)["frames"]
+        wait_for(lambda: status(loop)["frames"] > start + 200)
+        frames, meta = tel.read_range(tel.frame_counter - 50, tel.frame_counter)
+        assert np.all(meta[:, 5].astype(np.int64) & fallback_bit)
+        np.testing.assert_allclose(frames[:, N:2 * N], 1.0)  # the identity: POL = ones
+        assert np.all(frames[:, -1] >= 5)  # the extra values' age, frames
+        assert status(loop)["extra_fallback"] >= 50
+    finally:
+        plant.stop.set()
+        plant.join()
+        stop_daemon(daemon)
+    with pytest.raises(ValueError, match="other sensors' values per frame"):
+        daemon_command(LoopConfig(name=loop, n_wfs=N, order=ORDER, command_clip=CLIP,
+                                  filter=path), tmp_path)  # a fused filter without the sensor
+
+
 def test_config_file_round_trip_and_refusals(tmp_path):
     good = tmp_path / "loop.toml"
     good.write_text('[loop]\nname = "abc"\nn_wfs = 10\ncommand_clip = 5.0\norder = 3\n'

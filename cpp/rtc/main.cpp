@@ -45,7 +45,10 @@ const char* kUsage =
     "                     [--wfs-isio NAME] [--dm-isio NAME]\n"
     "                     [--wfs-index IDX.npy --wfs-frame-size N --wfs-shape D0,D1,...]\n"
     "                     [--isio-owners UID,...] [--isio-groups GID,...] [--isio-world-writable 0|1]\n"
-    "  Matrices are float32 .npy in C order: filter (n_target, order*n_wfs),\n"
+    "                     [--extra-stream NAME --n-extra P [--extra-ratio R] [--extra-stale-frames S]\n"
+    "                      [--fallback-filter F.npy]]\n"
+    "  Matrices are float32 .npy in C order: filter (n_target, order*(n_wfs + n_extra)),\n"
+    "  fallback-filter (n_target, order*n_wfs),\n"
     "  im (n_wfs, n_act), cm (n_act, n_target); without them X times the identity\n"
     "  (default 1; -1 and -1 for cacao's modal loop). n_target defaults to n_wfs\n"
     "  (fewer for a filter of targets, docs/rtc.md). Without --filter: the identity\n"
@@ -173,7 +176,8 @@ int main(int argc, char** argv) {
                                 "adopt-filter", "dm-ack", "catch-up-frames", "dm-stroke",
                                 "watchdog-factor", "watchdog-frames", "probe-rms", "probe-seed", "im-scale", "cm-scale", "wfs-isio",
                                 "dm-isio", "wfs-index", "wfs-frame-size", "wfs-shape", "isio-owners", "isio-groups",
-                                "isio-world-writable"};
+                                "isio-world-writable", "extra-stream", "n-extra", "extra-ratio",
+                                "extra-stale-frames", "fallback-filter"};
   for (const auto& kv : a) {
     bool ok = false;
     for (const char* k : known) ok = ok || kv.first == k;
@@ -187,6 +191,10 @@ int main(int argc, char** argv) {
   cfg.n_wfs = int(integer(a, "n-wfs", 0, 1, max_n));
   cfg.n_act = int(integer(a, "n-act", 0, 0, max_n));
   cfg.n_target = int(integer(a, "n-target", 0, 0, cfg.n_wfs));
+  if (a.count("extra-stream")) cfg.extra_stream = a["extra-stream"];
+  cfg.n_extra = int(integer(a, "n-extra", 0, 0, max_n));
+  cfg.extra_ratio = int(integer(a, "extra-ratio", 1, 1, 1024));
+  cfg.extra_stale_frames = int(integer(a, "extra-stale-frames", 3, 1, 1000000));
   cfg.order = int(integer(a, "order", 12, 1, 1 << 20));
   cfg.lag = number(a, "lag", 2.0);
   cfg.pol_delay = number(a, "pol-delay", cfg.lag);
@@ -231,9 +239,11 @@ int main(int argc, char** argv) {
   const int n_act = cfg.n_act ? cfg.n_act : cfg.n_wfs;
   const int n_target = cfg.n_target ? cfg.n_target : cfg.n_wfs;
   try {
-    if (double(cfg.n_wfs) * cfg.n_wfs * cfg.order > double(aopredict::kFilterMaxElems))
-      usage_error("n_wfs * n_wfs * order exceeds the filter limit of " + std::to_string(aopredict::kFilterMaxElems));
-    cfg.filter = matrix(a, "filter", n_target, long(cfg.order) * cfg.n_wfs);
+    if (double(cfg.n_wfs) * (double(cfg.n_wfs) + cfg.n_extra) * cfg.order > double(aopredict::kFilterMaxElems))
+      usage_error("n_wfs * (n_wfs + n_extra) * order exceeds the filter limit of " +
+                  std::to_string(aopredict::kFilterMaxElems));
+    cfg.filter = matrix(a, "filter", n_target, long(cfg.order) * (cfg.n_wfs + cfg.n_extra));
+    cfg.fallback_filter = matrix(a, "fallback-filter", n_target, long(cfg.order) * cfg.n_wfs);
     cfg.im = matrix(a, "im", cfg.n_wfs, n_act);
     cfg.cm = matrix(a, "cm", n_act, n_target);
   } catch (const aopredict::NpyError& e) {

@@ -53,15 +53,27 @@ RtcConfig checked(RtcConfig c) {
   if (c.n_act == 0) c.n_act = c.n_wfs;
   if (c.n_target == 0) c.n_target = c.n_wfs;
   require(c.n_target >= 1 && c.n_target <= c.n_wfs, "n_target must be 1..n_wfs");
+  require(c.n_extra >= 0 && std::uint32_t(c.n_extra) <= kShmMaxN, "n_extra must be 0.." + std::to_string(kShmMaxN));
+  require((c.n_extra > 0) == !c.extra_stream.empty(), "an extra stream needs n_extra > 0, and n_extra a stream");
+  require(c.extra_stream.empty() || (c.extra_stream != c.wfs_stream && c.extra_stream != "dm" &&
+                                     c.extra_stream != "telemetry" && c.extra_stream != "status" &&
+                                     c.extra_stream != "filter"),
+          "the extra stream must be a stream of its own");
+  require(c.extra_ratio >= 1 && c.extra_ratio <= 1024, "extra_ratio must be 1..1024 readings per frame");
+  require(c.extra_stale_frames >= 1 && c.extra_stale_frames <= 1000000, "extra_stale_frames must be >= 1");
+  require(c.fallback_filter.empty() || c.n_extra > 0, "fallback_filter is for a loop with an extra stream");
   require(c.n_act >= 1 && std::uint32_t(c.n_act) <= kShmMaxN, "n_act must be 1.." + std::to_string(kShmMaxN));
   require(std::isfinite(c.probe_rms) && c.probe_rms >= 0, "probe_rms must be finite and >= 0 (0: off)");
-  require(std::uint64_t(c.n_wfs) + std::uint64_t(c.n_act) * (c.probe_rms > 0 ? 2 : 1) <= kShmMaxN,
-          "the telemetry frame (n_wfs + n_act, + n_act with the probe) must be <= " + std::to_string(kShmMaxN));
+  require(std::uint64_t(c.n_wfs) + std::uint64_t(c.n_act) * (c.probe_rms > 0 ? 2 : 1) +
+                  (c.n_extra > 0 ? std::uint64_t(c.n_extra) + 1 : 0) <= kShmMaxN,
+          "the telemetry frame (n_wfs + n_act, + n_act with the probe, + n_extra + 1 with an extra stream) must be <= " +
+              std::to_string(kShmMaxN));
   require(c.order >= 1, "order must be >= 1");
   std::uint64_t filter_size = 0;
-  require(shm_util::mul_ok(std::uint64_t(c.n_wfs), std::uint64_t(c.n_wfs), std::uint64_t(c.order), &filter_size) &&
+  require(shm_util::mul_ok(std::uint64_t(c.n_wfs), std::uint64_t(c.n_wfs) + std::uint64_t(c.n_extra),
+                           std::uint64_t(c.order), &filter_size) &&
               filter_size <= kFilterMaxElems,
-          "n_wfs * n_wfs * order exceeds the filter limit of " + std::to_string(kFilterMaxElems) + " values");
+          "n_wfs * (n_wfs + n_extra) * order exceeds the filter limit of " + std::to_string(kFilterMaxElems) + " values");
   require(std::isfinite(c.lag) && c.lag > 0, "lag must be > 0");
   require(std::isfinite(c.pol_delay) && c.pol_delay >= 1 && c.pol_delay <= kMaxPolDelay,
           "pol_delay must be 1.." + std::to_string(int(kMaxPolDelay)) + " frames");
@@ -70,13 +82,17 @@ RtcConfig checked(RtcConfig c) {
   require(c.probe_rms < std::min(c.clip, c.dm_stroke > 0 ? c.dm_stroke : c.clip),
           "probe_rms must be below the command clip and the DM stroke");
   const auto n = std::size_t(c.n_wfs), a = std::size_t(c.n_act), k = std::size_t(c.n_target);
+  const auto m_in = n + std::size_t(c.n_extra);
   require(c.im.empty() || c.im.size() == n * a, "interaction matrix must be (n_wfs, n_act)");
   require(c.cm.empty() || c.cm.size() == a * k, "control matrix must be (n_act, n_target)");
   require(!c.im.empty() || a == n, "without an interaction matrix n_act must equal n_wfs");
   require(!c.cm.empty() || a == k, "without a control matrix n_act must equal n_target");
-  require(c.filter.empty() || c.filter.size() == k * n * std::size_t(c.order),
-          "filter must be (n_target, order*n_wfs)");
-  require(finite_all(c.im) && finite_all(c.cm) && finite_all(c.filter), "matrices must be finite");
+  require(c.filter.empty() || c.filter.size() == k * m_in * std::size_t(c.order),
+          "filter must be (n_target, order*(n_wfs + n_extra))");
+  require(c.fallback_filter.empty() || c.fallback_filter.size() == k * n * std::size_t(c.order),
+          "fallback_filter must be (n_target, order*n_wfs)");
+  require(finite_all(c.im) && finite_all(c.cm) && finite_all(c.filter) && finite_all(c.fallback_filter),
+          "matrices must be finite");
   require(std::isfinite(c.im_scale) && c.im_scale != 0 && (c.im.empty() || c.im_scale == 1),
           "im_scale must be finite, non-zero, and 1 with an interaction matrix");
   require(std::isfinite(c.cm_scale) && c.cm_scale != 0 && (c.cm.empty() || c.cm_scale == 1),
@@ -98,7 +114,7 @@ RtcConfig checked(RtcConfig c) {
   require(std::isfinite(c.watchdog_factor) && (c.watchdog_factor == 0 || c.watchdog_factor > 1),
           "watchdog_factor must be 0 (off) or > 1");
   require(c.watchdog_frames >= 2 && c.watchdog_frames <= 100000, "watchdog_frames must be 2..100000");
-  if (c.filter.empty()) c.filter = identity_filter(k, n, std::size_t(c.order));
+  if (c.filter.empty()) c.filter = identity_filter(k, m_in, std::size_t(c.order));
   return c;
 }
 
@@ -126,7 +142,7 @@ std::uint64_t ms_to_ns(int ms) { return std::uint64_t(ms) * 1000000ull; }
 
 Rtc::Streams Rtc::shm_streams(RtcConfig cfg) {
   cfg = checked(std::move(cfg));
-  Streams s{cfg, nullptr, nullptr, nullptr};
+  Streams s{cfg, nullptr, nullptr, nullptr, nullptr};
   if (cfg.wfs_isio.empty())
     s.wfs = std::make_unique<ShmFrameSource>(cfg.loop, cfg.wfs_stream, std::uint32_t(cfg.n_wfs));
   else
@@ -142,14 +158,16 @@ Rtc::Streams Rtc::shm_streams(RtcConfig cfg) {
     s.dm = std::move(dm);
   }
   s.telemetry = std::make_unique<ShmFrameSink>(cfg.loop, "telemetry", telemetry_n(cfg), cfg.telemetry_slots);
+  if (cfg.n_extra > 0)
+    s.extra = std::make_unique<ShmFrameSource>(cfg.loop, cfg.extra_stream, std::uint32_t(cfg.n_extra));
   return s;
 }
 
 Rtc::Rtc(RtcConfig cfg) : Rtc(shm_streams(std::move(cfg))) {}
 
 Rtc::Rtc(RtcConfig cfg, std::unique_ptr<FrameSource> wfs, std::unique_ptr<FrameSink> dm,
-         std::unique_ptr<FrameSink> telemetry)
-    : Rtc(Streams{checked(std::move(cfg)), std::move(wfs), std::move(dm), std::move(telemetry)}) {}
+         std::unique_ptr<FrameSink> telemetry, std::unique_ptr<FrameSource> extra)
+    : Rtc(Streams{checked(std::move(cfg)), std::move(wfs), std::move(dm), std::move(telemetry), std::move(extra)}) {}
 
 struct Rtc::HelperState {
   struct Event {
@@ -188,14 +206,18 @@ Rtc::Rtc(Streams st)
       wfs_(std::move(st.wfs)),
       dm_(std::move(st.dm)),
       telemetry_(std::move(st.telemetry)),
+      extra_(std::move(st.extra)),
       status_(ShmWriter::attach(cfg_.loop, "status", kStatusFields, kStatusSlots, ElemType::float64)),
       pol_(cfg_.n_wfs, cfg_.pol_delay, cfg_.im.empty() ? nullptr : cfg_.im.data(), cfg_.n_act, cfg_.im_scale),
-      predictor_(cfg_.filter.data(), cfg_.n_target, cfg_.n_wfs, cfg_.order),
+      predictor_(cfg_.filter.data(), cfg_.n_target, cfg_.n_wfs + cfg_.n_extra, cfg_.order),
       s_(std::size_t(cfg_.n_wfs), 0.f),
       record_(std::size_t(telemetry_n(cfg_)), 0.f),
       probe_(Eigen::VectorXf::Zero(cfg_.probe_rms > 0 ? cfg_.n_act : 0)),
       w_last_(std::size_t(cfg_.n_wfs), 0.f),
-      w_fill_(std::size_t(cfg_.n_wfs), 0.f),
+      w_fill_(std::size_t(cfg_.n_wfs + cfg_.n_extra), 0.f),
+      frame_in_(std::size_t(cfg_.n_extra > 0 ? cfg_.n_wfs + cfg_.n_extra : 0), 0.f),
+      extra_value_(std::size_t(cfg_.n_extra), 0.f),
+      extra_read_(std::size_t(cfg_.n_extra), 0.f),
       prediction_(Eigen::VectorXf::Zero(cfg_.n_target)),
       command_(Eigen::VectorXf::Zero(cfg_.n_act)),
       previous_(Eigen::VectorXf::Zero(cfg_.n_act)),
@@ -203,23 +225,31 @@ Rtc::Rtc(Streams st)
       catch_up_limit_(std::min(cfg_.catch_up_frames, int(std::floor(cfg_.pol_delay)) - 1)),
       acked_(Eigen::VectorXf::Zero(cfg_.n_act)),
       zero_(Eigen::VectorXf::Zero(cfg_.n_act)),
-      staging_(cfg_.filter.data(), cfg_.n_target, cfg_.n_wfs, cfg_.order),
+      staging_(cfg_.filter.data(), cfg_.n_target, cfg_.n_wfs + cfg_.n_extra, cfg_.order),
       sample_t_(kSamples),
       sample_ns_(kSamples),
       helper_state_(std::make_unique<HelperState>()) {
   require(wfs_ && wfs_->n() == std::uint32_t(cfg_.n_wfs), "the WFS source must give n_wfs values per frame");
   require(dm_ && dm_->n() == std::uint32_t(cfg_.n_act), "the DM sink must take n_act values per frame");
   require(telemetry_ && telemetry_->n() == telemetry_n(cfg_),
-          "the telemetry sink must take n_wfs + n_act values per frame (+ n_act with the probe)");
+          "the telemetry sink must take n_wfs + n_act values per frame (+ n_act with the probe, + n_extra + 1 "
+          "with an extra stream)");
+  require(cfg_.n_extra == 0 || (extra_ && extra_->n() == std::uint32_t(cfg_.n_extra)),
+          "the extra source must give n_extra values per reading");
+  require(cfg_.n_extra > 0 || !extra_, "an extra source needs n_extra > 0");
+  if (!cfg_.fallback_filter.empty())
+    fallback_.emplace(cfg_.fallback_filter.data(), cfg_.n_target, cfg_.n_wfs, cfg_.order);
+  if (extra_) last_extra_ = extra_->frame_counter();  // readings from now on
   if (!cfg_.cm.empty()) cm_ = Eigen::Map<const decltype(cm_)>(cfg_.cm.data(), cfg_.n_act, cfg_.n_target);
   if (cfg_.trainer_max_age_s > 0 || cfg_.watchdog_factor > 0)
-    identity_ = identity_filter(std::size_t(cfg_.n_target), std::size_t(cfg_.n_wfs), std::size_t(cfg_.order));
+    identity_ = identity_filter(std::size_t(cfg_.n_target), std::size_t(cfg_.n_wfs + cfg_.n_extra),
+                                std::size_t(cfg_.order));
   // A channel that exists but is unusable (not ours, another shape or loop)
   // is refused, logged and re-checked every second; the loop runs without it.
   const std::string channel = shm_name(cfg_.loop, "filter");
   try {
-    consumer_ = open_filter_channel(cfg_.loop, cfg_.n_target, cfg_.n_wfs, cfg_.order, filter_checks(),
-                                    cfg_.adopt_filter);
+    consumer_ = open_filter_channel(cfg_.loop, cfg_.n_target, cfg_.n_wfs + cfg_.n_extra, cfg_.order,
+                                    filter_checks(), cfg_.adopt_filter);
     helper_state_->channel_id = {consumer_->mapping().dev(), consumer_->mapping().ino()};
   } catch (const ShmError& e) {
     helper_state_->channel_id = shm_segment_id(channel);
@@ -246,6 +276,8 @@ Rtc::~Rtc() { stop_helper(); }
 void Rtc::reset_history() noexcept {
   pol_.reset(previous_.data(), std::size_t(cfg_.n_act));  // the DM holds previous_
   predictor_.reset();
+  if (fallback_) fallback_->reset();
+  extra_fresh_ = 0;  // the history holds no fresh extra input any more
   have_frame_ = false;
   bump(resets_);
   // The loop re-converges from scratch: not a divergence.
@@ -345,6 +377,38 @@ void Rtc::on_timeout() noexcept {
   }
 }
 
+// The other sensor's readings since the last frame: the mean of the newest extra_ratio of
+// them that read whole and finite becomes the extra input; none leaves the last one held
+// and ages it. extra_fresh_ counts the frames in a row it has been fresh.
+void Rtc::read_extra() noexcept {
+  const std::size_t p = std::size_t(cfg_.n_extra);
+  const std::uint64_t counter = extra_->frame_counter();
+  std::uint64_t got = 0;
+  if (counter > last_extra_) {
+    const auto r = std::uint64_t(cfg_.extra_ratio);
+    const std::uint64_t first = std::max(last_extra_ + 1, counter >= r ? counter - r + 1 : 1);
+    for (std::uint64_t j = first; j <= counter; ++j) {
+      FrameMeta m;
+      if (extra_->read_frame(j, extra_read_.data(), p, &m) != ShmStatus::ok || !all_finite(extra_read_.data(), p))
+        continue;
+      if (got == 0) std::fill(extra_value_.begin(), extra_value_.end(), 0.f);
+      for (std::size_t i = 0; i < p; ++i) extra_value_[i] += extra_read_[i];
+      ++got;
+    }
+    if (got > 1)
+      for (std::size_t i = 0; i < p; ++i) extra_value_[i] /= float(got);
+    last_extra_ = counter;
+  }
+  if (got) {
+    extra_age_ = 0;
+    extra_ever_ = true;
+  } else {
+    ++extra_age_;
+  }
+  if (!extra_ever_ || extra_age_ >= std::uint64_t(cfg_.extra_stale_frames)) extra_fresh_ = 0;
+  else ++extra_fresh_;
+}
+
 bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   const auto n = std::size_t(cfg_.n_wfs), a = std::size_t(cfg_.n_act);
   std::uint64_t counter = 0;
@@ -417,15 +481,36 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
     pol_.hold(previous_.data(), a);
     std::memcpy(w, w_last_.data(), n * sizeof(float));
   }
-  // 3. Missed frames' POL: linear interpolation between the frames either side.
+  // 3. Missed frames' POL: linear interpolation between the frames either side (the extra
+  // input held at its last value).
+  const std::size_t p = std::size_t(cfg_.n_extra), m_in = n + p;
   for (std::uint64_t j = 1; j <= fill; ++j) {
     const float t = float(j) / float(fill + 1);
     for (std::size_t i = 0; i < n; ++i) w_fill_[i] = w_last_[i] + t * (w[i] - w_last_[i]);
-    predictor_.fill(w_fill_.data(), n);
+    if (p) std::memcpy(w_fill_.data() + n, extra_value_.data(), p * sizeof(float));
+    predictor_.fill(w_fill_.data(), m_in);
+    if (fallback_) fallback_->fill(w_fill_.data(), n);
   }
   std::memcpy(w_last_.data(), w, n * sizeof(float));
-  // 4. Prediction: F_0 . w(t) plus the prepared partial sum.
-  predictor_.predict(w, n, prediction_.data(), std::size_t(cfg_.n_target));
+  // 4. Prediction: F_0 . w(t) plus the prepared partial sum; with another sensor, from
+  // [w(t) | extra], or from the fallback filter while the sensor is stale.
+  const std::size_t k = std::size_t(cfg_.n_target);
+  if (p == 0) {
+    predictor_.predict(w, n, prediction_.data(), k);
+  } else {
+    read_extra();
+    std::memcpy(frame_in_.data(), w, n * sizeof(float));
+    std::memcpy(frame_in_.data() + n, extra_value_.data(), p * sizeof(float));
+    predictor_.predict(frame_in_.data(), m_in, prediction_.data(), k);
+    if (extra_fresh_ < std::uint64_t(cfg_.order)) {  // stale, or fresh for too few frames
+      if (fallback_) fallback_->predict(w, n, prediction_.data(), k);
+      else std::memcpy(prediction_.data(), w, k * sizeof(float));  // the identity
+      flags |= frame_fallback;
+      bump(extra_fallback_);
+    } else if (fallback_) {
+      fallback_->fill(w, n);  // keep its history without predicting
+    }
+  }
   // 5. Command, clipped; a non-finite value holds the previous command.
   if (cm_.size() != 0) command_.noalias() = cm_ * prediction_;
   else if (cfg_.cm_scale == 1.0f) command_ = prediction_;
@@ -461,9 +546,14 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   if (dm_->write(command_.data(), a, meta.frame, gen, t_in, flags) != ShmStatus::ok) bump(dm_errors_);
   sent_.record(meta.frame, command_.data());
   const std::uint64_t t_out = monotonic_ns();
-  // 7. Telemetry [POL | command | probe].
+  // 7. Telemetry [POL | command | probe | extra used, its age].
   std::memcpy(record_.data() + n, command_.data(), a * sizeof(float));
   if (cfg_.probe_rms > 0) std::memcpy(record_.data() + n + a, probe_.data(), a * sizeof(float));
+  if (p) {
+    float* e = record_.data() + n + a + (cfg_.probe_rms > 0 ? a : 0);
+    std::memcpy(e, extra_value_.data(), p * sizeof(float));
+    e[p] = float(std::min<std::uint64_t>(extra_age_, 1u << 24));
+  }
   if (telemetry_->write(record_.data(), record_.size(), meta.frame, gen, t_in, flags) != ShmStatus::ok)
     bump(telemetry_errors_);
   const std::uint64_t f = frames_.load(std::memory_order_relaxed);
@@ -485,6 +575,7 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   }
   // 8. Partial sum for the next frame.
   predictor_.prepare();
+  if (fallback_ && extra_fresh_ < std::uint64_t(cfg_.order)) fallback_->prepare();
   previous_.swap(command_);
   return true;
 }
@@ -499,6 +590,14 @@ void Rtc::run(const std::atomic<bool>& stop) {
   while (!stop.load(std::memory_order_acquire)) {
     if (step(wait)) {
       idle_since = std::chrono::steady_clock::now();
+      // A second of a stale extra stream: its writer may have recreated it (after the
+      // frame's command, off its critical path).
+      if (extra_ && extra_age_ >= std::uint64_t(cfg_.extra_stale_frames) &&
+          monotonic_ns() - extra_reconnect_ns_ > 1000000000ull) {
+        extra_->reconnect();
+        if (extra_->frame_counter() < last_extra_) last_extra_ = extra_->frame_counter();
+        extra_reconnect_ns_ = monotonic_ns();
+      }
     } else if (std::chrono::steady_clock::now() - idle_since >= std::chrono::seconds(1)) {
       // A second without frames: the plant may have recreated its stream.
       wfs_->reconnect();
@@ -568,7 +667,8 @@ void Rtc::check_channel(HelperState& h) {
   if (consumer_ && !consumer_->intact() && h.channel_error.empty()) bump(channel_errors_);
   const std::string name = shm_name(cfg_.loop, "filter");
   try {
-    auto c = open_filter_channel(cfg_.loop, cfg_.n_target, cfg_.n_wfs, cfg_.order, filter_checks(), true);
+    auto c = open_filter_channel(cfg_.loop, cfg_.n_target, cfg_.n_wfs + cfg_.n_extra, cfg_.order,
+                                 filter_checks(), true);
     const std::pair<dev_t, ino_t> id{c->mapping().dev(), c->mapping().ino()};
     const bool adopt = id != h.channel_id;  // decided on the segment opened, not on its name
     if (!adopt) c->skip_published();
@@ -720,6 +820,8 @@ void Rtc::publish_status(std::vector<std::uint32_t>& scratch) {
   v[st_saturated] = double(saturated());
   v[st_watchdog_reverts] = double(watchdog_reverts());
   v[st_probe_rms] = double(cfg_.probe_rms);
+  v[st_n_extra] = double(cfg_.n_extra);
+  v[st_extra_fallback] = double(extra_fallback());
   if (status_.write(v, kStatusFields) != ShmStatus::ok) bump(status_errors_);
 }
 

@@ -302,12 +302,14 @@ TEST(NoAlloc, StreamCallsAllocateNothing) {
 // Rtc::step on shm streams through every path: normal frames, a gap filled,
 // a gap that resets, bad frames, clipped commands, a stall (safe state zero)
 // and its resume, a filter swap; with dm_ack, acknowledgements known and not.
-void rtc_step_allocates_nothing(bool dm_ack) {
+void rtc_step_allocates_nothing(bool dm_ack, bool extra = false) {
   using namespace aopredict;
-  const std::string loop = "gnar" + std::to_string(getpid()) + (dm_ack ? "a" : "");
-  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(loop, s);
-  constexpr int n = 20, order = 3;
+  const std::string loop = "gnar" + std::to_string(getpid()) + (dm_ack ? "a" : "") + (extra ? "x" : "");
+  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter", "acc"}) shm_unlink(loop, s);
+  constexpr int n = 20, order = 3, p = 3;
+  const int m_in = n + (extra ? p : 0);
   auto wfs = ShmWriter::create(loop, "wfs", n, 64);
+  auto acc = ShmWriter::create(loop, "acc", p, 64);
   RtcConfig cfg;
   cfg.loop = loop, cfg.n_wfs = n, cfg.order = order, cfg.clip = 5.f;
   // 20 ms: a loaded machine (sanitizers, a neighbour) must not turn a bad frame into a stall.
@@ -317,11 +319,17 @@ void rtc_step_allocates_nothing(bool dm_ack) {
   cfg.probe_rms = dm_ack ? 0.1f : 0.f;
   cfg.im.assign(std::size_t(n) * n, 0.f);
   for (int i = 0; i < n; ++i) cfg.im[std::size_t(i) * n + i] = 0.5f;
+  if (extra) {  // another sensor at 4 readings per frame, with a fallback filter of its own
+    cfg.extra_stream = "acc", cfg.n_extra = p, cfg.extra_ratio = 4;
+    cfg.fallback_filter.assign(std::size_t(n) * n * order, 0.f);
+    for (int i = 0; i < n; ++i) cfg.fallback_filter[std::size_t(i) * n * order + i] = 0.8f;
+  }
   Rtc rtc(cfg);
   std::mt19937 rng(4);
-  auto pub = FilterPublisher::open(loop, n, n, order);
-  std::vector<float> filt(std::size_t(n) * n * order, 0.f);
-  for (int i = 0; i < n; ++i) filt[std::size_t(i) * n * order + i] = 0.9f;
+  auto pub = FilterPublisher::open(loop, n, m_in, order);
+  std::vector<float> filt(std::size_t(n) * m_in * order, 0.f);
+  for (int i = 0; i < n; ++i) filt[std::size_t(i) * m_in * order + i] = 0.9f;
+  const std::vector<float> reading(p, 0.25f);
   std::vector<std::vector<float>> frames;
   for (int k = 0; k < 16; ++k) frames.push_back(ref::randn(n, rng, 3.f));
   frames[3][2] = std::numeric_limits<float>::quiet_NaN();
@@ -333,6 +341,8 @@ void rtc_step_allocates_nothing(bool dm_ack) {
     const Counts c = count_in([&] {
       for (int t = 0; t < 300; ++t) {
         const int burst = t % 50 == 10 ? 2 : t % 50 == 30 ? order + 3 : 1;  // gaps of 1 and order + 2
+        if (extra && t % 100 < 90)  // readings, but none for 10 frames in 100: stale, then fresh
+          for (int r = 0; r < 4; ++r) acc.write(reading.data(), p);
         for (int b = 0; b < burst; ++b) {
           const std::uint64_t f = wfs.frame_counter();  // frames f-1, f-2: answered unless in a gap
           wfs.write(frames[std::size_t(t) % frames.size()].data(), n, f + 1, ack_word(f - 1, f - 2));
@@ -361,11 +371,17 @@ void rtc_step_allocates_nothing(bool dm_ack) {
     EXPECT_GT(rtc.unacked(), 0u);
     EXPECT_LT(rtc.unacked(), std::uint64_t(handled) / 2);
   }
-  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter"}) shm_unlink(loop, s);
+  if (extra) {  // both paths ran: the filter with the extra input, and the fallback
+    EXPECT_GT(rtc.extra_fallback(), 3u * 8);
+    EXPECT_LT(rtc.extra_fallback(), std::uint64_t(handled) / 2);
+  }
+  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter", "acc"}) shm_unlink(loop, s);
 }
 
 TEST(NoAlloc, RtcStepAllocatesNothing) { rtc_step_allocates_nothing(false); }
 // With dm_ack, the watchdog and the identification probe on.
 TEST(NoAlloc, RtcStepWithDmAckAllocatesNothing) { rtc_step_allocates_nothing(true); }
+// With another sensor's stream, going stale and fresh, and a fallback filter.
+TEST(NoAlloc, RtcStepWithAnExtraSensorAllocatesNothing) { rtc_step_allocates_nothing(false, true); }
 
 }  // namespace

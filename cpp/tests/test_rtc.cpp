@@ -215,7 +215,7 @@ TEST(Rtc, TargetSpaceShapesAreChecked) {
   cfg.n_act = 3;
   cfg.im.assign(5 * 3, 0.f);
   cfg.filter.assign(5 * 5 * 2, 0.f);  // (n_wfs, ...): not (n_target, ...)
-  EXPECT_NE(error_of([&] { Rtc r(cfg); }).find("filter must be (n_target, order*n_wfs)"), std::string::npos);
+  EXPECT_NE(error_of([&] { Rtc r(cfg); }).find("filter must be (n_target, order*(n_wfs + n_extra))"), std::string::npos);
   cfg.filter.clear();
   cfg.cm.assign(3 * 5, 0.f);
   EXPECT_NE(error_of([&] { Rtc r(cfg); }).find("control matrix must be (n_act, n_target)"), std::string::npos);

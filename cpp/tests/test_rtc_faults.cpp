@@ -440,6 +440,92 @@ TEST(RtcFilterChannel, FilterOfTargetsAppliedAndRevertedToItsIntegrator) {
   EXPECT_NEAR(v[1], 8.f + v_prev[1], 1e-3f * (1.f + std::fabs(v[1])));
 }
 
+// Another sensor (docs/rtc.md, "Other sensors"): 4 readings per WFS frame, averaged, follow
+// the POL in the filter's input; stale after 3 frames without a reading, when the command
+// comes from the fallback (the identity) until the sensor has been fresh for `order` frames.
+TEST(RtcExtra, ReadingsJoinTheFrameAndAStaleSensorFallsBack) {
+  Loop loop("extra");
+  constexpr int n = 2, p = 1, order = 2, ratio = 4;
+  RtcConfig cfg = base_config(loop.name, n, order);
+  cfg.im.assign(n * n, 0.f);  // POL = the WFS frame
+  cfg.extra_stream = "acc";
+  cfg.n_extra = p;
+  cfg.extra_ratio = ratio;
+  cfg.extra_stale_frames = 3;
+  cfg.filter.assign(std::size_t(n) * (n + p) * order, 0.f);  // F_0 = [[1, 0, 2], [0, 1, -1]]
+  const int m_in = n + p;
+  cfg.filter[0] = 1.f, cfg.filter[2] = 2.f;
+  cfg.filter[std::size_t(m_in) * order + 1] = 1.f, cfg.filter[std::size_t(m_in) * order + 2] = -1.f;
+  auto src = std::make_unique<MemorySource>(std::uint32_t(n));
+  auto acc = std::make_unique<MemorySource>(std::uint32_t(p));
+  auto dm = std::make_unique<MemorySink>(std::uint32_t(n));
+  auto tel = std::make_unique<MemorySink>(telemetry_n(cfg));
+  MemorySource *in = src.get(), *extra = acc.get();
+  MemorySink *out = dm.get(), *record = tel.get();
+  Rtc rtc(cfg, std::move(src), std::move(dm), std::move(tel), std::move(acc));
+  EXPECT_EQ(telemetry_n(cfg), std::uint32_t(n + n + p + 1));
+  std::uint64_t frame = 0, reading = 0;
+  const std::vector<float> s{3.f, 5.f};
+  // Readings 4k-3 .. 4k have the values 10k + 1 .. 10k + 4 (mean 10k + 2.5).
+  const auto step = [&](bool with_extra, float nan_at = -1.f) {
+    ++frame;
+    if (with_extra)
+      for (int i = 1; i <= ratio; ++i) {
+        const float v = (float(i) == nan_at) ? NAN : float(10 * frame + i);
+        extra->deliver({v}, ++reading, reading);
+      }
+    in->deliver(s, frame, frame);
+    ASSERT_TRUE(rtc.step(0ns));
+  };
+  const auto main_command = [&](float e) { return std::vector<float>{3.f + 2.f * e, 5.f - e}; };
+  step(true);  // fresh for 1 frame < order: the identity
+  EXPECT_EQ(out->written.back().values, s);
+  EXPECT_TRUE(out->written.back().flags & frame_fallback);
+  step(true);  // fresh for 2 frames: the filter with the extra input
+  EXPECT_EQ(out->written.back().values, main_command(22.5f));
+  EXPECT_FALSE(out->written.back().flags & frame_fallback);
+  EXPECT_EQ(record->written.back().values[2 * n], 22.5f);  // the extra used
+  EXPECT_EQ(record->written.back().values[2 * n + 1], 0.f);  // its age
+  step(true, 2.f);  // a NaN reading is left out of the mean: (31 + 33 + 34) / 3
+  EXPECT_NEAR(out->written.back().values[0], 3.f + 2.f * (98.f / 3.f), 1e-4f);
+  step(false);  // no reading: held, age 1, still fresh
+  EXPECT_NEAR(out->written.back().values[0], 3.f + 2.f * (98.f / 3.f), 1e-4f);
+  EXPECT_EQ(record->written.back().values[2 * n + 1], 1.f);
+  step(false);
+  EXPECT_FALSE(out->written.back().flags & frame_fallback);
+  step(false);  // third frame without: stale
+  EXPECT_EQ(out->written.back().values, s);
+  EXPECT_TRUE(out->written.back().flags & frame_fallback);
+  const std::uint64_t fell_back = rtc.extra_fallback();
+  EXPECT_EQ(fell_back, 2u);
+  step(true);  // fresh again, 1 frame: still the fallback
+  EXPECT_EQ(out->written.back().values, s);
+  step(true);
+  EXPECT_EQ(out->written.back().values, main_command(10.f * float(frame) + 2.5f));
+  EXPECT_EQ(rtc.extra_fallback(), fell_back + 1);
+}
+
+TEST(RtcExtra, ConfigurationIsChecked) {
+  Loop loop("extrabad");
+  RtcConfig cfg = base_config(loop.name, 2, 2);
+  cfg.n_extra = 1;  // no stream named
+  EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("extra stream needs n_extra"), std::string::npos);
+  cfg.extra_stream = "wfs";
+  EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("a stream of its own"), std::string::npos);
+  cfg.extra_stream = "acc";
+  cfg.filter.assign(2 * 2 * 2, 0.f);  // (n_target, order*n_wfs): the extra input left out
+  EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("order*(n_wfs + n_extra)"), std::string::npos);
+  cfg.filter.clear();
+  cfg.fallback_filter.assign(2 * 3 * 2, 0.f);
+  EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("fallback_filter must be"), std::string::npos);
+  cfg.fallback_filter.clear();
+  cfg.extra_stale_frames = 0;
+  EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("extra_stale_frames"), std::string::npos);
+  cfg.extra_stale_frames = 3;
+  // A configured extra stream needs its source.
+  EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("telemetry sink"), std::string::npos);
+}
+
 namespace {
 struct MxcsrSource final : FrameSource {
   std::atomic<unsigned> mxcsr{0};

@@ -24,6 +24,7 @@
 #include <chrono>
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -108,6 +109,18 @@ struct RtcConfig {
   // true delay and optical gain (docs/rtc.md, "Identification probe").
   float probe_rms = 0.f;
   std::uint64_t probe_seed = 1;
+  // Another sensor (docs/rtc.md, "Other sensors"): aopredict.<loop>.<extra_stream>, n_extra
+  // float32 values per reading, read without waiting at each WFS frame. The mean of its
+  // newest readings since the previous frame (at most extra_ratio of them; a slower sensor's
+  // last reading is held) follows the POL in the filter's input frame: the filter is
+  // (n_target, order*(n_wfs + n_extra)). No reading for extra_stale_frames frames makes it
+  // stale: the command then comes from fallback_filter ((n_target, order*n_wfs); empty: the
+  // identity), until the sensor has been fresh for `order` frames again.
+  std::string extra_stream;  // "": none
+  int n_extra = 0;
+  int extra_ratio = 1;
+  int extra_stale_frames = 3;
+  std::vector<float> fallback_filter;
 };
 
 // The probe added to actuator `actuator` of the command answering WFS frame
@@ -136,7 +149,8 @@ enum StatusField : int {
   st_max_us, st_rate_hz, st_clipped, st_pid, st_uptime_s, st_wait_futex, st_accepted, st_lag, st_order,
   st_pol_delay, st_gaps, st_resets, st_stalls, st_stalled, st_reverts, st_wfs_errors, st_dm_errors,
   st_telemetry_errors, st_channel_errors, st_channel_reopens, st_status_errors, st_trainer_max_age_s,
-  st_dm_ack, st_unacked, st_caught_up, st_saturated, st_watchdog_reverts, st_probe_rms, kStatusFields
+  st_dm_ack, st_unacked, st_caught_up, st_saturated, st_watchdog_reverts, st_probe_rms, st_n_extra,
+  st_extra_fallback, kStatusFields
 };
 // Their names, in stream order (docs/rtc.md; exported to Python as _core.STATUS_FIELDS).
 inline constexpr const char* kStatusFieldNames[kStatusFields] = {
@@ -144,12 +158,14 @@ inline constexpr const char* kStatusFieldNames[kStatusFields] = {
     "max_us", "rate_hz", "clipped", "pid", "uptime_s", "wait_futex", "accepted", "lag", "order",
     "pol_delay", "gaps", "resets", "stalls", "stalled", "reverts", "wfs_errors", "dm_errors",
     "telemetry_errors", "channel_errors", "channel_reopens", "status_errors", "trainer_max_age_s",
-    "dm_ack", "unacked", "caught_up", "saturated", "watchdog_reverts", "probe_rms"};
+    "dm_ack", "unacked", "caught_up", "saturated", "watchdog_reverts", "probe_rms", "n_extra",
+    "extra_fallback"};
 
-// Values per telemetry frame: POL, command, and the probe when it is on.
+// Values per telemetry frame: POL, command, the probe when it is on, and with another
+// sensor the n_extra values the frame used and their age in frames.
 inline std::uint32_t telemetry_n(const RtcConfig& c) noexcept {
   const int a = c.n_act ? c.n_act : c.n_wfs;
-  return std::uint32_t(c.n_wfs + a + (c.probe_rms > 0 ? a : 0));
+  return std::uint32_t(c.n_wfs + a + (c.probe_rms > 0 ? a : 0) + (c.n_extra > 0 ? c.n_extra + 1 : 0));
 }
 
 // Flush denormals to zero on this thread (FTZ and DAZ in MXCSR): a decaying
@@ -166,7 +182,7 @@ class Rtc {
   // stream library); status and the filter channel stay aopredict.<loop>.*.
   // n must be n_wfs, n_act and telemetry_n(cfg) (std::invalid_argument).
   Rtc(RtcConfig cfg, std::unique_ptr<FrameSource> wfs, std::unique_ptr<FrameSink> dm,
-      std::unique_ptr<FrameSink> telemetry);
+      std::unique_ptr<FrameSink> telemetry, std::unique_ptr<FrameSource> extra = nullptr);
   ~Rtc();
   Rtc(const Rtc&) = delete;
   Rtc& operator=(const Rtc&) = delete;
@@ -207,6 +223,9 @@ class Rtc {
   std::uint64_t unacked() const noexcept { return unacked_.load(std::memory_order_relaxed); }
   // Frames handled after a newer one had arrived (catch_up_frames).
   std::uint64_t caught_up() const noexcept { return caught_up_.load(std::memory_order_relaxed); }
+  // Frames whose command came from the fallback filter (the other sensor stale or not yet
+  // fresh for `order` frames).
+  std::uint64_t extra_fallback() const noexcept { return extra_fallback_.load(std::memory_order_relaxed); }
   const RtcConfig& config() const noexcept { return cfg_; }
   // Run the helper's work once on the calling thread (tests: poll the
   // channel, check its segment, publish status). Not while the helper runs.
@@ -217,6 +236,7 @@ class Rtc {
     RtcConfig cfg;
     std::unique_ptr<FrameSource> wfs;
     std::unique_ptr<FrameSink> dm, telemetry;
+    std::unique_ptr<FrameSource> extra;
   };
   struct HelperState;
   static Streams shm_streams(RtcConfig cfg);
@@ -234,6 +254,7 @@ class Rtc {
   void watch_residual() noexcept;
   const float* acknowledged(std::uint64_t aux) noexcept;
   const float* acked_command(std::uint32_t tag32) const noexcept;
+  void read_extra() noexcept;
   static void bump(std::atomic<std::uint64_t>& c, std::uint64_t by = 1) noexcept {
     c.store(c.load(std::memory_order_relaxed) + by, std::memory_order_relaxed);
   }
@@ -241,16 +262,25 @@ class Rtc {
   RtcConfig cfg_;
   std::unique_ptr<FrameSource> wfs_;
   std::unique_ptr<FrameSink> dm_, telemetry_;
+  std::unique_ptr<FrameSource> extra_;  // the other sensor (n_extra > 0)
   ShmWriter status_;
   std::unique_ptr<FilterConsumer> consumer_;  // helper thread's; null while the channel is unusable
   PolReconstructor pol_;
   Predictor predictor_;
+  std::optional<Predictor> fallback_;  // the fallback filter, unless it is the identity
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> cm_;
 
   // Per-frame buffers, allocated once.
   std::vector<float> s_, record_;            // WFS frame, [POL | command | probe]
   Eigen::VectorXf probe_;                    // this frame's probe (probe_rms > 0)
-  std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL
+  std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL [+ extra]
+  std::vector<float> frame_in_;             // [POL | extra], the filter's input (n_extra > 0)
+  std::vector<float> extra_value_, extra_read_;  // the extra values in use; one reading
+  std::uint64_t last_extra_ = 0;            // newest extra reading number consumed
+  std::uint64_t extra_age_ = 0;             // frames since the last extra reading
+  std::uint64_t extra_fresh_ = 0;           // frames in a row with a fresh extra input
+  bool extra_ever_ = false;                 // a reading has come since start
+  std::uint64_t extra_reconnect_ns_ = 0;    // last re-open of a stale extra stream
   Eigen::VectorXf prediction_, command_, previous_;
   CommandHistory sent_;           // commands written to dm, by tag (dm_ack)
   int catch_up_limit_;            // catch_up_frames, at most floor(pol_delay) - 1
@@ -282,6 +312,7 @@ class Rtc {
   std::atomic<std::uint64_t> rejects_{0}, accepted_{0}, reverts_{0}, channel_errors_{0}, channel_reopens_{0};
   std::atomic<std::uint64_t> status_errors_{0};  // helper thread only
   std::atomic<std::uint64_t> unacked_{0}, caught_up_{0}, saturated_{0}, watchdog_reverts_{0};
+  std::atomic<std::uint64_t> extra_fallback_{0};
   // Watchdog: residual power averages (real-time thread), and its request to the helper.
   double wd_fast_ = 0, wd_slow_ = 0;
   std::uint64_t wd_frames_ = 0, wd_armed_at_ = 0;  // frames watched; armed after this many

@@ -67,6 +67,7 @@ enum FrameFlag : std::uint64_t {
   frame_stale = 1u << 5,     // WFS frame older than the newest (re-delivered) or clock jumped back
   frame_unacked = 1u << 6,   // dm_ack on, but the WFS frame names no command the daemon knows
   frame_saturated = 1u << 7, // command limited at the DM's stroke (dm_stroke)
+  frame_fallback = 1u << 8,  // command from the fallback filter: the other sensor was stale
 };
 // Frames whose POL must not be learned from (the trainer also skips the
 // order + lag frames after each).

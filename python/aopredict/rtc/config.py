@@ -33,6 +33,9 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     watchdog_frames = 50     # its level over 20x as many: back to the identity filter
     probe_rms = 0.0          # > 0: a white +-probe_rms pseudo-random probe on every command,
     probe_seed = 1           # recorded in telemetry, for aopredict.identify (delay and gain)
+    n_extra = 0              # another sensor's values per reading (streams.extra; docs/rtc.md)
+    extra_ratio = 1          # its readings per WFS frame averaged (1: the newest; slower: held)
+    extra_stale_frames = 3   # frames without a reading after which it is stale: fallback filter
 
     [streams]                # optional: ImageStreamIO streams (docs/design.md)
     wfs = "isio:NAME"        # read WFS frames from <MILK_SHM_DIR>/NAME.im.shm (default:
@@ -42,12 +45,15 @@ A loop file looks like this (every key of ``[loop]`` but ``name``, ``n_wfs`` and
     isio_owners = []         # users (names or uids) besides this one whose files are accepted
     isio_groups = []         # groups (names or gids) whose files are accepted
     isio_world_writable = true  # accept files any user may write (the library makes them 0666)
+    extra = "acc"            # another sensor: aopredict.<loop>.acc, read at each WFS frame
 
     [matrices]
     interaction = "im.fits"  # (n_wfs, n_act), or a number x: x times the identity (default 1)
     control = "cm.fits"      # (n_act, n_wfs), or a number x: x times the identity (default 1);
                              # (n_act, k) for a filter of k < n_wfs targets (docs/rtc.md)
-    filter = "filter.fits"   # aopredict Filter file; default identity (integrator)
+    filter = "filter.fits"   # aopredict Filter file; default identity (integrator); with
+                             # streams.extra its m_extra is n_extra (sensor fusion)
+    fallback_filter = "f.fits"  # with streams.extra: the filter while it is stale (default identity)
 
 The daemon reads neither TOML nor FITS: :func:`daemon_command` checks the
 configuration, converts the matrices to float32 ``.npy`` files and returns the
@@ -81,11 +87,14 @@ _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_cl
               "cpu", "priority", "telemetry_slots", "group", "stall_timeout_ms", "stall_action",
               "trainer_max_age_s", "noise_gain_max", "dc_gain_max", "adopt_filter", "frame_clock",
               "dm_ack", "catch_up_frames", "dm_stroke", "watchdog_factor", "watchdog_frames",
-              "probe_rms", "probe_seed"}
-_MATRIX_KEYS = {"interaction", "control", "filter"}
+              "probe_rms", "probe_seed", "n_extra", "extra_ratio", "extra_stale_frames"}
+_MATRIX_KEYS = {"interaction", "control", "filter", "fallback_filter"}
 #: The daemon's largest filter, n_wfs · n_wfs · order values (kFilterMaxElems, filter_channel.hpp).
 FILTER_MAX_ELEMS = 1 << 26
-_STREAM_KEYS = {"wfs", "dm", "wfs_mask", "isio_owners", "isio_groups", "isio_world_writable"}
+_STREAM_KEYS = {"wfs", "dm", "wfs_mask", "isio_owners", "isio_groups", "isio_world_writable",
+                "extra"}
+#: The loop's own streams, which the extra stream may not be.
+_OWN_STREAMS = {"wfs", "dm", "telemetry", "status", "filter"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +136,11 @@ class LoopConfig:
     isio_owners: tuple = ()
     isio_groups: tuple = ()
     isio_world_writable: bool = True
+    extra_stream: str | None = None
+    n_extra: int = 0
+    extra_ratio: int = 1
+    extra_stale_frames: int = 3
+    fallback_filter: Path | None = None
 
     def __post_init__(self):
         if not self.name or not all(c.isalnum() or c in "_-" for c in self.name) or len(self.name) > 64:
@@ -152,6 +166,32 @@ class LoopConfig:
         self._check_daemon_settings()
         self._check_streams()
         self._check_matrices()
+        self._check_extra()
+
+    def _check_extra(self) -> None:
+        """Refuse a bad other-sensor setting, by key."""
+        if not _is_int(self.n_extra) or self.n_extra < 0:
+            raise ValueError(f"loop.n_extra must be an integer >= 0, got {self.n_extra!r}")
+        if (self.n_extra > 0) != (self.extra_stream is not None):
+            raise ValueError("streams.extra and loop.n_extra > 0 go together: the other "
+                             "sensor's stream and its values per reading")
+        if self.extra_stream is not None and not (
+                isinstance(self.extra_stream, str) and 0 < len(self.extra_stream) <= 64
+                and all(c.isalnum() or c in "_-" for c in self.extra_stream)
+                and self.extra_stream not in _OWN_STREAMS):
+            raise ValueError(f"streams.extra must name a stream of the loop's own (1-64 of "
+                             f"[A-Za-z0-9_-], not one of {sorted(_OWN_STREAMS)}), got "
+                             f"{self.extra_stream!r}")
+        if not _is_int(self.extra_ratio) or not 1 <= self.extra_ratio <= 1024:
+            raise ValueError(f"loop.extra_ratio must be an integer 1..1024, got {self.extra_ratio!r}")
+        if not _is_int(self.extra_stale_frames) or not 1 <= self.extra_stale_frames <= 1000000:
+            raise ValueError(f"loop.extra_stale_frames must be an integer >= 1, "
+                             f"got {self.extra_stale_frames!r}")
+        if self.fallback_filter is not None and self.extra_stream is None:
+            raise ValueError("matrices.fallback_filter is for a loop with streams.extra")
+        if self.n_wfs * (self.n_wfs + self.n_extra) * self.order > FILTER_MAX_ELEMS:
+            raise ValueError(f"loop.n_wfs × (n_wfs + n_extra) × order exceeds the daemon's "
+                             f"filter limit of {FILTER_MAX_ELEMS} values")
 
     def _check_matrices(self) -> None:
         """Refuse a scaled identity that cannot be one (zero, non-finite, non-square)."""
@@ -374,8 +414,10 @@ def load_config(path) -> LoopConfig:
     for key in ("name", "n_wfs", "command_clip"):
         if key not in loop:
             raise ValueError(f"{path}: [loop] needs {key!r}")
-    files = {k: v if k != "filter" and isinstance(v, (int, float)) and not isinstance(v, bool)
-             else (path.parent / str(v)).resolve() for k, v in matrices.items()}
+    numbers = {k for k, v in matrices.items() if k in ("interaction", "control")
+               and isinstance(v, (int, float)) and not isinstance(v, bool)}
+    files = {k: v if k in numbers else (path.parent / str(v)).resolve()
+             for k, v in matrices.items()}
     for key, file in files.items():
         if isinstance(file, Path) and not file.is_file():
             raise ValueError(f"{path}: [matrices] {key} = {str(file)!r} does not exist")
@@ -393,6 +435,8 @@ def load_config(path) -> LoopConfig:
             extra[key] = tuple(streams[key])
     if "isio_world_writable" in streams:
         extra["isio_world_writable"] = streams["isio_world_writable"]
+    if "extra" in streams:
+        extra["extra_stream"] = streams["extra"]
     return LoopConfig(**loop, **files, **extra)
 
 
@@ -412,28 +456,33 @@ def _fits_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
 
 
 def _filter_matrix(config: LoopConfig) -> np.ndarray:
-    """The filter file's matrix for the daemon, float32 (n_target, order·n_wfs): n_target is
-    n_wfs, or a filter of targets' m_out (at most n_wfs)."""
-    filt = Filter.load(config.filter)
-    if filt.m_extra:
-        raise ValueError(f"filter {config.filter} takes {filt.m_extra} other sensors' values per "
-                         f"frame: the daemon reads the WFS alone")
-    if filt.targets and (filt.m_in, filt.order) == (config.n_wfs, config.order):
-        pass  # m_out ≤ m_in: the daemon's n_target, the CM (n_act, m_out)
-    elif (filt.m_out, filt.m_in, filt.order) != (config.n_wfs, config.n_wfs, config.order):
+    """The filter file's matrix for the daemon, float32 (n_target, order·(n_wfs + n_extra)):
+    n_target is n_wfs, or a filter of targets' m_out (at most n_wfs)."""
+    return _daemon_filter(config, config.filter, config.n_extra)
+
+
+def _daemon_filter(config: LoopConfig, path, n_extra: int) -> np.ndarray:
+    """A filter file (the filter, or with n_extra 0 the fallback filter) checked against
+    the loop: float32 (n_target, order·(n_wfs + n_extra))."""
+    filt = Filter.load(path)
+    if filt.m_extra != n_extra:
+        raise ValueError(f"filter {path} takes {filt.m_extra} other sensors' values per frame; "
+                         f"the loop gives it {n_extra} (loop.n_extra, streams.extra)")
+    predicted_ok = filt.m_out == config.n_wfs or filt.targets  # targets: m_out ≤ m_telemetry
+    if (filt.m_telemetry, filt.order) != (config.n_wfs, config.order) or not predicted_ok:
         raise ValueError(
-            f"filter {config.filter}: m_out={filt.m_out}, m_in={filt.m_in}, order={filt.order}; the loop "
-            f"needs m_out = m_in = n_wfs = {config.n_wfs} (m_out ≤ n_wfs for a filter of targets) "
-            f"and order = {config.order}")
+            f"filter {path}: m_out={filt.m_out}, m_in={filt.m_in}, order={filt.order}; the loop "
+            f"needs m_out = n_wfs = {config.n_wfs} (m_out ≤ n_wfs for a filter of targets), "
+            f"m_in = n_wfs + n_extra = {config.n_wfs + n_extra} and order = {config.order}")
     if abs(filt.lag - config.lag) > 1e-9:
-        raise ValueError(f"filter {config.filter}: lag {filt.lag} differs from loop.lag {config.lag}")
+        raise ValueError(f"filter {path}: lag {filt.lag} differs from loop.lag {config.lag}")
     # A filter file records what it was trained for when it knows (older files do not).
     pol_delay = config.lag if config.pol_delay is None else config.pol_delay
     if filt.pol_delay is not None and abs(filt.pol_delay - pol_delay) > 1e-9:
-        raise ValueError(f"filter {config.filter}: trained on POL of pol_delay {filt.pol_delay}, the "
+        raise ValueError(f"filter {path}: trained on POL of pol_delay {filt.pol_delay}, the "
                          f"loop's pol_delay is {pol_delay}")
     if filt.loop is not None and filt.loop != config.name:
-        raise ValueError(f"filter {config.filter}: trained for loop {filt.loop!r}, not {config.name!r}")
+        raise ValueError(f"filter {path}: trained for loop {filt.loop!r}, not {config.name!r}")
     # The daemon applies dense filters: a local one (Filter.is_local) is sent as its dense
     # equivalent, within the daemon's filter size limit.
     return np.ascontiguousarray(filt.dense().matrix, dtype=np.float32)
@@ -537,11 +586,20 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
     if k != n and file["cm"] is None:
         raise ValueError(f"filter {config.filter} predicts {k} target values: give the control "
                          f"matrix (n_act, {k}) as a file, matrices.control")
+    fallback = config.fallback_filter and _daemon_filter(config, config.fallback_filter, 0)
+    if fallback is not None and fallback.shape[0] != k:
+        raise ValueError(f"matrices.fallback_filter predicts {fallback.shape[0]} values, the "
+                         f"filter {k}")
     argv += ["--n-target", str(k)]
+    if config.extra_stream is not None:
+        argv += ["--extra-stream", config.extra_stream, "--n-extra", str(config.n_extra),
+                 "--extra-ratio", str(config.extra_ratio),
+                 "--extra-stale-frames", str(config.extra_stale_frames)]
     matrices = {
         "im": file["im"] and _fits_matrix(file["im"], (n, a), "interaction matrix"),
         "cm": file["cm"] and _fits_matrix(file["cm"], (a, k), "control matrix"),
         "filter": filter_matrix,
+        "fallback-filter": fallback,
     }
     if config.wfs_isio is not None:
         argv += ["--wfs-isio", config.wfs_isio]
