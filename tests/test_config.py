@@ -304,7 +304,9 @@ def test_another_sensor_is_configured_and_checked(tmp_path):
             (dict(n_extra=2, extra_stream="a/b"), "a stream of the loop's own"),
             (dict(n_extra=2, extra_stream="acc", extra_ratio=0), "extra_ratio"),
             (dict(n_extra=2, extra_stream="acc", extra_stale_frames=0), "extra_stale_frames"),
-            (dict(fallback_filter=tmp_path / "plain.fits"), "for a loop with streams.extra")):
+            (dict(fallback_filter=tmp_path / "plain.fits"), "for a loop with streams.extra"),
+            (dict(extra_ratio=4), "for a loop with streams.extra"),
+            (dict(extra_stale_frames=9), "for a loop with streams.extra")):
         with pytest.raises(ValueError, match=match):
             LoopConfig(**base, **bad)
     extra = dict(n_extra=2, extra_stream="acc")
@@ -313,3 +315,8 @@ def test_another_sensor_is_configured_and_checked(tmp_path):
     with pytest.raises(ValueError, match="takes 2 other sensors' values per frame; the loop gives it 0"):
         daemon_command(LoopConfig(**base, **extra, filter=tmp_path / "fused.fits",
                                   fallback_filter=tmp_path / "fused.fits"), tmp_path / "w")
+    Filter(np.hstack([np.eye(4), np.zeros((4, 4))]), 2, 2.0, m_telemetry=4,
+           targets=True).save(tmp_path / "offaxis.fits")
+    with pytest.raises(ValueError, match="must predict the same thing"):
+        daemon_command(LoopConfig(**base, **extra, filter=tmp_path / "fused.fits",
+                                  fallback_filter=tmp_path / "offaxis.fits"), tmp_path / "w")

@@ -32,7 +32,8 @@ def test_frame_flags_are_named():
     assert shm_tool.frame_flags(f["swap"] | f["clipped"]) == "0xc (swap|clipped)"
     assert shm_tool.frame_flags(f["replaced"] | f["gap"]) == \
         "0x3 (replaced|gap, not to be learned from)"
-    assert shm_tool.frame_flags(f["stale"] | 256) == "0x120 (stale|0x100, not to be learned from)"
+    assert shm_tool.frame_flags(f["stale"] | 512) == "0x220 (stale|0x200, not to be learned from)"
+    assert shm_tool.frame_flags(f["fallback"]) == "0x100 (fallback)"  # POL still valid
 
 
 def test_show_stream_prints_the_latest_frames_flags(loop, capsys):

@@ -159,7 +159,7 @@ Rtc::Streams Rtc::shm_streams(RtcConfig cfg) {
   }
   s.telemetry = std::make_unique<ShmFrameSink>(cfg.loop, "telemetry", telemetry_n(cfg), cfg.telemetry_slots);
   if (cfg.n_extra > 0)
-    s.extra = std::make_unique<ShmFrameSource>(cfg.loop, cfg.extra_stream, std::uint32_t(cfg.n_extra));
+    s.extra = std::make_unique<ShmHandoverSource>(cfg.loop, cfg.extra_stream, std::uint32_t(cfg.n_extra));
   return s;
 }
 
@@ -218,6 +218,7 @@ Rtc::Rtc(Streams st)
       frame_in_(std::size_t(cfg_.n_extra > 0 ? cfg_.n_wfs + cfg_.n_extra : 0), 0.f),
       extra_value_(std::size_t(cfg_.n_extra), 0.f),
       extra_read_(std::size_t(cfg_.n_extra), 0.f),
+      extra_sum_(std::size_t(cfg_.n_extra), 0.f),
       prediction_(Eigen::VectorXf::Zero(cfg_.n_target)),
       command_(Eigen::VectorXf::Zero(cfg_.n_act)),
       previous_(Eigen::VectorXf::Zero(cfg_.n_act)),
@@ -265,7 +266,9 @@ Rtc::Rtc(Streams st)
               {"status stream errors", &status_errors_},
               {"frames whose DM acknowledgement names no known command (POL from the delay model)", &unacked_},
               {"reverted to the identity filter (watchdog: the WFS residual grew)", &watchdog_reverts_},
-              {"reverted to the identity filter (trainer silent)", &reverts_}};
+              {"reverted to the identity filter (trainer silent)", &reverts_},
+              {"frames on the fallback filter (the other sensor stale)", &extra_fallback_},
+              {"other sensor's readings refused (NaN/Inf, torn or overwritten)", &extra_refused_}};
   last_wfs_ = wfs_->frame_counter();  // start with the next frame, not the backlog
   wd_armed_at_ = 60 * std::uint64_t(cfg_.watchdog_frames);  // three slow time constants
   start_ns_ = monotonic_ns();
@@ -378,31 +381,45 @@ void Rtc::on_timeout() noexcept {
 }
 
 // The other sensor's readings since the last frame: the mean of the newest extra_ratio of
-// them that read whole and finite becomes the extra input; none leaves the last one held
-// and ages it. extra_fresh_ counts the frames in a row it has been fresh.
-void Rtc::read_extra() noexcept {
+// them that read whole and finite, if finite itself, becomes the extra input; none leaves
+// the last one held and ages it. A frame handled late (an older one before the newest)
+// takes no readings: they belong to the newer frame. A stream re-opened by the helper, or
+// a counter that went back (the writer restarted, or a rewritten header restored), starts
+// the count anew. At most extra_ratio reads per frame, whatever the header says.
+// extra_fresh_ counts the frames in a row it has been fresh (age < extra_stale_frames).
+void Rtc::read_extra(bool late) noexcept {
   const std::size_t p = std::size_t(cfg_.n_extra);
+  if (extra_->refresh()) last_extra_ = extra_->frame_counter();
   const std::uint64_t counter = extra_->frame_counter();
   std::uint64_t got = 0;
-  if (counter > last_extra_) {
-    const auto r = std::uint64_t(cfg_.extra_ratio);
-    const std::uint64_t first = std::max(last_extra_ + 1, counter >= r ? counter - r + 1 : 1);
-    for (std::uint64_t j = first; j <= counter; ++j) {
+  if (counter < last_extra_) {
+    last_extra_ = counter;
+  } else if (counter > last_extra_ && !late) {
+    const std::uint64_t take = std::min<std::uint64_t>(counter - last_extra_, std::uint64_t(cfg_.extra_ratio));
+    std::fill(extra_sum_.begin(), extra_sum_.end(), 0.f);
+    for (std::uint64_t i = 0; i < take; ++i) {  // counter - i >= last_extra_ + 1 >= 1
       FrameMeta m;
-      if (extra_->read_frame(j, extra_read_.data(), p, &m) != ShmStatus::ok || !all_finite(extra_read_.data(), p))
+      if (extra_->read_frame(counter - i, extra_read_.data(), p, &m) != ShmStatus::ok ||
+          !all_finite(extra_read_.data(), p)) {
+        bump(extra_refused_);
         continue;
-      if (got == 0) std::fill(extra_value_.begin(), extra_value_.end(), 0.f);
-      for (std::size_t i = 0; i < p; ++i) extra_value_[i] += extra_read_[i];
+      }
+      for (std::size_t j = 0; j < p; ++j) extra_sum_[j] += extra_read_[j];
       ++got;
     }
     if (got > 1)
-      for (std::size_t i = 0; i < p; ++i) extra_value_[i] /= float(got);
+      for (std::size_t j = 0; j < p; ++j) extra_sum_[j] /= float(got);
+    if (got && !all_finite(extra_sum_.data(), p)) {  // finite readings whose sum is not
+      bump(extra_refused_);
+      got = 0;
+    }
+    if (got) std::copy(extra_sum_.begin(), extra_sum_.end(), extra_value_.begin());
     last_extra_ = counter;
   }
   if (got) {
     extra_age_ = 0;
     extra_ever_ = true;
-  } else {
+  } else if (!late) {
     ++extra_age_;
   }
   if (!extra_ever_ || extra_age_ >= std::uint64_t(cfg_.extra_stale_frames)) extra_fresh_ = 0;
@@ -433,7 +450,8 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   const auto room = std::uint64_t(catch_up_limit_ - catch_up_run_);
   const std::uint64_t next = counter - std::min(behind, room);
   ShmStatus rs = next < counter ? wfs_->read_frame(next, s_.data(), n, &meta) : ShmStatus::no_frame;
-  if (rs == ShmStatus::ok) {
+  const bool late = rs == ShmStatus::ok;  // an older frame, before the newest
+  if (late) {
     ++catch_up_run_;
     bump(caught_up_);
   } else {
@@ -466,7 +484,8 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   const std::uint64_t index = cfg_.frame_clock == RtcConfig::Clock::tag ? meta.tag : meta.frame;
   const std::uint64_t fill = account(index, &flags);
 
-  if (good && cfg_.watchdog_factor > 0) watch_residual();
+  // Not on the fallback filter: it is not the filter the watchdog guards.
+  if (good && cfg_.watchdog_factor > 0 && !on_fallback_) watch_residual();
   // 2. POL w(t) = s(t) + IM . u_applied(t), into the telemetry record.
   float* w = record_.data();
   if (good) {
@@ -498,11 +517,12 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
   if (p == 0) {
     predictor_.predict(w, n, prediction_.data(), k);
   } else {
-    read_extra();
+    read_extra(late);
     std::memcpy(frame_in_.data(), w, n * sizeof(float));
     std::memcpy(frame_in_.data() + n, extra_value_.data(), p * sizeof(float));
     predictor_.predict(frame_in_.data(), m_in, prediction_.data(), k);
-    if (extra_fresh_ < std::uint64_t(cfg_.order)) {  // stale, or fresh for too few frames
+    const bool fall_back = extra_fresh_ < std::uint64_t(cfg_.order);  // stale, or fresh too briefly
+    if (fall_back) {
       if (fallback_) fallback_->predict(w, n, prediction_.data(), k);
       else std::memcpy(prediction_.data(), w, k * sizeof(float));  // the identity
       flags |= frame_fallback;
@@ -510,6 +530,8 @@ bool Rtc::step(std::chrono::nanoseconds timeout) noexcept {
     } else if (fallback_) {
       fallback_->fill(w, n);  // keep its history without predicting
     }
+    if (on_fallback_ && !fall_back) wd_fast_ = std::min(wd_fast_, wd_slow_);  // the main filter resumes
+    on_fallback_ = fall_back;
   }
   // 5. Command, clipped; a non-finite value holds the previous command.
   if (cm_.size() != 0) command_.noalias() = cm_ * prediction_;
@@ -590,14 +612,6 @@ void Rtc::run(const std::atomic<bool>& stop) {
   while (!stop.load(std::memory_order_acquire)) {
     if (step(wait)) {
       idle_since = std::chrono::steady_clock::now();
-      // A second of a stale extra stream: its writer may have recreated it (after the
-      // frame's command, off its critical path).
-      if (extra_ && extra_age_ >= std::uint64_t(cfg_.extra_stale_frames) &&
-          monotonic_ns() - extra_reconnect_ns_ > 1000000000ull) {
-        extra_->reconnect();
-        if (extra_->frame_counter() < last_extra_) last_extra_ = extra_->frame_counter();
-        extra_reconnect_ns_ = monotonic_ns();
-      }
     } else if (std::chrono::steady_clock::now() - idle_since >= std::chrono::seconds(1)) {
       // A second without frames: the plant may have recreated its stream.
       wfs_->reconnect();
@@ -694,6 +708,7 @@ void Rtc::helper_work(HelperState& h) {
   if (now >= h.next_check) {
     check_channel(h);
     dm_->maintain();
+    if (extra_) extra_->maintain();
     h.next_check = now + std::chrono::seconds(1);
   }
   if (!ready_.load(std::memory_order_acquire) && consumer_) {

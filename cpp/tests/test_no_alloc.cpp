@@ -28,9 +28,11 @@
 
 namespace {
 std::atomic<long> g_new{0}, g_malloc{0};
+thread_local long t_alloc = 0;  // allocations made by this thread
 
 void* counted(std::size_t n) {
   g_new.fetch_add(1, std::memory_order_relaxed);
+  ++t_alloc;
   return std::malloc(n ? n : 1);
 }
 void* counted_aligned(std::size_t n, std::align_val_t a) {
@@ -76,6 +78,7 @@ void* __real_aligned_alloc(std::size_t, std::size_t);
 int __real_posix_memalign(void**, std::size_t, std::size_t);
 void* __wrap_malloc(std::size_t n) {
   g_malloc.fetch_add(1, std::memory_order_relaxed);
+  ++t_alloc;
   return __real_malloc(n);
 }
 void* __wrap_calloc(std::size_t k, std::size_t n) {
@@ -383,5 +386,46 @@ TEST(NoAlloc, RtcStepAllocatesNothing) { rtc_step_allocates_nothing(false); }
 TEST(NoAlloc, RtcStepWithDmAckAllocatesNothing) { rtc_step_allocates_nothing(true); }
 // With another sensor's stream, going stale and fresh, and a fallback filter.
 TEST(NoAlloc, RtcStepWithAnExtraSensorAllocatesNothing) { rtc_step_allocates_nothing(false, true); }
+
+// Allocations on the thread running Rtc::run (the real-time thread) over 1.5 s at 1 kHz,
+// with the other sensor fresh, and with its stream gone (stale: re-opened by the helper
+// thread once a second, never by the real-time thread).
+long run_thread_allocations(bool stale) {
+  using namespace aopredict;
+  const std::string loop = "gnarrun" + std::to_string(getpid()) + (stale ? "s" : "f");
+  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter", "acc"}) shm_unlink(loop, s);
+  constexpr int n = 4, p = 2;
+  auto wfs = ShmWriter::create(loop, "wfs", n, 64);
+  auto acc = ShmWriter::create(loop, "acc", p, 64);
+  RtcConfig cfg;
+  cfg.loop = loop, cfg.n_wfs = n, cfg.order = 2, cfg.clip = 5.f, cfg.stall_timeout_ms = 200;
+  cfg.extra_stream = "acc", cfg.n_extra = p;
+  Rtc rtc(cfg);
+  if (stale) shm_unlink(loop, "acc");  // the sensor's process went away
+  std::atomic<bool> stop{false};
+  std::thread plant([&] {
+    const float s[n] = {1, 2, 3, 4}, e[p] = {0.5f, 0.5f};
+    for (int t = 0; t < 1500; ++t) {
+      if (!stale) acc.write(e, p);
+      wfs.write(s, n, std::uint64_t(t + 1), 0);
+      std::this_thread::sleep_for(std::chrono::milliseconds(1));
+    }
+    stop = true;
+  });
+  const long before = t_alloc;
+  rtc.run(stop);
+  const long made = t_alloc - before;
+  plant.join();
+  EXPECT_GT(rtc.frames(), 500u);
+  if (stale) {
+    EXPECT_GT(rtc.extra_fallback(), 500u);
+  }
+  for (const char* s : {"wfs", "dm", "telemetry", "status", "filter", "acc"}) shm_unlink(loop, s);
+  return made;
+}
+
+TEST(NoAlloc, StaleExtraStreamIsNotReopenedOnTheRealTimeThread) {
+  EXPECT_EQ(run_thread_allocations(true), run_thread_allocations(false));
+}
 
 }  // namespace

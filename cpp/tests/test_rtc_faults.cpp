@@ -472,7 +472,8 @@ TEST(RtcExtra, ReadingsJoinTheFrameAndAStaleSensorFallsBack) {
     if (with_extra)
       for (int i = 1; i <= ratio; ++i) {
         const float v = (float(i) == nan_at) ? NAN : float(10 * frame + i);
-        extra->deliver({v}, ++reading, reading);
+        ++reading;
+        extra->deliver({v}, reading, reading);
       }
     in->deliver(s, frame, frame);
     ASSERT_TRUE(rtc.step(0ns));
@@ -505,6 +506,214 @@ TEST(RtcExtra, ReadingsJoinTheFrameAndAStaleSensorFallsBack) {
   EXPECT_EQ(rtc.extra_fallback(), fell_back + 1);
 }
 
+namespace {
+// An Rtc on in-memory WFS, DM, telemetry and extra streams (POL = the WFS frame).
+struct ExtraRig {
+  MemorySource *in, *extra;
+  MemorySink *out, *record;
+  std::unique_ptr<Rtc> rtc;
+  std::uint64_t frame = 0, reading = 0;
+  explicit ExtraRig(const RtcConfig& cfg) {
+    auto src = std::make_unique<MemorySource>(std::uint32_t(cfg.n_wfs));
+    auto acc = std::make_unique<MemorySource>(std::uint32_t(cfg.n_extra));
+    auto dm = std::make_unique<MemorySink>(std::uint32_t(cfg.n_act ? cfg.n_act : cfg.n_wfs));
+    auto tel = std::make_unique<MemorySink>(telemetry_n(cfg));
+    in = src.get(), extra = acc.get(), out = dm.get(), record = tel.get();
+    rtc = std::make_unique<Rtc>(cfg, std::move(src), std::move(dm), std::move(tel), std::move(acc));
+  }
+  void read(const std::vector<float>& e) {
+    ++reading;
+    extra->deliver(e, reading, reading);
+  }
+  void wfs(const std::vector<float>& s) {
+    ++frame;
+    in->deliver(s, frame, frame);
+  }
+  const std::vector<float>& command() const { return out->written.back().values; }
+  float used(int n, int i = 0) const { return record->written.back().values[std::size_t(2 * n + i)]; }
+};
+
+RtcConfig extra_config(const std::string& loop, int n, int p, int order) {
+  RtcConfig cfg = base_config(loop, n, order);
+  cfg.im.assign(std::size_t(n) * n, 0.f);  // POL = the WFS frame
+  cfg.extra_stream = "acc";
+  cfg.n_extra = p;
+  cfg.filter.assign(std::size_t(n) * (n + p) * order, 0.f);  // F_0 = [I | 1]: w + e
+  for (int i = 0; i < n; ++i) {
+    cfg.filter[std::size_t(i) * (n + p) * order + i] = 1.f;
+    cfg.filter[std::size_t(i) * (n + p) * order + n] = 1.f;
+  }
+  return cfg;
+}
+}  // namespace
+
+// More readings than extra_ratio since the last frame: the newest are averaged. Finite
+// readings whose mean is not finite are refused and the last value held.
+TEST(RtcExtra, NewestReadingsAveragedAndAnOverflowingMeanRefused) {
+  Loop loop("exnew");
+  RtcConfig cfg = extra_config(loop.name, 1, 1, 1);
+  cfg.extra_ratio = 2;
+  ExtraRig r(cfg);
+  for (float v : {100.f, 200.f, 3.f, 5.f}) r.read({v});  // the newest two: mean 4
+  r.wfs({1.f});
+  ASSERT_TRUE(r.rtc->step(0ns));
+  EXPECT_EQ(r.used(1), 4.f);
+  EXPECT_EQ(r.command()[0], 5.f);  // 1 + 4
+  r.read({3e38f});
+  r.read({3e38f});
+  r.wfs({2.f});
+  ASSERT_TRUE(r.rtc->step(0ns));
+  EXPECT_EQ(r.used(1), 4.f);       // held
+  EXPECT_EQ(r.command()[0], 6.f);  // the command follows the POL: 2 + 4
+  EXPECT_EQ(r.rtc->extra_refused(), 1u);
+  EXPECT_TRUE(std::isfinite(r.record->written.back().values[2]));
+}
+
+// A frame handled late takes no readings (they belong to the newer frame); a sensor that
+// never missed a reading never falls back.
+TEST(RtcExtra, CatchUpFramesKeepTheReadingsForTheNewestFrame) {
+  Loop loop("excu");
+  RtcConfig cfg = extra_config(loop.name, 1, 1, 2);
+  cfg.extra_stale_frames = 1, cfg.catch_up_frames = 1, cfg.pol_delay = 2.0;
+  ExtraRig r(cfg);
+  for (int t = 0; t < 5; ++t) {
+    r.read({float(100 + r.frame + 1)});
+    r.wfs({0.f});
+    ASSERT_TRUE(r.rtc->step(0ns));
+  }
+  const auto fell_back = r.rtc->extra_fallback();
+  r.read({106.f});
+  r.wfs({0.f});
+  r.read({107.f});
+  r.wfs({0.f});  // two frames before the daemon got to the first
+  ASSERT_TRUE(r.rtc->step(0ns));
+  ASSERT_TRUE(r.rtc->step(0ns));
+  EXPECT_EQ(r.rtc->caught_up(), 1u);
+  const auto& older = r.record->written[r.record->written.size() - 2].values;
+  EXPECT_EQ(older[2], 105.f);  // held: its own reading came with the newer frame's
+  EXPECT_EQ(r.used(1), 107.f);
+  EXPECT_EQ(r.record->written.back().values[3], 0.f);  // age 0
+  EXPECT_EQ(r.rtc->extra_fallback(), fell_back);
+}
+
+// The writer restarted (its counter went back) or another process wrote a huge counter:
+// read at most extra_ratio frames, then count anew; never a hang.
+TEST(RtcExtra, ACounterThatJumpsOrGoesBackIsFollowed) {
+  Loop loop("exctr");
+  RtcConfig cfg = extra_config(loop.name, 1, 1, 1);
+  cfg.extra_stale_frames = 2;
+  ExtraRig r(cfg);
+  r.read({1.f});
+  r.wfs({0.f});
+  ASSERT_TRUE(r.rtc->step(0ns));
+  EXPECT_EQ(r.command()[0], 1.f);
+  r.extra->meta.frame = ~0ull;  // a hostile header: frame_counter 2^64 - 1
+  r.wfs({0.f});
+  ASSERT_TRUE(r.rtc->step(0ns));  // returns: no frame 2^64 - 1 to read
+  EXPECT_EQ(r.used(1), 1.f);
+  r.reading = 0;  // the writer restarts from frame 1
+  r.extra->history.clear();
+  r.read({9.f});
+  r.wfs({0.f});
+  ASSERT_TRUE(r.rtc->step(0ns));  // the counter went back: counted anew from here
+  r.read({8.f});
+  r.wfs({0.f});
+  ASSERT_TRUE(r.rtc->step(0ns));
+  EXPECT_EQ(r.used(1), 8.f);
+  EXPECT_FALSE(r.out->written.back().flags & frame_fallback);
+}
+
+// The fallback filter (not the identity) against a reference fed the same POL, across runs of
+// fresh and stale readings and filled gaps; the main filter against its own reference.
+TEST(RtcExtra, FallbackAndMainFiltersMatchAReferenceAcrossSwitchesAndGaps) {
+  Loop loop("exref");
+  constexpr int n = 3, p = 2, order = 3;
+  RtcConfig cfg = extra_config(loop.name, n, p, order);
+  cfg.extra_stale_frames = 2;
+  std::mt19937 rng(7);
+  std::normal_distribution<float> g(0.f, 0.3f);
+  cfg.fallback_filter.resize(std::size_t(n) * n * order);
+  for (auto& v : cfg.fallback_filter) v = g(rng);
+  for (auto& v : cfg.filter) v = g(rng);
+  ExtraRig r(cfg);
+  Predictor ref(cfg.fallback_filter.data(), n, n, order), ref_main(cfg.filter.data(), n, n + p, order);
+  std::vector<float> last_w(n, 0.f), held(p, 0.f);
+  int on_fallback = 0, on_main = 0, bad = 0;
+  for (int t = 0; t < 400; ++t) {
+    const bool with_extra = (t / 7) % 3 != 0;  // runs of fresh and stale readings
+    const int gap = (t % 37 == 5) ? 2 : 0;     // missed frames, filled by interpolation
+    r.frame += std::uint64_t(gap);
+    std::vector<float> e(p), s(n);
+    for (auto& v : e) v = g(rng);
+    for (auto& v : s) v = g(rng);
+    if (with_extra) r.read(e);
+    r.wfs(s);
+    ASSERT_TRUE(r.rtc->step(0ns));
+    if (t > 0)
+      for (int j = 1; j <= gap; ++j) {
+        std::vector<float> wf(n), wm(n + p);
+        for (int i = 0; i < n; ++i) wm[i] = wf[i] = last_w[i] + float(j) / float(gap + 1) * (s[i] - last_w[i]);
+        for (int i = 0; i < p; ++i) wm[n + i] = held[i];
+        ref.fill(wf.data(), n);
+        ref_main.fill(wm.data(), n + p);
+      }
+    if (with_extra) held = e;
+    std::vector<float> wm(n + p), o(n), om(n);
+    for (int i = 0; i < n; ++i) wm[i] = s[i];
+    for (int i = 0; i < p; ++i) wm[n + i] = held[i];
+    ref.predict(s.data(), n, o.data(), n);
+    ref_main.predict(wm.data(), n + p, om.data(), n);
+    ref.prepare();
+    ref_main.prepare();
+    last_w = s;
+    const auto& w = r.out->written.back();
+    const bool fb = (w.flags & frame_fallback) != 0;
+    ++(fb ? on_fallback : on_main);
+    for (int i = 0; i < n; ++i)
+      if (std::fabs(w.values[i] - (fb ? o : om)[i]) > 1e-4f) {
+        ++bad;
+        break;
+      }
+  }
+  EXPECT_EQ(bad, 0);
+  EXPECT_GT(on_fallback, 100);
+  EXPECT_GT(on_main, 100);
+}
+
+// The stream re-created by its writer is re-opened by the helper (helper_tick) and taken over
+// by the real-time thread at its next frame.
+TEST(RtcExtra, RecreatedStreamIsReopenedOffTheRealTimeThread) {
+  Loop loop("exre");
+  shm_unlink(loop.name, "acc");
+  auto wfs = ShmWriter::create(loop.name, "wfs", 1, 64);
+  auto acc = std::make_unique<ShmWriter>(ShmWriter::create(loop.name, "acc", 1, 64));
+  RtcConfig cfg = extra_config(loop.name, 1, 1, 1);
+  Rtc rtc(cfg);
+  auto dm = ShmReader::open(loop.name, "dm", 1);
+  float u = 0.f;
+  FrameMeta meta;
+  const auto frame = [&](float e, ShmWriter* w) {
+    if (w) w->write(&e, 1);
+    const float s = 0.f;
+    wfs.write(&s, 1);
+    ASSERT_TRUE(rtc.step(100ms));
+    ASSERT_EQ(dm.read_latest(&u, 1, &meta), ShmStatus::ok);
+  };
+  frame(3.f, acc.get());
+  EXPECT_EQ(u, 3.f);
+  acc.reset();
+  shm_unlink(loop.name, "acc");
+  auto again = ShmWriter::create(loop.name, "acc", 1, 64);  // the sensor's process restarted
+  for (int i = 0; i < 4; ++i) frame(5.f, &again);  // the old mapping: stale, the fallback
+  EXPECT_TRUE(meta.flags & frame_fallback);
+  rtc.helper_tick();  // opens the new segment
+  frame(6.f, &again);
+  frame(7.f, &again);
+  EXPECT_EQ(u, 7.f);
+  EXPECT_FALSE(meta.flags & frame_fallback);
+  shm_unlink(loop.name, "acc");
+}
+
 TEST(RtcExtra, ConfigurationIsChecked) {
   Loop loop("extrabad");
   RtcConfig cfg = base_config(loop.name, 2, 2);
@@ -522,8 +731,16 @@ TEST(RtcExtra, ConfigurationIsChecked) {
   cfg.extra_stale_frames = 0;
   EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("extra_stale_frames"), std::string::npos);
   cfg.extra_stale_frames = 3;
-  // A configured extra stream needs its source.
-  EXPECT_NE(testutil::error_of([&] { channel_rtc(cfg); }).find("telemetry sink"), std::string::npos);
+  // A configured extra stream needs its source, of n_extra values per reading.
+  const auto with_extra = [&](std::unique_ptr<FrameSource> extra) {
+    Rtc r(cfg, std::make_unique<MemorySource>(2u), std::make_unique<MemorySink>(2u),
+          std::make_unique<MemorySink>(telemetry_n(cfg)), std::move(extra));
+  };
+  EXPECT_NE(testutil::error_of([&] { with_extra(nullptr); }).find("n_extra values per reading"),
+            std::string::npos);
+  EXPECT_NE(testutil::error_of([&] { with_extra(std::make_unique<MemorySource>(2u)); }).find("n_extra values"),
+            std::string::npos);
+  EXPECT_EQ(testutil::error_of([&] { with_extra(std::make_unique<MemorySource>(1u)); }), "");
 }
 
 namespace {

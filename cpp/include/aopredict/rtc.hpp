@@ -226,6 +226,8 @@ class Rtc {
   // Frames whose command came from the fallback filter (the other sensor stale or not yet
   // fresh for `order` frames).
   std::uint64_t extra_fallback() const noexcept { return extra_fallback_.load(std::memory_order_relaxed); }
+  // Readings of the other sensor left out: NaN/Inf, torn or overwritten, or a mean not finite.
+  std::uint64_t extra_refused() const noexcept { return extra_refused_.load(std::memory_order_relaxed); }
   const RtcConfig& config() const noexcept { return cfg_; }
   // Run the helper's work once on the calling thread (tests: poll the
   // channel, check its segment, publish status). Not while the helper runs.
@@ -254,7 +256,7 @@ class Rtc {
   void watch_residual() noexcept;
   const float* acknowledged(std::uint64_t aux) noexcept;
   const float* acked_command(std::uint32_t tag32) const noexcept;
-  void read_extra() noexcept;
+  void read_extra(bool late) noexcept;
   static void bump(std::atomic<std::uint64_t>& c, std::uint64_t by = 1) noexcept {
     c.store(c.load(std::memory_order_relaxed) + by, std::memory_order_relaxed);
   }
@@ -275,12 +277,12 @@ class Rtc {
   Eigen::VectorXf probe_;                    // this frame's probe (probe_rms > 0)
   std::vector<float> w_last_, w_fill_;      // last POL; a missed frame's interpolated POL [+ extra]
   std::vector<float> frame_in_;             // [POL | extra], the filter's input (n_extra > 0)
-  std::vector<float> extra_value_, extra_read_;  // the extra values in use; one reading
+  std::vector<float> extra_value_, extra_read_, extra_sum_;  // in use; one reading; their mean
   std::uint64_t last_extra_ = 0;            // newest extra reading number consumed
   std::uint64_t extra_age_ = 0;             // frames since the last extra reading
   std::uint64_t extra_fresh_ = 0;           // frames in a row with a fresh extra input
   bool extra_ever_ = false;                 // a reading has come since start
-  std::uint64_t extra_reconnect_ns_ = 0;    // last re-open of a stale extra stream
+  bool on_fallback_ = false;                // the last command came from the fallback
   Eigen::VectorXf prediction_, command_, previous_;
   CommandHistory sent_;           // commands written to dm, by tag (dm_ack)
   int catch_up_limit_;            // catch_up_frames, at most floor(pol_delay) - 1
@@ -312,7 +314,7 @@ class Rtc {
   std::atomic<std::uint64_t> rejects_{0}, accepted_{0}, reverts_{0}, channel_errors_{0}, channel_reopens_{0};
   std::atomic<std::uint64_t> status_errors_{0};  // helper thread only
   std::atomic<std::uint64_t> unacked_{0}, caught_up_{0}, saturated_{0}, watchdog_reverts_{0};
-  std::atomic<std::uint64_t> extra_fallback_{0};
+  std::atomic<std::uint64_t> extra_fallback_{0}, extra_refused_{0};
   // Watchdog: residual power averages (real-time thread), and its request to the helper.
   double wd_fast_ = 0, wd_slow_ = 0;
   std::uint64_t wd_frames_ = 0, wd_armed_at_ = 0;  // frames watched; armed after this many

@@ -89,7 +89,8 @@ _LOOP_KEYS = {"name", "n_wfs", "n_act", "order", "lag", "pol_delay", "command_cl
               "dm_ack", "catch_up_frames", "dm_stroke", "watchdog_factor", "watchdog_frames",
               "probe_rms", "probe_seed", "n_extra", "extra_ratio", "extra_stale_frames"}
 _MATRIX_KEYS = {"interaction", "control", "filter", "fallback_filter"}
-#: The daemon's largest filter, n_wfs · n_wfs · order values (kFilterMaxElems, filter_channel.hpp).
+#: The daemon's largest filter, n_wfs · (n_wfs + n_extra) · order values (kFilterMaxElems,
+#: filter_channel.hpp).
 FILTER_MAX_ELEMS = 1 << 26
 _STREAM_KEYS = {"wfs", "dm", "wfs_mask", "isio_owners", "isio_groups", "isio_world_writable",
                 "extra"}
@@ -187,8 +188,10 @@ class LoopConfig:
         if not _is_int(self.extra_stale_frames) or not 1 <= self.extra_stale_frames <= 1000000:
             raise ValueError(f"loop.extra_stale_frames must be an integer >= 1, "
                              f"got {self.extra_stale_frames!r}")
-        if self.fallback_filter is not None and self.extra_stream is None:
-            raise ValueError("matrices.fallback_filter is for a loop with streams.extra")
+        if self.extra_stream is None and (self.fallback_filter is not None or self.extra_ratio != 1
+                                          or self.extra_stale_frames != 3):
+            raise ValueError("matrices.fallback_filter, loop.extra_ratio and "
+                             "loop.extra_stale_frames are for a loop with streams.extra")
         if self.n_wfs * (self.n_wfs + self.n_extra) * self.order > FILTER_MAX_ELEMS:
             raise ValueError(f"loop.n_wfs × (n_wfs + n_extra) × order exceeds the daemon's "
                              f"filter limit of {FILTER_MAX_ELEMS} values")
@@ -590,6 +593,10 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
     if fallback is not None and fallback.shape[0] != k:
         raise ValueError(f"matrices.fallback_filter predicts {fallback.shape[0]} values, the "
                          f"filter {k}")
+    if fallback is not None and config.filter is not None and \
+            Filter.load(config.fallback_filter).targets != Filter.load(config.filter).targets:
+        raise ValueError("matrices.fallback_filter and matrices.filter must predict the same "
+                         "thing: both the WFS values, or both the same targets")
     argv += ["--n-target", str(k)]
     if config.extra_stream is not None:
         argv += ["--extra-stream", config.extra_stream, "--n-extra", str(config.n_extra),
