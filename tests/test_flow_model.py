@@ -204,6 +204,12 @@ def test_frozen_flow_prior_wins_on_short_training():
     integrator = Filter.identity(len(xy), 6, 2.0)
     assert rms(hybrid) < 0.9 * rms(auto)
     assert rms(hybrid) < 0.75 * rms(integrator)
+    # Given the positions, "auto" tries the frozen flow too, and chooses it here.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        chosen = ao.fit(w[:300], order=6, lag=2.0, positions=xy)
+    assert chosen.method == "tikhonov-frozen-flow"
+    assert rms(chosen) < 0.9 * rms(auto)
 
 
 def test_frozen_flow_prior_is_identified_before_the_held_out_rows(monkeypatch):
@@ -237,7 +243,11 @@ def test_frozen_flow_prior_refusals():
     with pytest.raises(ValueError, match="positions"):
         ao.fit(w, order=3, lag=1.0, prior="frozen-flow")
     with pytest.raises(ValueError, match="frozen-flow prior"):
-        ao.fit(w, order=3, lag=1.0, positions=xy)  # positions alone: which use?
+        ao.fit(w, order=3, lag=1.0, positions=xy, prior="zero")  # positions: which use?
+    with pytest.raises(ValueError, match="needs regularization 'auto'"):
+        ao.fit(w, order=3, lag=1.0, positions=xy, regularization=1e-3)
+    with pytest.raises(ValueError, match="the Gram solver"):
+        ao.fit(w, order=3, lag=1.0, positions=xy, solver="svd")
     with pytest.raises(ValueError, match="rank"):
         ao.fit(w, order=3, lag=1.0, prior="frozen-flow", positions=xy, rank=4)
     with pytest.raises(ValueError, match="Gram"):

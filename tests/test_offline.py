@@ -414,10 +414,15 @@ def test_fit_command_trains_a_local_filter_from_a_masked_cube(tmp_path, capsys):
     assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
                      "--scheduler", "local", "-o", str(tmp_path / "x.fits")]) == 2
     assert "--scheduler is for a local filter" in capsys.readouterr().err
-    # --positions without --neighbourhood: only for the frozen-flow prior, which needs them.
+    # --positions without --neighbourhood: only for the frozen-flow prior, which needs them
+    # (given, or tried by the default --prior auto).
     assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
-                     "--positions", str(tmp_path / "xy.npy"), "-o", str(tmp_path / "x.fits")]) == 2
-    assert "--prior frozen-flow" in capsys.readouterr().err
+                     "--positions", str(tmp_path / "xy.npy"), "--prior", "zero",
+                     "-o", str(tmp_path / "x.fits")]) == 2
+    assert "--prior frozen-flow or auto" in capsys.readouterr().err
+    assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
+                     "--positions", str(tmp_path / "xy.npy"), "-o", str(tmp_path / "y.fits")]) == 0
+    capsys.readouterr()
     assert cli.main(["fit", str(tmp_path / "flat.npy"), "--order", "3", "--lag", "1",
                      "--prior", "frozen-flow", "-o", str(tmp_path / "x.fits")]) == 2
     assert "needs --positions" in capsys.readouterr().err

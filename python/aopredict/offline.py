@@ -158,10 +158,12 @@ def _positions(args, m: int):
     if args.neighbourhood is None:
         if args.scheduler is not None:
             raise ValueError("--scheduler is for a local filter: give --neighbourhood R")
+        if getattr(args, "prior", None) == "auto" and args.positions is not None:
+            flow = True  # auto then tries the frozen-flow prior too
         if not flow:
             if args.positions is not None:
                 raise ValueError("--positions is for a local filter (give --neighbourhood R) "
-                                 "or --prior frozen-flow")
+                                 "or the frozen-flow prior (--prior frozen-flow or auto)")
             return None
     if args.positions is not None:
         return telemetry_files.read_positions(args.positions, m)

@@ -92,9 +92,10 @@ def fit(
         predictor identified on the training rows (:mod:`aopredict.flow_model`: the newest
         frame shifted by the dominant layer's velocity times the lag; §7.2's hybrid of EOF
         and a physical model; λ tuned as for the others with ``"auto"``). ``"auto"``: zero
-        and the integrator are tried with ``regularization="auto"`` (not the frozen flow:
-        on the paper's 7-layer profile it has not yet been shown to help, see
-        docs/paper.md), zero with a given λ. A rank needs ``"zero"`` (or ``"auto"``).
+        and the integrator are tried with ``regularization="auto"``, and the frozen flow too
+        when ``positions`` are given (on the paper's 7-layer profile it gains 0.3–3% at 2–15 s
+        of training, docs/paper.md); zero with a given λ. A rank needs ``"zero"`` (or
+        ``"auto"``).
         With ``targets`` there is also ``"telemetry"``: toward the filter that predicts the
         telemetry itself (fit with ``"auto"`` on all the training rows, target value j from
         that filter's row j), the filter one would run without the targets. It has seen the
@@ -121,7 +122,8 @@ def fit(
         ``blocks`` or ``solver="svd"``.
     positions : array_like (m_out, 2), optional
         Element or actuator coordinates in pitch units, with ``neighbourhood`` (a local
-        filter) or, without it, for the frozen-flow prior (on a unit grid).
+        filter) or, without it, for the frozen-flow prior (on a unit grid), which
+        ``prior="auto"`` then tries as well.
     client : distributed.Client, str or None
         With ``neighbourhood``: solve the patches on Dask (:mod:`aopredict.distributed_fit`):
         a client, a scheduler address, or ``"local"`` for a LocalCluster. None: in this
@@ -154,9 +156,14 @@ def fit(
                           solver, progress, neighbourhood, positions, client)
     if prior == FROZEN_FLOW and positions is None:
         raise ValueError("prior 'frozen-flow' needs the elements' positions")
-    if positions is not None and prior != FROZEN_FLOW:
+    if positions is not None and prior not in (FROZEN_FLOW, "auto"):
         raise ValueError("positions without neighbourhood are for the frozen-flow prior: "
-                         "give neighbourhood for a local filter, or prior 'frozen-flow'")
+                         "give neighbourhood for a local filter, or prior 'frozen-flow' (or "
+                         "'auto', which then tries it)")
+    if positions is not None and prior == "auto" and (solver != "gram" or targets is not None
+                                                      or not _is_auto(regularization)):
+        raise ValueError("positions with prior 'auto' let it try the frozen-flow prior, which "
+                         "needs regularization 'auto', the Gram solver and no targets")
     if client is not None:
         raise ValueError("client (Dask) trains local filters: give neighbourhood and positions")
     w, m_out = join_inputs(telemetry, inputs)
@@ -186,7 +193,8 @@ def fit(
         raise ValueError("the frozen-flow prior is solved on the Gram path: solver 'gram'")
     if prior == TELEMETRY and solver != "gram":
         raise ValueError("the telemetry prior is solved on the Gram path: solver 'gram'")
-    every = PRIORS + ((TELEMETRY,) if targets is not None and solver == "gram" else ())
+    every = PRIORS + ((TELEMETRY,) if targets is not None and solver == "gram" else ()) + (
+        (FROZEN_FLOW,) if positions is not None else ())
     priors = ("zero",) if rank is not None or (prior == "auto" and not auto) else (
         every if prior == "auto" else (prior,))
     n_blocks = 1 if blocks is None else _positive_int(blocks, "blocks")
@@ -205,12 +213,11 @@ def fit(
     if (FROZEN_FLOW in priors or TELEMETRY in priors) and not auto and regularization == 0:
         priors = ("zero",)  # no penalty: the prior does nothing (plain least squares)
     if TELEMETRY in priors:  # the filter one would run without the targets: all the rows
-        problem.prior_matrices = {TELEMETRY: _telemetry_prior(w, n_telemetry, m_out, order,
-                                                              lag)}
+        problem.prior_matrices[TELEMETRY] = _telemetry_prior(w, n_telemetry, m_out, order, lag)
     if FROZEN_FLOW in priors:  # identified on the rows it is fit on (before the held-out)
         last = holdout_split(start, stop) if auto else stop
-        problem.prior_matrices = {FROZEN_FLOW: _flow_prior(
-            w[: last + math.ceil(lag)], m_out, positions, order, lag)}
+        problem.prior_matrices[FROZEN_FLOW] = _flow_prior(
+            w[: last + math.ceil(lag)], m_out, positions, order, lag)
     bar = tqdm(desc="fit", unit="solve", disable=None if progress and auto else True, leave=False)
     problem.tick = bar.update
     input_weight, chosen = 1.0, priors[0]
