@@ -235,6 +235,21 @@ def test_frozen_flow_prior_is_identified_before_the_held_out_rows(monkeypatch):
     assert len(seen) == 1
 
 
+def test_auto_skips_a_frozen_flow_the_data_cannot_give():
+    """Given positions, "auto" tries the frozen-flow prior; on telemetry with no flow to
+    identify (white noise) that candidate is left out with a warning and the fit goes on;
+    asked for explicitly, it is refused."""
+    import aopredict as ao
+
+    xy = Pupil(n_across=8).grid_index[:, ::-1].astype(float)
+    w = np.random.default_rng(0).standard_normal((600, len(xy)))
+    with pytest.warns(UserWarning, match="frozen-flow prior is not tried"):
+        f = ao.fit(w, order=3, lag=1.0, positions=xy)
+    assert f.method != "tikhonov-frozen-flow"
+    with pytest.raises(ValueError, match="no flow identified"):
+        ao.fit(w, order=3, lag=1.0, positions=xy, prior="frozen-flow")
+
+
 def test_frozen_flow_prior_refusals():
     import aopredict as ao
 

@@ -204,7 +204,7 @@ def test_bad_local_arguments_refused():
     w, _, xy = _local_var(3, 500)
     cases = [
         (dict(neighbourhood=1.0), "positions"),
-        (dict(positions=xy), "neighbourhood"),
+        (dict(positions=xy, prior="zero"), "neighbourhood"),
         (dict(neighbourhood=-1.0, positions=xy), "radius"),
         (dict(neighbourhood=np.nan, positions=xy), "radius"),
         (dict(neighbourhood=1.0, positions=xy[:4]), r"shape \(9, 2\)"),

@@ -216,8 +216,16 @@ def fit(
         problem.prior_matrices[TELEMETRY] = _telemetry_prior(w, n_telemetry, m_out, order, lag)
     if FROZEN_FLOW in priors:  # identified on the rows it is fit on (before the held-out)
         last = holdout_split(start, stop) if auto else stop
-        problem.prior_matrices[FROZEN_FLOW] = _flow_prior(
-            w[: last + math.ceil(lag)], m_out, positions, order, lag)
+        try:
+            problem.prior_matrices[FROZEN_FLOW] = _flow_prior(
+                w[: last + math.ceil(lag)], m_out, positions, order, lag)
+        except ValueError as exc:
+            if prior == FROZEN_FLOW:
+                raise
+            # "auto": a candidate the data cannot give is not tried; the others are.
+            warnings.warn(f"fit: the frozen-flow prior is not tried: {exc}", UserWarning,
+                          stacklevel=2)
+            priors = tuple(p for p in priors if p != FROZEN_FLOW)
     bar = tqdm(desc="fit", unit="solve", disable=None if progress and auto else True, leave=False)
     problem.tick = bar.update
     input_weight, chosen = 1.0, priors[0]
