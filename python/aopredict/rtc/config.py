@@ -458,15 +458,10 @@ def _fits_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     return np.ascontiguousarray(data)
 
 
-def _filter_matrix(config: LoopConfig) -> np.ndarray:
-    """The filter file's matrix for the daemon, float32 (n_target, order·(n_wfs + n_extra)):
-    n_target is n_wfs, or a filter of targets' m_out (at most n_wfs)."""
-    return _daemon_filter(config, config.filter, config.n_extra)
-
-
-def _daemon_filter(config: LoopConfig, path, n_extra: int) -> np.ndarray:
+def _daemon_filter(config: LoopConfig, path, n_extra: int) -> Filter:
     """A filter file (the filter, or with n_extra 0 the fallback filter) checked against
-    the loop: float32 (n_target, order·(n_wfs + n_extra))."""
+    the loop: (n_target, order·(n_wfs + n_extra)), n_target being n_wfs or a filter of
+    targets' m_out (at most n_wfs)."""
     filt = Filter.load(path)
     if filt.m_extra != n_extra:
         raise ValueError(f"filter {path} takes {filt.m_extra} other sensors' values per frame; "
@@ -486,9 +481,13 @@ def _daemon_filter(config: LoopConfig, path, n_extra: int) -> np.ndarray:
                          f"loop's pol_delay is {pol_delay}")
     if filt.loop is not None and filt.loop != config.name:
         raise ValueError(f"filter {path}: trained for loop {filt.loop!r}, not {config.name!r}")
-    # The daemon applies dense filters: a local one (Filter.is_local) is sent as its dense
-    # equivalent, within the daemon's filter size limit.
-    return np.ascontiguousarray(filt.dense().matrix, dtype=np.float32)
+    return filt
+
+
+def _daemon_matrix(filt: Filter | None) -> np.ndarray | None:
+    """The matrix the daemon reads, float32: a local filter (Filter.is_local) is sent as its
+    dense equivalent, within the daemon's filter size limit."""
+    return None if filt is None else np.ascontiguousarray(filt.dense().matrix, dtype=np.float32)
 
 
 def installed_program(name: str) -> str:
@@ -584,17 +583,17 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
             argv += [f"--{flag}", repr(float(value))]
     file = {key: value if isinstance(value, (str, Path)) else None
             for key, value in (("im", config.interaction), ("cm", config.control))}
-    filter_matrix = config.filter and _filter_matrix(config)
-    k = n if filter_matrix is None else filter_matrix.shape[0]  # fewer: a filter of targets
+    filt = None if config.filter is None else _daemon_filter(config, config.filter, config.n_extra)
+    k = n if filt is None else filt.m_out  # fewer: a filter of targets
     if k != n and file["cm"] is None:
         raise ValueError(f"filter {config.filter} predicts {k} target values: give the control "
                          f"matrix (n_act, {k}) as a file, matrices.control")
-    fallback = config.fallback_filter and _daemon_filter(config, config.fallback_filter, 0)
-    if fallback is not None and fallback.shape[0] != k:
-        raise ValueError(f"matrices.fallback_filter predicts {fallback.shape[0]} values, the "
+    fallback = (None if config.fallback_filter is None
+                else _daemon_filter(config, config.fallback_filter, 0))
+    if fallback is not None and fallback.m_out != k:
+        raise ValueError(f"matrices.fallback_filter predicts {fallback.m_out} values, the "
                          f"filter {k}")
-    if fallback is not None and config.filter is not None and \
-            Filter.load(config.fallback_filter).targets != Filter.load(config.filter).targets:
+    if fallback is not None and filt is not None and fallback.targets != filt.targets:
         raise ValueError("matrices.fallback_filter and matrices.filter must predict the same "
                          "thing: both the WFS values, or both the same targets")
     argv += ["--n-target", str(k)]
@@ -605,8 +604,8 @@ def daemon_command(config: LoopConfig, workdir=None, duration_s: float | None = 
     matrices = {
         "im": file["im"] and _fits_matrix(file["im"], (n, a), "interaction matrix"),
         "cm": file["cm"] and _fits_matrix(file["cm"], (a, k), "control matrix"),
-        "filter": filter_matrix,
-        "fallback-filter": fallback,
+        "filter": _daemon_matrix(filt),
+        "fallback-filter": _daemon_matrix(fallback),
     }
     if config.wfs_isio is not None:
         argv += ["--wfs-isio", config.wfs_isio]
